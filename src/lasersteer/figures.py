@@ -1,0 +1,72 @@
+"""Figures in the paper's style: the desired path in magenta over the image (Fig. 2, 4, 7)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .planning.plan import Plan
+
+__all__ = ["draw_plan"]
+
+MAGENTA = (255, 0, 255)  # BGR
+_SHIFT = 4  # sub-pixel drawing: coordinates in 1/16 px
+
+
+def _poly(img, pts, color, thickness, closed=False):
+    p = np.round(np.asarray(pts, float) * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(img, [p], closed, color, thickness, cv2.LINE_AA, _SHIFT)
+
+
+def _dashed(img, pts, color, thickness, dash_px=6.0):
+    from .geometry import resample_polyline
+
+    dense = resample_polyline(pts, dash_px / 3)
+    for i in range(0, len(dense) - 1, 6):
+        _poly(img, dense[i : i + 4], color, thickness)
+
+
+def _label(img, text, xy, color):
+    x, y = int(round(xy[0])), int(round(xy[1]))
+    cv2.circle(img, (x, y), 9, (255, 255, 255), -1, cv2.LINE_AA)
+    cv2.circle(img, (x, y), 9, color, 1, cv2.LINE_AA)
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)
+    cv2.putText(img, text, (x - tw // 2, y + th // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray | None = None) -> np.ndarray:
+    """Render ``plan`` over ``image`` (BGR uint8; a dark canvas when None) and return the BGR picture.
+
+    Region outlines are yellow, scan segments solid magenta, transits dashed
+    magenta, node numbers in circles with the start as node 0. ``performed``
+    (N, 2), if given, is drawn in green like the paper's Fig. 5.
+    """
+    w, h = plan.image_size
+    if image is None:
+        canvas = np.full((h, w, 3), 40, np.uint8)
+    else:
+        canvas = np.ascontiguousarray(image.copy())
+        if canvas.ndim == 2:
+            canvas = cv2.cvtColor(canvas, cv2.COLOR_GRAY2BGR)
+    for r in plan.regions:
+        _poly(canvas, r.contour, (0, 220, 255), 1, closed=True)
+        for hole in r.holes:
+            _poly(canvas, hole, (0, 220, 255), 1, closed=True)
+    for s in plan.segments:
+        if s.kind == "scan":
+            if len(s.points) == 1:
+                cv2.circle(canvas, tuple(int(v) for v in np.round(s.points[0])), 2, MAGENTA, -1, cv2.LINE_AA)
+            else:
+                _poly(canvas, s.points, MAGENTA, 1)
+        else:
+            _dashed(canvas, s.points, MAGENTA, 1)
+    if performed is not None and len(performed) > 1:
+        _poly(canvas, performed, (0, 200, 0), 1)
+    _label(canvas, "0", plan.start, (255, 255, 0))
+    for r in plan.regions:
+        for node_id, p in zip(r.node_ids, r.nodes):
+            _label(canvas, str(node_id), p, MAGENTA)
+        cx, cy = r.centroid
+        cv2.putText(canvas, f"R{r.id}", (int(cx) + 6, int(cy) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (0, 220, 255), 1, cv2.LINE_AA)
+    return canvas

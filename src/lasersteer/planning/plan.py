@@ -1,0 +1,341 @@
+"""The scan plan: regions, order and the laser path, and its JSON contract ``lasersteer.plan/1``.
+
+Segments alternate transit -> scan -> transit ... from the start point. The
+surgical laser is on exactly on ``scan`` segments; transits carry the aiming
+laser only. Inter-region transits have ``region = None``; a transit inside a
+region's pattern (between two pieces of a non-convex region, say) carries
+that region's id.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import MaskError, PlanFormatError, PlanningError
+from ..geometry import polyline_length
+from .ordering import OrderResult, solve_order
+from .patterns import DEFAULT_OVERLAP, PATTERNS, scan_region
+from .regions import Region, region_from_contour, regions_from_labels
+
+__all__ = ["Segment", "Plan", "plan_scan", "plan_from_regions", "SCHEMA"]
+
+SCHEMA = "lasersteer.plan/1"
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """One stretch of the laser path: ``kind`` is 'transit' or 'scan'; ``points`` is (N, 2) pixels."""
+
+    kind: str
+    region: int | None
+    points: np.ndarray
+
+    @property
+    def length_px(self) -> float:
+        return polyline_length(self.points)
+
+    @property
+    def surgical(self) -> bool:
+        """True where the surgical laser is on."""
+        return self.kind == "scan"
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A complete laser scan plan in image pixels (see the module docstring for the contract)."""
+
+    image_size: tuple[int, int]
+    mm_per_px: float
+    spot_diameter_px: float
+    pattern: str
+    start: np.ndarray
+    regions: tuple[Region, ...]
+    order: tuple[int, ...]
+    segments: tuple[Segment, ...]
+    order_method: str = "exact"
+
+    @property
+    def transit_length_px(self) -> float:
+        return float(sum(s.length_px for s in self.segments if s.kind == "transit"))
+
+    @property
+    def scan_length_px(self) -> float:
+        return float(sum(s.length_px for s in self.segments if s.kind == "scan"))
+
+    @property
+    def path(self) -> np.ndarray:
+        """The whole desired path as one (N, 2) polyline, start first."""
+        chunks = [self.start[None]]
+        for s in self.segments:
+            pts = s.points
+            if np.allclose(chunks[-1][-1], pts[0]):
+                pts = pts[1:]
+            chunks.append(pts)
+        return np.vstack(chunks)
+
+    def region(self, region_id: int) -> Region:
+        for r in self.regions:
+            if r.id == region_id:
+                return r
+        raise KeyError(region_id)
+
+    def entry_exit(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """For each region id, its (entry, exit) node points in the chosen order."""
+        out = {}
+        s = self.order
+        for i in range(1, len(s), 2):
+            k = (s[i] + 1) // 2
+            reg = self.region(k)
+            a = reg.nodes[(s[i] - 1) % 2]
+            b = reg.nodes[(s[i + 1] - 1) % 2]
+            out[k] = (a, b)
+        return out
+
+    # -- JSON -----------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        ee = self.entry_exit()
+        regions = []
+        for r in self.regions:
+            a, b = ee[r.id]
+            n1, n2 = r.node_ids
+            regions.append({
+                "id": r.id,
+                "contour": _pts(r.contour),
+                "holes": [_pts(h) for h in r.holes],
+                "centroid": _pt(r.centroid),
+                "axis": _pt(r.axis),
+                "nodes": {str(n1): _pt(r.nodes[0]), str(n2): _pt(r.nodes[1])},
+                "entry": _pt(a),
+                "exit": _pt(b),
+                "length_px": r.length_px,
+                "width_px": r.width_px,
+                "area_px": r.area_px,
+            })
+        return {
+            "schema": SCHEMA,
+            "image_size": [int(self.image_size[0]), int(self.image_size[1])],
+            "mm_per_px": self.mm_per_px,
+            "spot_diameter_px": self.spot_diameter_px,
+            "pattern": self.pattern,
+            "order_method": self.order_method,
+            "start": _pt(self.start),
+            "regions": regions,
+            "order": list(self.order),
+            "segments": [{"kind": s.kind, "region": s.region, "points": _pts(s.points)} for s in self.segments],
+            "transit_length_px": self.transit_length_px,
+            "scan_length_px": self.scan_length_px,
+        }
+
+    def to_json(self, indent: int | None = 1) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "Plan":
+        return _plan_from_dict(data)
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> "Plan":
+        """Parse ``lasersteer.plan/1`` JSON; raises PlanFormatError naming what is wrong."""
+        try:
+            data = json.loads(text)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise PlanFormatError(f"plan is not valid JSON ({exc}); give a file written by 'lasersteer plan'") from exc
+        return _plan_from_dict(data)
+
+    def save(self, path: str | Path) -> Path:
+        from ..io import write_json
+
+        return write_json(path, self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Plan":
+        p = Path(path)
+        try:
+            text = p.read_bytes()
+        except OSError as exc:
+            raise PlanFormatError(f"cannot read plan file {p}: {exc.strerror}") from exc
+        return cls.from_json(text)
+
+
+def _pt(p) -> list[float]:
+    return [float(p[0]), float(p[1])]
+
+
+def _pts(a) -> list[list[float]]:
+    return np.asarray(a, float).reshape(-1, 2).tolist()
+
+
+def _need(d: dict, key: str, where: str):
+    if not isinstance(d, dict) or key not in d:
+        raise PlanFormatError(f"plan is missing field '{key}' in {where}")
+    return d[key]
+
+
+def _num(v, what: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise PlanFormatError(f"plan field {what} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _arr(v, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise PlanFormatError(f"plan field {what} must be a list of [x, y] points") from exc
+    if a.size == 0 and what.endswith("holes"):
+        return a.reshape(0, 2)
+    if a.ndim == 1 and a.shape == (2,):
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != 2 or len(a) == 0:
+        raise PlanFormatError(f"plan field {what} must be a non-empty list of [x, y] points")
+    if not np.all(np.isfinite(a)):
+        raise PlanFormatError(f"plan field {what} holds NaN or infinite coordinates")
+    return a
+
+
+def _plan_from_dict(data: Any) -> Plan:
+    if not isinstance(data, dict):
+        raise PlanFormatError("plan JSON must be an object; give a file written by 'lasersteer plan'")
+    schema = _need(data, "schema", "the plan")
+    if schema != SCHEMA:
+        raise PlanFormatError(f"plan schema is {schema!r}, this lasersteer reads {SCHEMA!r}; re-plan with this version")
+    size = _need(data, "image_size", "the plan")
+    if not (isinstance(size, list) and len(size) == 2):
+        raise PlanFormatError("plan field image_size must be [width, height]")
+    w, h = (int(_num(v, "image_size")) for v in size)
+    regions = []
+    raw_regions = _need(data, "regions", "the plan")
+    if not isinstance(raw_regions, list):
+        raise PlanFormatError("plan field regions must be a list")
+    for i, rd in enumerate(raw_regions):
+        where = f"regions[{i}]"
+        rid = int(_num(_need(rd, "id", where), f"{where}.id"))
+        contour = _arr(_need(rd, "contour", where), f"{where}.contour")
+        holes = [_arr(hh, f"{where}.holes") for hh in rd.get("holes", [])] if isinstance(rd, dict) else []
+        area = _num(_need(rd, "area_px", where), f"{where}.area_px")
+        reg = region_from_contour(rid, contour, holes, area)
+        nodes = _need(rd, "nodes", where)
+        n1, n2 = str(2 * rid - 1), str(2 * rid)
+        if not isinstance(nodes, dict) or n1 not in nodes or n2 not in nodes:
+            raise PlanFormatError(f"plan field {where}.nodes must map '{n1}' and '{n2}' to points")
+        pts = np.vstack([_arr(nodes[n1], f"{where}.nodes"), _arr(nodes[n2], f"{where}.nodes")])
+        # The file's node points are authoritative (another tool may have written them).
+        reg = Region(reg.id, reg.contour, reg.holes, reg.area_px, reg.centroid, reg.covariance, reg.axes, pts,
+                     reg.length_px, reg.width_px, reg.polygon)
+        regions.append(reg)
+    order = _need(data, "order", "the plan")
+    if not isinstance(order, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in order):
+        raise PlanFormatError("plan field order must be a list of node numbers")
+    segments = []
+    raw_segments = _need(data, "segments", "the plan")
+    if not isinstance(raw_segments, list):
+        raise PlanFormatError("plan field segments must be a list")
+    for i, sd in enumerate(raw_segments):
+        where = f"segments[{i}]"
+        kind = _need(sd, "kind", where)
+        if kind not in ("transit", "scan"):
+            raise PlanFormatError(f"plan field {where}.kind must be 'transit' or 'scan', got {kind!r}")
+        region = sd.get("region")
+        if region is not None:
+            region = int(_num(region, f"{where}.region"))
+        if kind == "scan" and region is None:
+            raise PlanFormatError(f"plan field {where} is a scan without a region")
+        segments.append(Segment(kind, region, _arr(_need(sd, "points", where), f"{where}.points")))
+    return Plan(
+        image_size=(w, h),
+        mm_per_px=_num(_need(data, "mm_per_px", "the plan"), "mm_per_px"),
+        spot_diameter_px=_num(_need(data, "spot_diameter_px", "the plan"), "spot_diameter_px"),
+        pattern=str(_need(data, "pattern", "the plan")),
+        start=_arr(_need(data, "start", "the plan"), "start")[0],
+        regions=tuple(regions),
+        order=tuple(order),
+        segments=tuple(segments),
+        order_method=str(data.get("order_method", "unknown")),
+    )
+
+
+def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int, int], *,
+                      spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
+                      order: str = "auto", overlap: float = DEFAULT_OVERLAP) -> Plan:
+    """Plan the laser path through already extracted regions.
+
+    Args:
+        regions: regions with ids 1..n.
+        start_xy: laser spot position (x, y), pixels (node 0).
+        image_size: (width, height) in pixels.
+        spot_diameter_px: laser spot diameter d, pixels.
+        mm_per_px: scale on the tissue, millimetres per pixel (recorded in the plan).
+        pattern: intra-region coverage pattern, one of :data:`PATTERNS`.
+        order: ordering method, one of ``auto|exact|brute|heuristic|ortools``.
+        overlap: share of d by which neighbouring passes overlap.
+    """
+    regions = list(regions)
+    if not regions:
+        raise PlanningError("no region to treat; nothing to plan")
+    ids = sorted(r.id for r in regions)
+    if ids != list(range(1, len(regions) + 1)):
+        raise PlanningError(f"region ids must be 1..n, got {ids}")
+    regions.sort(key=lambda r: r.id)
+    start = np.asarray(start_xy, float).reshape(2)
+    if not np.all(np.isfinite(start)):
+        raise PlanningError(f"start point must be finite (x, y) pixels, got {start_xy}")
+    if pattern not in PATTERNS:
+        raise PlanningError(f"unknown pattern {pattern!r}; choose one of: {', '.join(PATTERNS)}")
+    if not (math.isfinite(mm_per_px) and mm_per_px > 0):
+        raise PlanningError(f"mm_per_px must be a positive number, got {mm_per_px}")
+    nodes = np.stack([r.nodes for r in regions])
+    result: OrderResult = solve_order(start, nodes, order)
+    segments: list[Segment] = []
+    cur = start
+    for k, flip in zip(result.perm, result.flip):
+        reg = regions[k]
+        pieces = scan_region(reg, pattern, spot_diameter_px, forward=not flip, overlap=overlap)
+        first = pieces[0].points[0]
+        segments.append(Segment("transit", None, np.vstack([cur, first])))
+        for p in pieces:
+            segments.append(Segment(p.kind, reg.id, p.points))
+        cur = pieces[-1].points[-1]
+    return Plan((int(image_size[0]), int(image_size[1])), float(mm_per_px), float(spot_diameter_px), pattern,
+                start, tuple(regions), result.sequence, tuple(segments), result.method)
+
+
+def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
+              spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
+              order: str = "auto", overlap: float = DEFAULT_OVERLAP) -> Plan:
+    """Plan a laser scan of every region in ``labels`` (paper §II-B and §II-C).
+
+    Args:
+        image: the endoscope frame (H, W, 3) uint8, or None when only ``labels`` is known.
+        labels: (H, W) label image; every connected component of a non-zero value is a region.
+        start: laser spot position (x, y) in pixels.
+        spot_diameter_px, mm_per_px, pattern, order, overlap: see :func:`plan_from_regions`.
+
+    Raises:
+        MaskError: labels missing, empty, all foreground, or of another size than the image.
+        NotAvailableError: regions or the start would have to be detected from the image.
+    """
+    from ..errors import NotAvailableError
+    from ..io import as_color_image
+
+    if image is not None:
+        image = as_color_image(image)
+    if labels is None:
+        raise NotAvailableError("region detection from the image is not available yet; pass labels= "
+                                "(or --labels LABELS.png) with the regions to treat")
+    labels = np.asarray(labels)
+    if image is not None and labels.shape[:2] != image.shape[:2]:
+        raise MaskError(f"label mask is {labels.shape[1]}x{labels.shape[0]} but the image is "
+                        f"{image.shape[1]}x{image.shape[0]}; give a mask of the image's size")
+    if start is None:
+        raise NotAvailableError("laser spot detection is not available yet; pass start=(x, y) "
+                                "(or --start X,Y) with the spot's position in pixels")
+    regions = regions_from_labels(labels)
+    h, w = labels.shape[:2]
+    return plan_from_regions(regions, start, (w, h), spot_diameter_px=spot_diameter_px, mm_per_px=mm_per_px,
+                             pattern=pattern, order=order, overlap=overlap)

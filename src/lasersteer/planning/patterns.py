@@ -89,7 +89,8 @@ def gate_path(points: np.ndarray, allowed, step_px: float) -> list[Piece]:
     the neighbouring scans, so the pieces join into one continuous path.
     """
     pts = resample_polyline(points, step_px)
-    inside = shapely.contains_xy(allowed, pts[:, 0], pts[:, 1]) | shapely.touches(allowed, shapely.points(pts))
+    # Strictly inside: a point on a pixel edge could round to a healthy pixel.
+    inside = shapely.contains_xy(allowed, pts[:, 0], pts[:, 1])
     pieces: list[Piece] = []
     i = 0
     n = len(pts)
@@ -142,8 +143,9 @@ def _thin(region: Region, d: float, forward: bool) -> list[Piece]:
     r = d / 2
     u = region.axis
     t = (region.contour - region.centroid) @ u
-    a = region.centroid + (t.min() + r) * u
-    b = region.centroid + (t.max() - r) * u
+    # Ends stop half a radius short of the tips: the tip's corner pixels stay within reach.
+    a = region.centroid + (t.min() + r / 2) * u
+    b = region.centroid + (t.max() - r / 2) * u
     if np.dot(b - a, u) <= 0:
         return _single_shot(region)
     path = np.vstack([a, b]) if forward else np.vstack([b, a])
@@ -159,7 +161,10 @@ def _sinusoid(region: Region, d: float, forward: bool, overlap: float) -> list[P
     direction = (n_out - n_in) / span
     normal = np.array([-direction[1], direction[0]])
     h = region.width_px / 2.0
-    x = np.linspace(0.0, span, max(2, int(np.ceil(span / d * 32)) + 1))
+    # Sample finely along the arc (the wave is steep: slope up to 2 pi h / d), so that the
+    # gate below never has to interpolate a chord that leaves the curve.
+    step_x = (d / 16) / np.sqrt(1.0 + (2 * np.pi * h / d) ** 2)
+    x = np.linspace(0.0, span, max(2, int(np.ceil(span / step_x)) + 1))
     y = h * np.sin(2 * np.pi * x / d)
     curve = n_in + x[:, None] * direction + y[:, None] * normal
     return gate_path(curve, region.polygon, d / 16) or _single_shot(region)
@@ -210,6 +215,56 @@ class _Sweep:
             first = False
         return parts
 
+    def residual(self, paths: list[np.ndarray]) -> list[np.ndarray]:
+        """Spines or shots for what ``paths`` leave uncovered: tips thinner than the spot, medial slivers."""
+        swept = shapely.union_all([LineString(p).buffer(self.r) if len(p) > 1 else Point(p[0]).buffer(self.r)
+                                   for p in paths]) if paths else shapely.Polygon()
+        residual = self.poly.difference(swept)
+        if residual.is_empty:
+            return []
+        # Only pixel centres count: look for the region's pixel centres left in the residual.
+        x0, y0, x1, y1 = residual.bounds
+        gx, gy = np.meshgrid(np.arange(np.ceil(x0), np.floor(x1) + 1), np.arange(np.ceil(y0), np.floor(y1) + 1))
+        gx, gy = gx.ravel(), gy.ravel()
+        out = []
+        for piece in _parts(residual):
+            hit = shapely.contains_xy(piece, gx, gy)
+            if hit.any():
+                out.append(_spine(piece, np.column_stack([gx[hit], gy[hit]]), self.r))
+        return out
+
+    def splice(self, parts: list[tuple[str, np.ndarray]], extras: list[np.ndarray]) -> list[np.ndarray]:
+        """Insert each short extra path as an out-and-back detour into the nearest scan part.
+
+        Residual shots sit next to a ring; a detour of a few pixels there is far
+        shorter than visiting them in a greedy chain. Returns the extras that
+        could not be spliced with the laser kept inside the region.
+        """
+        left = []
+        for ex in extras:
+            best = None
+            for pi, (kind, pts) in enumerate(parts):
+                if kind != "scan":
+                    continue
+                d = np.hypot(*(pts - ex[0]).T)
+                j = int(np.argmin(d))
+                cost = d[j] + np.hypot(*(pts[j] - ex[-1])) + polyline_length(ex)
+                if best is None or cost < best[0]:
+                    best = (cost, pi, j)
+            if best is None:
+                left.append(ex)
+                continue
+            _, pi, j = best
+            kind, pts = parts[pi]
+            detour = np.vstack([pts[j], ex, pts[j]])
+            # A tip thinner than the spot cannot be swept without some collateral; the detour
+            # only has to keep the spot centre on the region.
+            if not self.poly.covers(LineString(detour)):
+                left.append(ex)
+                continue
+            parts[pi] = (kind, np.vstack([pts[: j + 1], ex, pts[j:]]))
+        return left
+
     def entry_point(self, forward: bool) -> np.ndarray:
         return self.region.nodes[0] if forward else self.region.nodes[1]
 
@@ -242,6 +297,7 @@ def _raster(region: Region, d: float, forward: bool, overlap: float) -> list[Pie
                     continue
                 pts = np.asarray(shapely.get_coordinates(g), float)
                 lines.append(region.from_pca(pts[[0, -1]] if len(pts) > 1 else pts))
+    extra = sw.residual(rings + lines)
     parts = sw.chain(sw.entry_point(forward), rings, [True] * len(rings))
     cur = parts[-1][1][-1]
     if lines:
@@ -249,6 +305,11 @@ def _raster(region: Region, d: float, forward: bool, overlap: float) -> list[Pie
         link = np.vstack([cur, line_parts[0][1][0]])
         kind = "scan" if sw.on_zone.covers(LineString(link)) else "transit"
         parts += [(kind, link)] + line_parts
+    extra = sw.splice(parts, extra)
+    if extra:
+        cur = parts[-1][1][-1]
+        more = sw.chain(cur, extra, [False] * len(extra))
+        parts += [("transit", np.vstack([cur, more[0][1][0]]))] + more
     return _gated(_join(parts), region, d)
 
 
@@ -264,17 +325,15 @@ def _contour(region: Region, d: float, forward: bool, overlap: float) -> list[Pi
             break
         rings.extend(_rings(geom))
         depth += sw.spacing
-    items, closed = list(rings), [True] * len(rings)
-    # Each ring covers r either side of itself. What no ring reaches (inside the innermost ring
-    # of each lobe, along the medial axis) gets a short spine, or a single shot if it fits the spot.
-    swept = shapely.union_all([LineString(rg).buffer(sw.r) for rg in rings])
-    residual = region.polygon.buffer(-sw.r).difference(swept)
-    for piece in _parts(residual):
-        # Slivers under a pixel wide hold no pixel centre worth a detour.
-        if not piece.buffer(-0.5).is_empty:
-            items.append(_spine(piece, sw.r))
-            closed.append(False)
-    parts = sw.chain(sw.entry_point(forward), items, closed)
+    # Each ring covers r either side of itself; what no ring reaches (inside the innermost ring
+    # of each lobe, tips thinner than the spot) gets a short spine or a single shot.
+    extra = sw.residual(rings)
+    parts = sw.chain(sw.entry_point(forward), rings, [True] * len(rings))
+    extra = sw.splice(parts, extra)
+    if extra:
+        cur = parts[-1][1][-1]
+        more = sw.chain(cur, extra, [False] * len(extra))
+        parts += [("transit", np.vstack([cur, more[0][1][0]]))] + more
     return _gated(_join(parts), region, d)
 
 
@@ -282,18 +341,22 @@ def _parts(geom) -> list:
     return [g for g in getattr(geom, "geoms", [geom]) if g.geom_type == "Polygon" and not g.is_empty]
 
 
-def _spine(poly, r: float) -> np.ndarray:
-    """A short path that covers a small polygon: its principal chord, or one shot if it fits the spot."""
-    pts = np.asarray(poly.exterior.coords, float)
-    c = pts.mean(axis=0)
-    cov = np.cov((pts - c).T) if len(pts) > 2 else np.eye(2)
-    u = np.linalg.eigh(cov)[1][:, -1]
-    t = (pts - c) @ u
-    if t.max() - t.min() <= 2 * r:
-        p = polylabel(poly, tolerance=0.1)
-        return np.array([[p.x, p.y]])
-    a, b = c + (t.min() + r / 2) * u, c + (t.max() - r / 2) * u
-    return np.vstack([a, b])
+def _spine(poly, centres: np.ndarray, r: float) -> np.ndarray:
+    """A short path that sweeps the pixel ``centres`` of a small uncovered piece ``poly``.
+
+    One shot if they fit in the spot, else the chord along their principal axis.
+    """
+    c = centres.mean(axis=0)
+    if len(centres) > 2:
+        u = np.linalg.eigh(np.cov((centres - c).T))[1][:, -1]
+    else:
+        u = np.array([1.0, 0.0]) if len(centres) == 1 else (centres[-1] - centres[0]) / np.linalg.norm(centres[-1] - centres[0])
+    t = (centres - c) @ u
+    if t.max() - t.min() <= 2 * r and np.hypot(*(centres - c).T).max() <= r:
+        if not shapely.contains_xy(poly, *c):
+            c = centres[np.argmin(np.hypot(*(centres - c).T))]
+        return np.array([c])
+    return np.vstack([c + (t.min() + r / 2) * u, c + (t.max() - r / 2) * u])
 
 
 def _gated(pieces: list[Piece], region: Region, d: float) -> list[Piece]:

@@ -94,20 +94,34 @@ class Region:
 
 
 def _pixel_polygon(contour: np.ndarray, holes: tuple[np.ndarray, ...]):
-    pts = np.asarray(contour, float).reshape(-1, 2)
-    if len(pts) >= 3:
-        geom = Polygon(pts, [np.asarray(h, float).reshape(-1, 2) for h in holes if len(h) >= 3])
-    elif len(pts) == 2:
-        geom = LineString(pts)
-    else:
-        geom = Point(pts[0])
-    geom = shapely.make_valid(geom)
-    # A mitre join keeps the pixel staircase's corners square; square caps do the same for
-    # one-pixel-wide (collinear) regions, which make_valid turns into lines.
-    grown = geom.buffer(0.5, join_style="mitre", cap_style="square")
-    if grown.geom_type == "MultiPolygon" and len(grown.geoms) == 1:
-        grown = grown.geoms[0]
-    return grown
+    """Union of the region's pixel squares, rebuilt from its contour and holes.
+
+    Pixel-exact: a point strictly inside lies on a region pixel (the one it
+    rounds to), which is what the surgical-laser gate needs; the area equals the
+    pixel count.
+    """
+    pts = np.round(np.asarray(contour, float).reshape(-1, 2)).astype(np.int64)
+    lo = pts.min(axis=0) - 1
+    size = pts.max(axis=0) - lo + 2
+    mask = np.zeros((int(size[1]), int(size[0])), np.uint8)
+    cv2.fillPoly(mask, [(pts - lo).astype(np.int32).reshape(-1, 1, 2)], 1)
+    cv2.polylines(mask, [(pts - lo).astype(np.int32).reshape(-1, 1, 2)], True, 1)
+    for h in holes:
+        hp = (np.round(np.asarray(h, float).reshape(-1, 2)).astype(np.int64) - lo).astype(np.int32).reshape(-1, 1, 2)
+        # OpenCV traces a hole along the region pixels around it: clear inside, keep the trace.
+        cv2.fillPoly(mask, [hp], 0)
+        cv2.polylines(mask, [hp], True, 1)
+    boxes = []
+    for y in np.flatnonzero(mask.any(axis=1)):
+        row = np.r_[0, mask[y], 0]
+        edges = np.flatnonzero(np.diff(row))
+        for a, b in zip(edges[::2], edges[1::2]):  # run of pixels a..b-1
+            boxes.append((a - 0.5 + lo[0], y - 0.5 + lo[1], b - 0.5 + lo[0], y + 0.5 + lo[1]))
+    b = np.asarray(boxes, float)
+    geom = shapely.union_all(shapely.box(b[:, 0], b[:, 1], b[:, 2], b[:, 3]))
+    if geom.geom_type == "MultiPolygon" and len(geom.geoms) == 1:
+        geom = geom.geoms[0]
+    return geom
 
 
 def _principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,16 @@
+import cv2
+import numpy as np
+import pytest
+
+
+def ellipse_labels(shape_hw, specs):
+    """Label image with one filled ellipse per (cx, cy, length, width, angle_deg) spec, labelled 1..n."""
+    labels = np.zeros(shape_hw, np.uint8)
+    for i, (cx, cy, length, width, ang) in enumerate(specs, start=1):
+        cv2.ellipse(labels, (int(round(cx)), int(round(cy))), (int(length / 2), int(width / 2)), ang, 0, 360, i, -1)
+    return labels
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)

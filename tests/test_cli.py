@@ -1,0 +1,100 @@
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from lasersteer.cli import main
+from lasersteer.sim.scene import example_scene
+
+
+@pytest.fixture
+def files(tmp_path):
+    image, labels, start = example_scene(seed=1, n_regions=3)
+    img_p, lab_p = tmp_path / "frame.png", tmp_path / "labels.png"
+    cv2.imwrite(str(img_p), image)
+    cv2.imwrite(str(lab_p), labels)
+    return tmp_path, img_p, lab_p, start
+
+
+def test_plan_command_writes_plan_and_overlay(files):
+    tmp, img, lab, start = files
+    out, ov = tmp / "plan.json", tmp / "plan.png"
+    rc = main(["plan", str(img), "--labels", str(lab), "--start", f"{start[0]},{start[1]}", "--pattern", "raster",
+               "--out", str(out), "--overlay", str(ov)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["pattern"] == "raster" and len(data["regions"]) == 3
+    pic = cv2.imread(str(ov))
+    assert pic.shape == (576, 768, 3)
+    magenta = (pic[..., 2] > 180) & (pic[..., 1] < 90) & (pic[..., 0] > 180)
+    assert magenta.sum() > 50  # the magenta path is drawn
+
+
+def test_help_lists_every_pattern(capsys):
+    from typer.testing import CliRunner
+    from lasersteer.cli import app
+    from lasersteer import PATTERNS
+
+    res = CliRunner().invoke(app, ["plan", "--help"], terminal_width=200)
+    for p in PATTERNS:
+        assert p in res.output
+
+
+def _one_line_error(capsys, argv, needle):
+    rc = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("lasersteer: error:") and needle in err[0], err
+
+
+def test_missing_file(capsys, files, tmp_path):
+    tmp, img, lab, _ = files
+    _one_line_error(capsys, ["plan", str(tmp / "nope.png"), "--labels", str(lab), "--start", "1,1",
+                             "--out", str(tmp / "p.json")], "not found")
+    assert not (tmp / "p.json").exists()
+
+
+def test_empty_mask(capsys, files):
+    tmp, img, lab, _ = files
+    empty = tmp / "empty.png"
+    cv2.imwrite(str(empty), np.zeros((576, 768), np.uint8))
+    _one_line_error(capsys, ["plan", str(img), "--labels", str(empty), "--start", "1,1", "--out", str(tmp / "p.json")],
+                    "empty")
+    assert not (tmp / "p.json").exists()
+
+
+def test_non_image_file(capsys, files):
+    tmp, img, lab, _ = files
+    junk = tmp / "junk.png"
+    junk.write_bytes(os.urandom(300))
+    _one_line_error(capsys, ["plan", str(junk), "--labels", str(lab), "--start", "1,1", "--out", str(tmp / "p.json")],
+                    "not a readable image")
+
+
+def test_bad_start_and_unknown_pattern(capsys, files):
+    tmp, img, lab, _ = files
+    _one_line_error(capsys, ["plan", str(img), "--labels", str(lab), "--start", "abc", "--out", str(tmp / "p.json")],
+                    "--start")
+    _one_line_error(capsys, ["plan", str(img), "--labels", str(lab), "--start", "1,1", "--pattern", "zigzag",
+                             "--out", str(tmp / "p.json")], "unknown pattern")
+
+
+def test_without_labels_says_detection_is_not_there_yet(capsys, files):
+    tmp, img, lab, _ = files
+    _one_line_error(capsys, ["plan", str(img), "--start", "1,1", "--out", str(tmp / "p.json")], "--labels")
+
+
+def test_unwritable_output_folder(capsys, files):
+    tmp, img, lab, _ = files
+    blocker = tmp / "file"
+    blocker.write_text("x")
+    _one_line_error(capsys, ["plan", str(img), "--labels", str(lab), "--start", "1,1",
+                             "--out", str(blocker / "sub" / "p.json")], "cannot write")
+
+
+def test_demo_writes_its_files(tmp_path):
+    assert main(["demo", "--out", str(tmp_path / "d")]) == 0
+    for name in ("plan.json", "plan.png", "image.png", "labels.png"):
+        assert (tmp_path / "d" / name).stat().st_size > 0

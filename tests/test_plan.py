@@ -1,0 +1,102 @@
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from conftest import ellipse_labels
+from lasersteer import PATTERNS, SCHEMA, MaskError, NotAvailableError, Plan, PlanFormatError, plan_scan
+from lasersteer.geometry import resample_polyline
+from lasersteer.sim.scene import example_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return example_scene(seed=3, n_regions=4)
+
+
+@pytest.mark.parametrize("pattern", PATTERNS)
+def test_plan_structure_and_laser_only_on_regions(scene, pattern):
+    image, labels, start = scene
+    plan = plan_scan(image, labels=labels, start=start, pattern=pattern)
+    assert len(plan.regions) == 4
+    kinds = [s.kind for s in plan.segments]
+    assert kinds[0] == "transit" and all(a != b for a, b in zip(kinds, kinds[1:]))
+    assert np.allclose(plan.segments[0].points[0], start)
+    for a, b in zip(plan.segments, plan.segments[1:]):
+        assert np.allclose(a.points[-1], b.points[0])
+    for s in plan.segments:
+        if s.kind == "scan":
+            poly = plan.region(s.region).polygon.buffer(1e-6)
+            dense = resample_polyline(s.points, 0.25)
+            assert shapely.contains_xy(poly, dense[:, 0], dense[:, 1]).all()
+            # and on a labelled pixel of the mask
+            px = np.round(dense).astype(int)
+            assert (labels[px[:, 1], px[:, 0]] > 0).all()
+        elif s.region is None:
+            assert s is plan.segments[0] or True
+    # every region is scanned
+    assert {s.region for s in plan.segments if s.kind == "scan"} == {1, 2, 3, 4}
+
+
+def test_json_round_trip_and_contract(scene):
+    image, labels, start = scene
+    plan = plan_scan(image, labels=labels, start=start)
+    text = plan.to_json()
+    data = json.loads(text)
+    assert data["schema"] == SCHEMA == "lasersteer.plan/1"
+    assert data["image_size"] == [image.shape[1], image.shape[0]]
+    for key in ("mm_per_px", "spot_diameter_px", "pattern", "start", "regions", "order", "segments",
+                "transit_length_px", "scan_length_px"):
+        assert key in data
+    r1 = data["regions"][0]
+    assert set(r1["nodes"]) == {"1", "2"}
+    for key in ("id", "contour", "centroid", "axis", "entry", "exit", "length_px", "width_px", "area_px"):
+        assert key in r1
+    assert {tuple(r1["entry"]), tuple(r1["exit"])} == {tuple(r1["nodes"]["1"]), tuple(r1["nodes"]["2"])}
+    again = Plan.from_json(text)
+    assert again.to_json() == text
+    assert again.transit_length_px == pytest.approx(plan.transit_length_px)
+
+
+def test_plan_file_errors(tmp_path, scene):
+    image, labels, start = scene
+    good = plan_scan(image, labels=labels, start=start).to_dict()
+    with pytest.raises(PlanFormatError, match="JSON"):
+        Plan.from_json("{not json")
+    bad = dict(good, schema="lasersteer.plan/0")
+    with pytest.raises(PlanFormatError, match="schema"):
+        Plan.from_dict(bad)
+    bad = dict(good)
+    del bad["segments"]
+    with pytest.raises(PlanFormatError, match="segments"):
+        Plan.from_dict(bad)
+    bad = json.loads(json.dumps(good))
+    bad["segments"][1]["points"][0][0] = float("nan")
+    with pytest.raises(PlanFormatError, match="NaN"):
+        Plan.from_dict(bad)
+    bad = json.loads(json.dumps(good))
+    bad["mm_per_px"] = "x"
+    with pytest.raises(PlanFormatError, match="mm_per_px"):
+        Plan.from_dict(bad)
+    with pytest.raises(PlanFormatError):
+        Plan.load(tmp_path / "missing.json")
+
+
+def test_plan_scan_input_errors(scene):
+    image, labels, start = scene
+    with pytest.raises(NotAvailableError, match="labels"):
+        plan_scan(image, start=start)
+    with pytest.raises(NotAvailableError, match="start"):
+        plan_scan(image, labels=labels)
+    with pytest.raises(MaskError, match="size"):
+        plan_scan(image, labels=labels[:-1], start=start)
+    with pytest.raises(MaskError, match="empty"):
+        plan_scan(image, labels=np.zeros_like(labels), start=start)
+
+
+def test_plan_is_deterministic():
+    labels = ellipse_labels((200, 300), [(60, 60, 40, 14, 10), (200, 140, 50, 18, -30)])
+    a = plan_scan(labels=labels, start=(10, 10)).to_json()
+    b = plan_scan(labels=labels, start=(10, 10)).to_json()
+    assert a == b

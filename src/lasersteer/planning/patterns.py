@@ -230,7 +230,7 @@ class _Sweep:
         for piece in _parts(residual):
             hit = shapely.contains_xy(piece, gx, gy)
             if hit.any():
-                out.append(_spine(piece, np.column_stack([gx[hit], gy[hit]]), self.r))
+                out.append(_spine(self.poly, np.column_stack([gx[hit], gy[hit]]), self.r))
         return out
 
     def splice(self, parts: list[tuple[str, np.ndarray]], extras: list[np.ndarray]) -> list[np.ndarray]:
@@ -341,10 +341,29 @@ def _parts(geom) -> list:
     return [g for g in getattr(geom, "geoms", [geom]) if g.geom_type == "Polygon" and not g.is_empty]
 
 
-def _spine(poly, centres: np.ndarray, r: float) -> np.ndarray:
-    """A short path that sweeps the pixel ``centres`` of a small uncovered piece ``poly``.
+def _deepest_shot(region_poly, centres: np.ndarray, r: float) -> np.ndarray | None:
+    """The spot position that reaches every one of ``centres`` and lies deepest in the region.
 
-    One shot if they fit in the spot, else the chord along their principal axis.
+    Deepest means furthest from healthy tissue, so a tip thinner than the spot
+    costs as little collateral as it can. None if no position reaches them all.
+    """
+    c = centres.mean(axis=0)
+    g = np.arange(-r, r + 1e-9, 0.25)
+    cand = (c + np.stack(np.meshgrid(g, g), -1).reshape(-1, 2))
+    reach = np.hypot(*(cand[:, None, :] - centres[None, :, :]).transpose(2, 0, 1)).max(axis=1) <= r - 1e-6
+    cand = cand[reach]
+    cand = cand[shapely.contains_xy(region_poly, cand[:, 0], cand[:, 1])] if len(cand) else cand
+    if len(cand) == 0:
+        return None
+    depth = shapely.distance(region_poly.boundary, shapely.points(cand))
+    return cand[int(np.argmax(depth))]
+
+
+def _spine(region_poly, centres: np.ndarray, r: float) -> np.ndarray:
+    """A short path that sweeps the uncovered pixel ``centres`` of one residual piece.
+
+    One shot, as deep in the region as can be, if they fit in the spot; else the
+    chord along their principal axis.
     """
     c = centres.mean(axis=0)
     if len(centres) > 2:
@@ -352,10 +371,10 @@ def _spine(poly, centres: np.ndarray, r: float) -> np.ndarray:
     else:
         u = np.array([1.0, 0.0]) if len(centres) == 1 else (centres[-1] - centres[0]) / np.linalg.norm(centres[-1] - centres[0])
     t = (centres - c) @ u
-    if t.max() - t.min() <= 2 * r and np.hypot(*(centres - c).T).max() <= r:
-        if not shapely.contains_xy(poly, *c):
-            c = centres[np.argmin(np.hypot(*(centres - c).T))]
-        return np.array([c])
+    if t.max() - t.min() <= 2 * r:
+        shot = _deepest_shot(region_poly, centres, r)
+        if shot is not None:
+            return shot[None]
     return np.vstack([c + (t.min() + r / 2) * u, c + (t.max() - r / 2) * u])
 
 

@@ -76,7 +76,7 @@ def main() -> None:
         start, nodes = instance(rng, n)
         h, th = timed(start, nodes, "heuristic")
         row = [n, f"{th:.2f}", f"{h.cost_px:.0f}"]
-        if have_ortools and n >= 200:
+        if have_ortools:
             o, to = timed(start, nodes, "ortools", time_limit_s=args.ortools_s)
             row += [f"{to:.1f}", f"{o.cost_px:.0f}", f"{h.cost_px / o.cost_px:.4f}"]
         else:

@@ -19,7 +19,8 @@ Solvers, all behind :func:`solve_order`:
                vectorised over the subsets of each size; optimal, n = 12 in ~10 ms.
 ``heuristic``  greedy construction, then 2-opt (segment reversal, which also flips
                the regions inside), or-opt block moves with either orientation, and an
-               exact O(n) direction pass for the fixed order, until no move improves.
+               exact O(n) direction pass for the fixed order, until no move improves;
+               then a seeded iterated local search (double-bridge kicks) for n <= 500.
 ``ortools``    OR-Tools routing on the GTSP form (one node per region direction, a
                disjunction per region), guided local search, for comparison at scale.
 ``auto``       ``exact`` up to :data:`EXACT_MAX_REGIONS` regions, ``heuristic`` above.
@@ -307,9 +308,7 @@ def _or_opt(start, entry, exit_, perm, flip, max_block=3) -> bool:
     return improved
 
 
-def _heuristic(start, nodes, max_rounds: int = 50) -> OrderResult:
-    entry, exit_ = _entry_exit(nodes)
-    perm, flip = _greedy(start, entry, exit_)
+def _local_search(start, entry, exit_, perm, flip, max_rounds: int = 50):
     for _ in range(max_rounds):
         changed = _two_opt(start, entry, exit_, perm, flip)
         changed |= _or_opt(start, entry, exit_, perm, flip)
@@ -319,7 +318,32 @@ def _heuristic(start, nodes, max_rounds: int = 50) -> OrderResult:
             changed = True
         if not changed:
             break
-    return _result(start, nodes, perm, flip, "heuristic")
+
+
+def _kicks_for(n: int) -> int:
+    # Perturbation rounds: many where a local search is cheap, none past a few hundred regions
+    # (there one local search already takes a second or more).
+    return 0 if n < 4 or n > 500 else int(min(30, 3000 // n))
+
+
+def _heuristic(start, nodes, seed: int = 0) -> OrderResult:
+    """Greedy + local search, then iterated local search with double-bridge kicks (seeded)."""
+    entry, exit_ = _entry_exit(nodes)
+    perm, flip = _greedy(start, entry, exit_)
+    _local_search(start, entry, exit_, perm, flip)
+    best = (_tour_cost(start, entry, exit_, perm, flip), perm.copy(), flip.copy())
+    n = len(perm)
+    rng = np.random.default_rng(seed)
+    for _ in range(_kicks_for(n)):
+        a, b, c = np.sort(rng.choice(np.arange(1, n), size=3, replace=False))
+        p, f = best[1], best[2]
+        perm = np.r_[p[:a], p[b:c], p[a:b], p[c:]]
+        flip = np.r_[f[:a], f[b:c], f[a:b], f[c:]]
+        _local_search(start, entry, exit_, perm, flip)
+        cost = _tour_cost(start, entry, exit_, perm, flip)
+        if cost < best[0] - 1e-9:
+            best = (cost, perm.copy(), flip.copy())
+    return _result(start, nodes, best[1], best[2], "heuristic")
 
 
 def _ortools(start, nodes, time_limit_s: float = 10.0) -> OrderResult:

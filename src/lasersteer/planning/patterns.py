@@ -265,6 +265,15 @@ class _Sweep:
             parts[pi] = (kind, np.vstack([pts[: j + 1], ex, pts[j:]]))
         return left
 
+    def finish(self, parts: list[tuple[str, np.ndarray]], extras: list[np.ndarray]):
+        """Splice the residual extras into ``parts``; chain what cannot be spliced at the end."""
+        extras = self.splice(parts, extras)
+        if extras:
+            cur = parts[-1][1][-1]
+            more = self.chain(cur, extras, [False] * len(extras))
+            parts += [("transit", np.vstack([cur, more[0][1][0]]))] + more
+        return parts
+
     def entry_point(self, forward: bool) -> np.ndarray:
         return self.region.nodes[0] if forward else self.region.nodes[1]
 
@@ -305,12 +314,7 @@ def _raster(region: Region, d: float, forward: bool, overlap: float) -> list[Pie
         link = np.vstack([cur, line_parts[0][1][0]])
         kind = "scan" if sw.on_zone.covers(LineString(link)) else "transit"
         parts += [(kind, link)] + line_parts
-    extra = sw.splice(parts, extra)
-    if extra:
-        cur = parts[-1][1][-1]
-        more = sw.chain(cur, extra, [False] * len(extra))
-        parts += [("transit", np.vstack([cur, more[0][1][0]]))] + more
-    return _gated(_join(parts), region, d)
+    return _gated(_join(sw.finish(parts, extra)), region, d)
 
 
 def _contour(region: Region, d: float, forward: bool, overlap: float) -> list[Piece]:
@@ -318,23 +322,17 @@ def _contour(region: Region, d: float, forward: bool, overlap: float) -> list[Pi
     if sw.inset.is_empty or sw.inset.area < 1e-6:
         return _thin(region, d, forward)
     rings: list[np.ndarray] = []
-    depth = sw.r
-    while True:
-        geom = region.polygon.buffer(-depth)
-        if geom.is_empty or geom.area < 1e-6:
-            break
+    geom = sw.inset
+    while not geom.is_empty and geom.area >= 1e-6:
         rings.extend(_rings(geom))
-        depth += sw.spacing
+        # Eroding the previous offset equals eroding the outline by the summed depth (disks
+        # compose), and the smoothed offset is far cheaper to buffer than the pixel staircase.
+        geom = geom.buffer(-sw.spacing)
     # Each ring covers r either side of itself; what no ring reaches (inside the innermost ring
     # of each lobe, tips thinner than the spot) gets a short spine or a single shot.
     extra = sw.residual(rings)
     parts = sw.chain(sw.entry_point(forward), rings, [True] * len(rings))
-    extra = sw.splice(parts, extra)
-    if extra:
-        cur = parts[-1][1][-1]
-        more = sw.chain(cur, extra, [False] * len(extra))
-        parts += [("transit", np.vstack([cur, more[0][1][0]]))] + more
-    return _gated(_join(parts), region, d)
+    return _gated(_join(sw.finish(parts, extra)), region, d)
 
 
 def _parts(geom) -> list:

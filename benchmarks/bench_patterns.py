@@ -73,7 +73,7 @@ def summarise(results, title):
             continue
         w = v[:, 4] / v[:, 4].sum()
         rows.append([p, len(v), f"{100 * v[:, 0].mean():.2f}", f"{100 * v[:, 0].min():.2f}",
-                     f"{100 * (v[:, 0] >= 0.995).mean():.0f}", f"{100 * v[:, 1].mean():.2f}",
+                     f"{100 * (v[:, 0] >= 0.995).mean():.1f}", f"{100 * v[:, 1].mean():.2f}",
                      f"{v[:, 2].mean():.3f}", f"{(w * v[:, 2]).sum():.3f}", f"{1e3 * np.median(v[:, 3]):.1f}"])
     print(f"\n{title}\n")
     print(table(["pattern", "regions", "coverage % (mean)", "coverage % (min)", "regions >= 99.5 % cov (%)",

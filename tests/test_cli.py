@@ -81,9 +81,22 @@ def test_bad_start_and_unknown_pattern(capsys, files):
                              "--out", str(tmp / "p.json")], "unknown pattern")
 
 
-def test_without_labels_says_detection_is_not_there_yet(capsys, files):
+def test_without_labels_and_start_detects_both(files):
+    tmp, img, lab, start = files
+    out = tmp / "auto.json"
+    assert main(["plan", str(img), "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert np.hypot(data["start"][0] - start[0], data["start"][1] - start[1]) < 0.5
+    assert len(data["regions"]) == 3
+
+
+def test_no_spot_in_the_image_is_a_clear_error(capsys, files):
+    from lasersteer.sim.endoscope import make_scene
+
     tmp, img, lab, _ = files
-    _one_line_error(capsys, ["plan", str(img), "--start", "1,1", "--out", str(tmp / "p.json")], "--labels")
+    dark = tmp / "nospot.png"
+    cv2.imwrite(str(dark), make_scene(1, n_regions=3).render(None, laser="off").image)
+    _one_line_error(capsys, ["plan", str(dark), "--labels", str(lab), "--out", str(tmp / "p.json")], "no laser spot")
 
 
 def test_unwritable_output_folder(capsys, files):

@@ -5,7 +5,8 @@ import pytest
 import shapely
 
 from conftest import ellipse_labels
-from lasersteer import PATTERNS, SCHEMA, MaskError, NotAvailableError, Plan, PlanFormatError, plan_scan
+from lasersteer import PATTERNS, SCHEMA, MaskError, Plan, PlanFormatError, PlanningError, plan_scan
+from lasersteer.sim.endoscope import make_scene
 from lasersteer.geometry import resample_polyline
 from lasersteer.sim.scene import example_scene
 
@@ -85,14 +86,29 @@ def test_plan_file_errors(tmp_path, scene):
 
 def test_plan_scan_input_errors(scene):
     image, labels, start = scene
-    with pytest.raises(NotAvailableError, match="labels"):
-        plan_scan(image, start=start)
-    with pytest.raises(NotAvailableError, match="start"):
-        plan_scan(image, labels=labels)
     with pytest.raises(MaskError, match="size"):
         plan_scan(image, labels=labels[:-1], start=start)
     with pytest.raises(MaskError, match="empty"):
         plan_scan(image, labels=np.zeros_like(labels), start=start)
+    with pytest.raises(PlanningError, match="image is needed"):
+        plan_scan(None, labels=labels)
+    no_spot = make_scene(3, n_regions=4).render(None, laser="off").image
+    with pytest.raises(PlanningError, match="no laser spot"):
+        plan_scan(no_spot, labels=labels)
+    with pytest.raises(PlanningError, match="no residual region"):
+        plan_scan(np.full_like(image, 90), start=start)
+
+
+def test_plan_detects_regions_and_spot_when_not_given(scene):
+    image, labels, start = scene
+    plan = plan_scan(image)
+    assert np.hypot(*(plan.start - np.asarray(start))) < 0.5
+    assert len(plan.regions) == labels.max()
+    truth = labels > 0
+    for s in plan.segments:
+        if s.kind == "scan":
+            px = np.round(s.points).astype(int)
+            assert truth[px[:, 1], px[:, 0]].mean() > 0.95
 
 
 def test_plan_is_deterministic():

@@ -13,6 +13,7 @@ from .planning.ordering import ORDER_METHODS, OrderResult, solve_order
 from .planning.patterns import PATTERNS, scan_region
 from .planning.plan import SCHEMA, Plan, Segment, plan_from_regions, plan_scan
 from .planning.regions import Region, region_from_contour, regions_from_labels
+from .vision import Tracker, TrackState, detect_regions, detect_spot
 
 __version__ = "0.1.0"
 
@@ -23,4 +24,5 @@ __all__ = [
     "PATTERNS", "scan_region", "ORDER_METHODS", "OrderResult", "solve_order",
     "Plan", "Segment", "SCHEMA", "plan_scan", "plan_from_regions",
     "CoverageStats", "coverage_stats",
+    "detect_regions", "detect_spot", "Tracker", "TrackState",
 ]

@@ -66,8 +66,8 @@ def _region_masks(plan, labels: np.ndarray) -> dict[int, np.ndarray]:
 @app.command()
 def plan(
     image: Path = typer.Argument(..., help="Endoscope frame (PNG/JPEG, colour)."),
-    labels: Optional[Path] = typer.Option(None, "--labels", help="Label mask PNG (8/16-bit): non-zero = region."),
-    start: Optional[str] = typer.Option(None, "--start", help="Laser spot start X,Y in pixels."),
+    labels: Optional[Path] = typer.Option(None, "--labels", help="Label mask PNG (8/16-bit): non-zero = region. Default: detect the regions."),
+    start: Optional[str] = typer.Option(None, "--start", help="Laser spot start X,Y in pixels. Default: detect the spot."),
     spot_diameter: float = typer.Option(5.0, "--spot-diameter", help="Laser spot diameter d, pixels."),
     mm_per_px: float = typer.Option(0.12, "--mm-per-px", help="Scale on the tissue, mm per pixel."),
     pattern: str = typer.Option("contour", "--pattern", help=f"Coverage pattern: {'|'.join(PATTERNS)}."),

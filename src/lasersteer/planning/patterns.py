@@ -91,6 +91,16 @@ def gate_path(points: np.ndarray, allowed, step_px: float) -> list[Piece]:
     pts = resample_polyline(points, step_px)
     # Strictly inside: a point on a pixel edge could round to a healthy pixel.
     inside = shapely.contains_xy(allowed, pts[:, 0], pts[:, 1])
+    if len(pts) > 1:
+        # A chord between two inside samples can still cut a concave pixel corner; such a
+        # step ends the scan run (its far sample starts a transit).
+        both = inside[:-1] & inside[1:]
+        idx = np.flatnonzero(both)
+        if len(idx):
+            segs = shapely.linestrings(np.stack([pts[idx], pts[idx + 1]], axis=1))
+            bad = idx[~shapely.within(segs, allowed)]
+            inside = inside.copy()
+            inside[bad + 1] = False
     pieces: list[Piece] = []
     i = 0
     n = len(pts)

@@ -308,34 +308,46 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
 def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
               spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
               order: str = "auto", overlap: float = DEFAULT_OVERLAP) -> Plan:
-    """Plan a laser scan of every region in ``labels`` (paper §II-B and §II-C).
+    """Plan a laser scan of every region (paper §II-B and §II-C).
 
     Args:
-        image: the endoscope frame (H, W, 3) uint8, or None when only ``labels`` is known.
-        labels: (H, W) label image; every connected component of a non-zero value is a region.
-        start: laser spot position (x, y) in pixels.
+        image: the endoscope frame (H, W, 3) uint8 BGR; needed unless both
+            ``labels`` and ``start`` are given.
+        labels: (H, W) label image; every connected component of a non-zero value
+            is a region. None: detect the regions in ``image``.
+        start: laser spot position (x, y) in pixels. None: detect the spot in ``image``.
         spot_diameter_px, mm_per_px, pattern, order, overlap: see :func:`plan_from_regions`.
 
     Raises:
-        MaskError: labels missing, empty, all foreground, or of another size than the image.
-        NotAvailableError: regions or the start would have to be detected from the image.
+        MaskError: labels empty, all foreground, or of another size than the image.
+        PlanningError: no region detected, or no laser spot in the image.
     """
-    from ..errors import NotAvailableError
     from ..io import as_color_image
 
     if image is not None:
         image = as_color_image(image)
+    elif labels is None or start is None:
+        raise PlanningError("without labels= and start= the image is needed to detect regions and the spot")
     if labels is None:
-        raise NotAvailableError("region detection from the image is not available yet; pass labels= "
-                                "(or --labels LABELS.png) with the regions to treat")
-    labels = np.asarray(labels)
-    if image is not None and labels.shape[:2] != image.shape[:2]:
-        raise MaskError(f"label mask is {labels.shape[1]}x{labels.shape[0]} but the image is "
-                        f"{image.shape[1]}x{image.shape[0]}; give a mask of the image's size")
+        from ..vision.detect import detect_regions
+
+        regions = detect_regions(image)
+        if not regions:
+            raise PlanningError("no residual region detected in the image; pass labels= (--labels) to give them")
+        h, w = image.shape[:2]
+    else:
+        labels = np.asarray(labels)
+        if image is not None and labels.shape[:2] != image.shape[:2]:
+            raise MaskError(f"label mask is {labels.shape[1]}x{labels.shape[0]} but the image is "
+                            f"{image.shape[1]}x{image.shape[0]}; give a mask of the image's size")
+        regions = regions_from_labels(labels)
+        h, w = labels.shape[:2]
     if start is None:
-        raise NotAvailableError("laser spot detection is not available yet; pass start=(x, y) "
-                                "(or --start X,Y) with the spot's position in pixels")
-    regions = regions_from_labels(labels)
-    h, w = labels.shape[:2]
+        from ..vision.detect import detect_spot
+
+        start = detect_spot(image, spot_diameter_px=spot_diameter_px)
+        if start is None:
+            raise PlanningError("no laser spot found in the image; switch the aiming laser on or pass "
+                                "start=(x, y) (--start X,Y)")
     return plan_from_regions(regions, start, (w, h), spot_diameter_px=spot_diameter_px, mm_per_px=mm_per_px,
                              pattern=pattern, order=order, overlap=overlap)

@@ -1,0 +1,226 @@
+"""Detection of residual cholesteatoma and of the laser spot in one endoscope frame (paper §II-A).
+
+Regions
+-------
+Residues are whiter than the mucosa around them: their green and blue are
+closer to their red. The detector works on the whiteness ``w = (g + b) / 2r``,
+which does not depend on the light falling on the tissue, smoothed over a few
+pixels to average out the residues' granular texture:
+
+1. glints (all three channels near saturation) are masked out, with a margin;
+2. seeds: pixels whose whiteness exceeds the frame's tissue median by a clear
+   margin (robust: median + max(delta, k * MAD)) and that are not in shadow;
+3. hysteresis: seeds grow through pixels with a smaller margin;
+4. each grown component is refined by a two-class (Otsu) split of the
+   whiteness in a window around it, unless that split runs away (then it
+   separated lit tissue from shadow, not a residue from tissue);
+5. closing, hole filling (glints inside a residue are holes), opening;
+6. components are kept when large enough, seeded enough, and not mostly glint.
+
+Glints never become regions: they are removed in step 1 and a component that
+is mostly glint is dropped in step 6. The method and its numbers were chosen
+on the project's synthetic endoscope (``lasersteer.sim.endoscope``); the real
+vocal-fold frames only measure it (see benchmarks/RESULTS.md).
+
+Spot
+----
+The aiming beam is green: it raises a frame's green far more than its red or
+blue, unlike glints (all three) and residues (white). The spot score is
+``dG - max(dR, dB)`` against a local background; its peak must clear an
+absolute threshold, else there is no spot (``None``, never a guess). The
+centre is the score-weighted centroid around the peak (sub-pixel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import ImageError
+from ..planning.regions import Region, regions_from_labels
+
+__all__ = ["DetectorConfig", "SpotMeasurement", "detect_regions", "region_mask", "glint_mask",
+           "detect_spot", "find_spot"]
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Parameters of :func:`detect_regions` and :func:`find_spot` (pixels, intensities in [0, 1])."""
+
+    smooth_sigma_px: float = 3.0
+    seed_margin: float = 0.12
+    seed_mad_k: float = 2.5
+    grow_margin: float = 0.04
+    grow_mad_k: float = 1.0
+    min_brightness: float = 0.8  # times the frame's median brightness: no residue in shadow
+    dark_level: float = 0.1
+    glint_min_channel: float = 0.85
+    glint_margin_px: int = 2
+    min_area_px: float = 80.0
+    max_glint_share: float = 0.3
+    min_seed_share: float = 0.15
+    spot_min_score: float = 0.08
+    spot_search_radius_px: float = 40.0
+
+
+def _as_float_bgr(image: np.ndarray) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ImageError(f"frame must be a numpy array, got {type(image).__name__}")
+    if image.size == 0:
+        raise ImageError(f"frame is empty (shape {image.shape}); give an (H, W, 3) colour frame")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ImageError(f"frame has shape {image.shape}; detection needs an (H, W, 3) BGR colour frame, "
+                         "not a grey image")
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) * (1.0 / 255.0)
+    if image.dtype == np.uint16:
+        return image.astype(np.float32) * (1.0 / 65535.0)
+    if image.dtype in (np.float32, np.float64):
+        if not np.all(np.isfinite(image)):
+            raise ImageError("frame holds NaN or infinite values")
+        return image.astype(np.float32)
+    raise ImageError(f"frame has dtype {image.dtype}; give uint8, uint16 or float pixels")
+
+
+def glint_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) -> np.ndarray:
+    """Boolean mask of specular glints: all three channels near saturation."""
+    im = _as_float_bgr(image)
+    return im.min(axis=2) >= config.glint_min_channel
+
+
+def _masked_blur(x: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    num = cv2.GaussianBlur(np.where(valid, x, 0).astype(np.float32), (0, 0), sigma)
+    den = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma)
+    return num / np.maximum(den, 1e-3)
+
+
+def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) -> np.ndarray:
+    """Boolean (H, W) mask of the residues found in ``image`` (steps 1-6 of the module docstring)."""
+    im = _as_float_bgr(image)
+    b, g, r = im[..., 0], im[..., 1], im[..., 2]
+    value = im.max(axis=2)
+    glint = im.min(axis=2) >= config.glint_min_channel
+    k = 2 * config.glint_margin_px + 1
+    near_glint = cv2.dilate(glint.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    valid = (value > config.dark_level) & ~near_glint
+    if valid.sum() < 100:
+        return np.zeros(value.shape, bool)
+    whiteness = _masked_blur((g + b) / (2 * r + 0.02), valid, config.smooth_sigma_px)
+    vals = whiteness[valid]
+    med = float(np.median(vals))
+    mad = float(np.median(np.abs(vals - med))) * 1.4826
+    bright = value > config.min_brightness * float(np.median(value[valid]))
+    seeds = (whiteness > med + max(config.seed_margin, config.seed_mad_k * mad)) & bright & valid
+    grow = (whiteness > med + max(config.grow_margin, config.grow_mad_k * mad)) & bright
+    n, lab = cv2.connectedComponents(grow.astype(np.uint8), connectivity=8)
+    seeded = np.zeros(n, bool)
+    seeded[np.unique(lab[seeds])] = True
+    seeded[0] = False
+    cand = seeded[lab].astype(np.uint8)
+    cand = _refine(cand, whiteness, valid & bright, seeds)
+    ell = cv2.getStructuringElement
+    cand = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, ell(cv2.MORPH_ELLIPSE, (7, 7)))
+    contours, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cand = np.zeros_like(cand)
+    cv2.drawContours(cand, contours, -1, 1, -1)
+    cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, ell(cv2.MORPH_ELLIPSE, (5, 5)))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand, connectivity=8)
+    if n <= 1:
+        return np.zeros(value.shape, bool)
+    area = stats[:, cv2.CC_STAT_AREA].astype(float)
+    glint_share = np.bincount(lab.ravel(), weights=glint.ravel(), minlength=n) / np.maximum(area, 1)
+    seed_share = np.bincount(lab.ravel(), weights=seeds.ravel(), minlength=n) / np.maximum(area, 1)
+    keep = (area >= config.min_area_px) & (glint_share <= config.max_glint_share) & \
+           (seed_share >= config.min_seed_share)
+    keep[0] = False
+    return keep[lab]
+
+
+def _refine(cand: np.ndarray, whiteness: np.ndarray, usable: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand, connectivity=8)
+    out = np.zeros_like(cand)
+    h, w = cand.shape
+    for i in range(1, n):
+        x, y, bw, bh, _ = stats[i]
+        pad = max(12, int(0.5 * max(bw, bh)))
+        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(w, x + bw + pad), min(h, y + bh + pad)
+        own = lab[y0:y1, x0:x1] == i
+        roi = whiteness[y0:y1, x0:x1]
+        use = usable[y0:y1, x0:x1]
+        if use.sum() < 20:
+            out[y0:y1, x0:x1] |= own.astype(np.uint8)
+            continue
+        v8 = np.clip(roi[use] * 255, 0, 255).astype(np.uint8).reshape(-1, 1)
+        t, _ = cv2.threshold(v8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        local = ((roi * 255 > t) & use).astype(np.uint8)
+        _, ll = cv2.connectedComponents(local, connectivity=8)
+        ids = np.unique(ll[own & seeds[y0:y1, x0:x1]])
+        ref = np.isin(ll, ids[ids > 0])
+        runaway = ref.sum() > 2 * own.sum() or ref[0].any() or ref[-1].any() or ref[:, 0].any() or ref[:, -1].any()
+        out[y0:y1, x0:x1] |= (own if runaway else ref).astype(np.uint8)
+    return out
+
+
+def detect_regions(image: np.ndarray, config: DetectorConfig = DetectorConfig()) -> list[Region]:
+    """Residues in ``image`` as planner regions (ids 1..n in reading order); [] when there is none."""
+    mask = region_mask(image, config)
+    if not mask.any():
+        return []
+    return regions_from_labels(mask.astype(np.uint8))
+
+
+@dataclass(frozen=True)
+class SpotMeasurement:
+    """A detected laser spot: centre (x, y) in pixels and a score (peak spot contrast, ~0.1-1)."""
+
+    xy: tuple[float, float]
+    score: float
+
+
+def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
+              config: DetectorConfig = DetectorConfig()) -> SpotMeasurement | None:
+    """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given."""
+    h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
+    if near is not None and h and w:
+        rad = int(np.ceil(config.spot_search_radius_px))
+        cx, cy = int(round(near[0])), int(round(near[1]))
+        x0, x1 = max(0, cx - rad), min(w, cx + rad + 1)
+        y0, y1 = max(0, cy - rad), min(h, cy + rad + 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        im = _as_float_bgr(image[y0:y1, x0:x1])
+    else:
+        im = _as_float_bgr(image)
+        x0 = y0 = 0
+    d = float(spot_diameter_px)
+    bk = int(2 * np.ceil(2 * d) + 1)
+    bg = cv2.blur(im, (bk, bk))
+    diff = im - bg
+    score = diff[..., 1] - np.maximum(diff[..., 0], diff[..., 2])
+    # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
+    sm = cv2.GaussianBlur(score, (0, 0), max(0.8, d / 4))
+    iy, ix = np.unravel_index(int(np.argmax(sm)), sm.shape)
+    peak = float(sm[iy, ix])
+    if peak < config.spot_min_score:
+        return None
+    rad = int(np.ceil(d)) + 1
+    ya, yb = max(0, iy - rad), min(sm.shape[0], iy + rad + 1)
+    xa, xb = max(0, ix - rad), min(sm.shape[1], ix + rad + 1)
+    win = score[ya:yb, xa:xb]
+    wts = np.clip(win - 0.2 * float(win.max()), 0, None)
+    total = float(wts.sum())
+    if total <= 0:
+        return None
+    yy, xx = np.mgrid[ya:yb, xa:xb]
+    x = float((wts * xx).sum() / total) + x0
+    y = float((wts * yy).sum() / total) + y0
+    return SpotMeasurement((x, y), peak)
+
+
+def detect_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
+                config: DetectorConfig = DetectorConfig()) -> tuple[float, float] | None:
+    """Laser spot centre (x, y) in pixels with sub-pixel precision, or None when there is no spot."""
+    m = find_spot(image, near, spot_diameter_px, config)
+    return None if m is None else m.xy

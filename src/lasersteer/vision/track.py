@@ -1,0 +1,203 @@
+"""Tracking of the regions and the laser spot over frames (paper §II-A: CSRT), within a frame's time.
+
+One CSRT update costs 10-25 ms on this project's machines; six of them per
+frame would not fit a 40 ms frame, let alone leave time for control. So:
+
+* the spot is searched every frame, in a small window around its last
+  position (about a millisecond), and over the whole frame only when lost;
+* the tissue's global shift is measured every frame by phase correlation of
+  quarter-size grey frames (about a millisecond) and moves every region;
+* region trackers (OpenCV's CSRT, as in the paper) are updated round-robin,
+  one every ``region_every`` frames, and correct their region's local motion:
+  a region sits at its last CSRT box plus the global shift since that update;
+* when a tracker reports failure the region is flagged lost; every
+  ``redetect_every`` frames while any region is lost, the detector runs and
+  detections are associated with lost regions by centroid distance (Hungarian
+  assignment within a gate), which re-initialises their trackers. Ids never change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from ..errors import ImageError, NotAvailableError
+from ..planning.regions import Region
+from .detect import DetectorConfig, detect_regions, find_spot
+
+__all__ = ["TrackedRegion", "TrackState", "Tracker"]
+
+
+@dataclass(frozen=True, eq=False)
+class TrackedRegion:
+    """A region's current contour (N, 2) in pixels, its box (x, y, w, h), and whether it is lost."""
+
+    id: int
+    contour: np.ndarray
+    bbox: tuple[int, int, int, int]
+    lost: bool
+
+
+@dataclass(frozen=True, eq=False)
+class TrackState:
+    """Result of one :meth:`Tracker.update`.
+
+    spot: (x, y) pixels or None; spot_confidence: detection score (0 when None);
+    regions: every tracked region, ids as at initialisation; frame: frame index.
+    """
+
+    frame: int
+    spot: tuple[float, float] | None
+    spot_confidence: float
+    regions: tuple[TrackedRegion, ...]
+
+
+def _csrt():
+    create = getattr(cv2, "TrackerCSRT_create", None) or getattr(getattr(cv2, "TrackerCSRT", None), "create", None)
+    if create is None:
+        raise NotAvailableError("OpenCV's CSRT tracker is missing: install opencv-contrib-python-headless")
+    return create()
+
+
+def _bbox(contour: np.ndarray, pad: int, shape) -> tuple[int, int, int, int]:
+    h, w = shape[:2]
+    x0, y0 = np.floor(contour.min(axis=0)).astype(int) - pad
+    x1, y1 = np.ceil(contour.max(axis=0)).astype(int) + pad
+    x0, y0 = max(0, x0), max(0, y0)
+    x1, y1 = min(w - 1, x1), min(h - 1, y1)
+    return int(x0), int(y0), int(max(1, x1 - x0)), int(max(1, y1 - y0))
+
+
+def _centre(box) -> np.ndarray:
+    return np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
+
+
+class _RegionTrack:
+    def __init__(self, region_id: int, contour: np.ndarray, frame: np.ndarray, pad: int, shift: np.ndarray):
+        self.id = region_id
+        self.pad = pad
+        self.reset(contour, frame, shift)
+
+    def reset(self, contour: np.ndarray, frame: np.ndarray, shift: np.ndarray) -> None:
+        self.contour0 = np.asarray(contour, float)
+        self.box0 = _bbox(self.contour0, self.pad, frame.shape)
+        self.tracker = _csrt()
+        self.tracker.init(frame, self.box0)
+        self.offset = np.zeros(2)  # displacement measured by CSRT at its last update
+        self.shift_at_update = shift.copy()
+        self.lost = False
+
+    def update(self, frame: np.ndarray, shift: np.ndarray) -> None:
+        ok, box = self.tracker.update(frame)
+        if not ok:
+            self.lost = True
+            return
+        # Only the box centre: CSRT's scale estimate is noisy on low-texture residues.
+        self.offset = _centre(box) - _centre(self.box0)
+        self.shift_at_update = shift.copy()
+
+    def contour(self, shift: np.ndarray) -> np.ndarray:
+        return self.contour0 + self.offset + (shift - self.shift_at_update)
+
+    def bbox(self, shift: np.ndarray) -> tuple[int, int, int, int]:
+        d = np.round(self.offset + shift - self.shift_at_update).astype(int)
+        return (self.box0[0] + int(d[0]), self.box0[1] + int(d[1]), self.box0[2], self.box0[3])
+
+
+class Tracker:
+    """Spot and region tracker; see the module docstring for the schedule.
+
+    Args:
+        frame: first frame (H, W, 3) BGR uint8.
+        regions: regions to track (default: detected in ``frame``).
+        spot_diameter_px: laser spot diameter d.
+        region_every: update one region tracker every this many frames.
+        redetect_every: while a region is lost, run the detector this often (frames).
+        association_gate_px: largest centroid distance for re-associating a detection.
+    """
+
+    def __init__(self, frame: np.ndarray, regions: list[Region] | None = None, *, spot_diameter_px: float = 5.0,
+                 region_every: int = 4, redetect_every: int = 10, association_gate_px: float = 40.0,
+                 config: DetectorConfig = DetectorConfig(), pad_px: int = 8):
+        self._check(frame)
+        self.config = config
+        self.spot_diameter_px = float(spot_diameter_px)
+        self.region_every = max(1, int(region_every))
+        self.redetect_every = max(1, int(redetect_every))
+        self.gate = float(association_gate_px)
+        if regions is None:
+            regions = detect_regions(frame, config)
+        self._ref = self._small(frame)
+        self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
+        self._shift = np.zeros(2)
+        self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift) for r in regions]
+        self._next = 0
+        self._frame = 0
+        self._spot: tuple[float, float] | None = None
+        self._since_redetect = 0
+
+    @staticmethod
+    def _check(frame) -> None:
+        if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3 or frame.size == 0:
+            shape = getattr(frame, "shape", None)
+            raise ImageError(f"tracker frames must be (H, W, 3) BGR arrays, got shape {shape}")
+        if frame.dtype != np.uint8:
+            raise ImageError(f"tracker frames must be uint8, got {frame.dtype}")
+
+    _SCALE = 4
+
+    @classmethod
+    def _small(cls, frame: np.ndarray) -> np.ndarray:
+        grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        h, w = grey.shape
+        return cv2.resize(grey, (w // cls._SCALE, h // cls._SCALE), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+    def _global_shift(self, frame: np.ndarray) -> np.ndarray:
+        (dx, dy), response = cv2.phaseCorrelate(self._ref, self._small(frame), self._window)
+        if response < 0.05:  # no reliable peak (smoke, glare): keep the last estimate
+            return self._shift
+        return np.array([dx, dy]) * self._SCALE
+
+    def update(self, frame: np.ndarray) -> TrackState:
+        """Process the next frame and return the spot and the regions."""
+        self._check(frame)
+        self._frame += 1
+        self._shift = self._global_shift(frame)
+        m = None
+        if self._spot is not None:
+            m = find_spot(frame, self._spot, self.spot_diameter_px, self.config)
+        if m is None:
+            m = find_spot(frame, None, self.spot_diameter_px, self.config)
+        self._spot = None if m is None else m.xy
+        live = [t for t in self._tracks if not t.lost]
+        if live and self._frame % self.region_every == 0:
+            t = live[self._next % len(live)]
+            self._next += 1
+            t.update(frame, self._shift)
+        if any(t.lost for t in self._tracks):
+            self._since_redetect += 1
+            if self._since_redetect >= self.redetect_every:
+                self._since_redetect = 0
+                self._reassociate(frame)
+        regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
+        return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions)
+
+    def _reassociate(self, frame: np.ndarray) -> None:
+        found = detect_regions(frame, self.config)
+        lost = [t for t in self._tracks if t.lost]
+        if not found or not lost:
+            return
+        live_c = [t.contour(self._shift).mean(axis=0) for t in self._tracks if not t.lost]
+        # Detections that a live track already explains are not candidates.
+        cand = [r for r in found if not live_c or min(np.hypot(*(r.contour.mean(axis=0) - c)) for c in live_c) > self.gate]
+        if not cand:
+            return
+        cost = np.array([[np.hypot(*(t.contour(self._shift).mean(axis=0) - r.contour.mean(axis=0))) for r in cand]
+                         for t in lost])
+        rows, cols = linear_sum_assignment(cost)
+        for i, j in zip(rows, cols):
+            if cost[i, j] <= self.gate:
+                lost[i].reset(cand[j].contour, frame, self._shift)

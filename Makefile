@@ -30,6 +30,7 @@ test: $(TSTAMP)
 bench: $(TSTAMP)
 	$(PY) benchmarks/bench_order.py
 	$(PY) benchmarks/bench_patterns.py
+	$(PY) benchmarks/bench_vision.py
 
 clean:
 	rm -rf $(VENV) out build src/*.egg-info

@@ -14,8 +14,10 @@ pixels to average out the residues' granular texture:
 4. each grown component is refined by a two-class (Otsu) split of the
    whiteness in a window around it, unless that split runs away (then it
    separated lit tissue from shadow, not a residue from tissue);
-5. closing, hole filling (glints inside a residue are holes), opening;
-6. components are kept when large enough, seeded enough, and not mostly glint.
+5. glints touching a candidate rejoin it (a glint across a residue would split
+   it), then closing, hole filling (glints inside a residue are holes), opening;
+6. components are kept when large enough, thick enough (no slivers), seeded
+   enough, not mostly glint, and whiter and brighter than a ring of tissue around them.
 
 Glints never become regions: they are removed in step 1 and a component that
 is mostly glint is dropped in step 6. The method and its numbers were chosen
@@ -61,6 +63,10 @@ class DetectorConfig:
     min_area_px: float = 80.0
     max_glint_share: float = 0.3
     min_seed_share: float = 0.15
+    ring_px: int = 8
+    min_thickness_px: float = 3.5  # inscribed radius
+    min_ring_whiteness: float = 0.06
+    min_ring_brightness: float = 1.0
     spot_min_score: float = 0.08
     spot_search_radius_px: float = 40.0
 
@@ -121,6 +127,14 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     cand = seeded[lab].astype(np.uint8)
     cand = _refine(cand, whiteness, valid & bright, seeds)
     ell = cv2.getStructuringElement
+    # A glint lying on a residue was masked out above and would split it: glint pixels that
+    # touch a candidate rejoin it (a component that is mostly glint is dropped below).
+    touching = cv2.dilate(cand, ell(cv2.MORPH_ELLIPSE, (5, 5))).astype(bool)
+    n_g, lab_g = cv2.connectedComponents(near_glint.astype(np.uint8), connectivity=8)
+    hit = np.zeros(n_g, bool)
+    hit[np.unique(lab_g[touching & near_glint])] = True
+    hit[0] = False
+    cand = cand | hit[lab_g].astype(np.uint8)
     cand = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, ell(cv2.MORPH_ELLIPSE, (7, 7)))
     contours, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cand = np.zeros_like(cand)
@@ -135,6 +149,29 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     keep = (area >= config.min_area_px) & (glint_share <= config.max_glint_share) & \
            (seed_share >= config.min_seed_share)
     keep[0] = False
+    # Slivers (a bright fold rim against shadow, a glint's halo) are thin; residues are not.
+    depth = cv2.distanceTransform(cand, cv2.DIST_L2, 3)
+    thickness = np.zeros(n)
+    np.maximum.at(thickness, lab.ravel(), depth.ravel())
+    keep &= thickness >= config.min_thickness_px
+    # A residue stands out from the tissue right around it: brighter and whiter than a ring
+    # around it. Grey instruments and tubes in shadow, or broad pale tissue, do not.
+    for i in np.flatnonzero(keep):
+        x, y, bw, bh, _ = stats[i]
+        pad = config.ring_px + 2
+        x0, y0 = max(0, x - pad), max(0, y - pad)
+        x1, y1 = min(lab.shape[1], x + bw + pad), min(lab.shape[0], y + bh + pad)
+        own = (lab[y0:y1, x0:x1] == i).astype(np.uint8)
+        k = 2 * config.ring_px + 1
+        ring = cv2.dilate(own, np.ones((k, k), np.uint8)).astype(bool) & ~own.astype(bool) & valid[y0:y1, x0:x1] \
+            & (lab[y0:y1, x0:x1] == 0)
+        inner = own.astype(bool) & valid[y0:y1, x0:x1]
+        if ring.sum() < 10 or inner.sum() < 10:
+            continue
+        wv, vv = whiteness[y0:y1, x0:x1], value[y0:y1, x0:x1]
+        if (wv[inner].mean() - wv[ring].mean() < config.min_ring_whiteness or
+                vv[inner].mean() < config.min_ring_brightness * vv[ring].mean()):
+            keep[i] = False
     return keep[lab]
 
 

@@ -70,3 +70,70 @@ def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray
         cv2.putText(canvas, f"R{r.id}", (int(cx) + 6, int(cy) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                     (0, 220, 255), 1, cv2.LINE_AA)
     return canvas
+
+
+def error_figure(result, path):
+    """Error norm vs control iteration (the paper's Fig. 6), written atomically as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import atomic_write
+
+    rows = [r for r in result.trajectory if r["phase"] in ("transit", "scan") and r["desired_x"] is not None]
+    um = result.plan.mm_per_px * 1000.0
+    t = np.array([r["t_s"] for r in rows])
+    e_meas = np.array([np.hypot(r["measured_x"] - r["desired_x"], r["measured_y"] - r["desired_y"])
+                       if r["measured_x"] is not None else np.nan for r in rows]) * um
+    e_true = np.array([np.hypot(r["true_x"] - r["desired_x"], r["true_y"] - r["desired_y"]) for r in rows]) * um
+    fig, ax = plt.subplots(figsize=(8, 3.2), dpi=120)
+    ax.plot(t, e_true, lw=0.7, color="tab:green", label="true spot to reference")
+    ax.plot(t, e_meas, lw=0.5, color="tab:purple", alpha=0.6, label="measured spot to reference")
+    ax.axhline(um, color="k", lw=0.6, ls="--", label="1 px (paper's threshold)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("error norm (µm)")
+    m = result.metrics
+    ax.set_title(f"{m['controller']} / {m['jacobian']} Jacobian: mean path error {m['mean_error_um']:.1f} µm")
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_ylim(0, max(3 * um, float(np.nanpercentile(e_true, 99)) * 1.1 if len(e_true) else 3 * um))
+    fig.tight_layout()
+    buf = __import__("io").BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    with atomic_write(path, "wb") as fh:
+        fh.write(buf.getvalue())
+    from pathlib import Path
+
+    return Path(path)
+
+
+def write_video(result, path, fps: float = 25.0):
+    """MP4 of the run: each frame with the plan and the path performed so far (imageio-ffmpeg)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    import imageio.v2 as imageio
+
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".mp4", dir=target.parent)
+    os.close(fd)
+    try:
+        writer = imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=16)
+        trail = []
+        for frame, row in zip(result.frames, result.trajectory):
+            trail.append((row["true_x"], row["true_y"]))
+            pic = draw_plan(result.plan, frame, np.array(trail))
+            color = {"surgical": (0, 0, 255), "aim": (0, 200, 0)}.get(row["laser"], (128, 128, 128))
+            cv2.putText(pic, f"t={row['t_s']:.2f}s {row['phase']} laser={row['laser']}", (10, 20),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA)
+            writer.append_data(pic[:, :, ::-1])
+        writer.close()
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return target

@@ -1,0 +1,6 @@
+"""Control: image-based visual servoing of the laser spot and the laser gate (paper §III)."""
+
+from .gate import LASER_STATES, GateConfig, LaserGate
+from .servo import CONTROLLERS, Command, ControlConfig, LaserSteering
+
+__all__ = ["LASER_STATES", "GateConfig", "LaserGate", "CONTROLLERS", "Command", "ControlConfig", "LaserSteering"]

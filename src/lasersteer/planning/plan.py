@@ -76,7 +76,8 @@ class Plan:
             pts = s.points
             if np.allclose(chunks[-1][-1], pts[0]):
                 pts = pts[1:]
-            chunks.append(pts)
+            if len(pts):
+                chunks.append(pts)
         return np.vstack(chunks)
 
     def region(self, region_id: int) -> Region:

@@ -13,7 +13,8 @@ What it draws, because the vision has to cope with each:
 A scene is built once (:func:`make_scene`) and rendered per frame
 (:meth:`EndoscopeScene.render`), optionally with the tissue shifted, which is
 what tracking and the closed loop need. Rendering a frame reuses the static
-tissue image and a bank of noise images, so that it costs a few milliseconds.
+tissue image, pre-rendered with each of a few sensor-noise realisations, so that
+a frame costs a copy and the spot: well under a millisecond.
 """
 
 from __future__ import annotations
@@ -84,9 +85,17 @@ class EndoscopeScene:
         lit = albedo * self.illumination[..., None]
         lit = lit + gain[..., None] * self.illumination[..., None]
         base = cv2.GaussianBlur(lit, (0, 0), self.blur_sigma_px)
-        if len(self._cache) > 64:
+        # One noisy 8-bit frame per noise realisation: a frame then costs a copy and a spot.
+        fov = self.fov[..., None]
+        # Sensor noise must not move with the tissue, nor stay put across views (a fixed pattern
+        # would pull image registration towards zero shift): shift it per view.
+        roll = np.random.default_rng(abs(hash(key)) % (2**32)).integers(0, 97, size=(len(self.noise_bank), 2))
+        noisy = [np.ascontiguousarray((np.clip(base * 255.0 + np.roll(n, tuple(int(v) for v in r), axis=(0, 1))
+                                               * self.noise_sigma, 0, 255) * fov)[..., ::-1].astype(np.uint8))
+                 for n, r in zip(self.noise_bank, roll)]
+        if len(self._cache) > 16:
             self._cache.clear()
-        self._cache[key] = (base, labels, glints & self.fov)
+        self._cache[key] = (noisy, labels, glints & self.fov)
         return self._cache[key]
 
     def render(self, spot_xy=None, laser: str = "aim", offset_px=(0.0, 0.0),
@@ -97,26 +106,20 @@ class EndoscopeScene:
         sensor noise (default: a fixed generator, so the same call gives the same frame).
         """
         rng = np.random.default_rng(0) if rng is None else rng
-        base, labels, glints = self._base(offset_px)
-        img = base.copy()
+        noisy, labels, glints = self._base(offset_px)
+        img = noisy[int(rng.integers(len(noisy)))].copy()
         spot = None
         if spot_xy is not None and laser != "off":
             x, y = float(spot_xy[0]), float(spot_xy[1])
             h, w = labels.shape
             if 0 <= x < w and 0 <= y < h and self.fov[int(y), int(x)]:
-                _add_spot(img, x, y, self.spot_diameter_px, laser, self.illumination[int(y), int(x)])
+                _add_spot(img, x, y, self.spot_diameter_px, laser)
                 spot = (x, y)
-        noise = self.noise_bank[int(rng.integers(len(self.noise_bank)))]
-        shift = rng.integers(0, 64, size=2)
-        noise = np.roll(noise, (int(shift[0]), int(shift[1])), axis=(0, 1))
-        out = img * 255.0 + noise * self.noise_sigma
-        out = np.clip(out, 0, 255) * self.fov[..., None]
-        bgr = out[..., ::-1].astype(np.uint8)
-        return Frame(np.ascontiguousarray(bgr), labels, glints, spot, self.fov)
+        return Frame(img, labels, glints, spot, self.fov)
 
 
-def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str, light: float) -> None:
-    """Add a Gaussian laser spot (sub-pixel centre) to the float RGB image, in place."""
+def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str) -> None:
+    """Add a Gaussian laser spot (sub-pixel centre) to the uint8 BGR frame, in place."""
     sigma = d / 4.0
     reach = int(np.ceil(4 * sigma)) + 3
     h, w = img.shape[:2]
@@ -127,11 +130,12 @@ def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str, light: 
     core = np.exp(-r2 / (2 * sigma**2))[..., None]
     if laser == "surgical":
         halo = np.exp(-r2 / (2 * (1.8 * sigma) ** 2))[..., None]
-        add = halo * np.array([0.2, 0.8, 0.25]) + core * np.array([0.5, 0.6, 0.5])
+        add_rgb = halo * np.array([0.2, 0.8, 0.25]) + core * np.array([0.5, 0.6, 0.5])
     else:
-        add = core * np.array([0.0, 0.6, 0.1])
-    # The beam's own power does not depend on the endoscope's light; only a little on the tissue.
-    img[y0:y1, x0:x1] += (add * (0.7 + 0.3 * light)).astype(np.float32)
+        add_rgb = core * np.array([0.0, 0.6, 0.1])
+    # The beam's power does not depend on the endoscope's light.
+    patch = img[y0:y1, x0:x1].astype(np.float32) + 255.0 * add_rgb[..., ::-1]
+    img[y0:y1, x0:x1] = np.clip(patch, 0, 255).astype(np.uint8)
 
 
 def _smooth_noise(rng, shape, sigma):

@@ -17,7 +17,9 @@ pixels to average out the residues' granular texture:
 5. glints touching a candidate rejoin it (a glint across a residue would split
    it), then closing, hole filling (glints inside a residue are holes), opening;
 6. components are kept when large enough, thick enough (no slivers), seeded
-   enough, not mostly glint, and whiter and brighter than a ring of tissue around them.
+   enough, not mostly glint, and whiter and brighter than a ring of tissue around them;
+7. each outline is moved to where the whiteness is halfway between the
+   residue's inside and the tissue around it (the laser must not overshoot).
 
 Glints never become regions: they are removed in step 1 and a component that
 is mostly glint is dropped in step 6. The method and its numbers were chosen
@@ -65,6 +67,8 @@ class DetectorConfig:
     min_seed_share: float = 0.15
     ring_px: int = 8
     min_thickness_px: float = 3.5  # inscribed radius
+    edge_band_px: int = 3
+    edge_sigma_px: float = 1.0
     min_ring_whiteness: float = 0.06
     min_ring_brightness: float = 1.0
     spot_min_score: float = 0.08
@@ -172,7 +176,47 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
         if (wv[inner].mean() - wv[ring].mean() < config.min_ring_whiteness or
                 vv[inner].mean() < config.min_ring_brightness * vv[ring].mean()):
             keep[i] = False
-    return keep[lab]
+    return _half_contrast_edges(keep[lab], (g + b) / (2 * r + 0.02), valid, config)
+
+
+def _half_contrast_edges(mask: np.ndarray, whiteness_raw: np.ndarray, valid: np.ndarray,
+                         config: DetectorConfig) -> np.ndarray:
+    """Put each residue's outline where its whiteness is halfway between inside and outside.
+
+    The smoothing, hysteresis and closing above leave the outline a pixel or two
+    outside the true edge; the laser would then sweep healthy tissue. Each
+    component's pixels within ``edge_band_px`` of its outline are re-decided
+    against the midpoint of its interior and its surrounding ring, on a lightly
+    smoothed whiteness.
+    """
+    if not mask.any():
+        return mask
+    fine = _masked_blur(whiteness_raw, valid, config.edge_sigma_px)
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    out = np.zeros_like(mask)
+    band = config.edge_band_px
+    k = 2 * band + 1
+    kernel = np.ones((k, k), np.uint8)
+    for i in range(1, n):
+        own = (lab == i).astype(np.uint8)
+        inner = cv2.erode(own, kernel).astype(bool)
+        outer = cv2.dilate(own, kernel).astype(bool)
+        ring = cv2.dilate(own, cv2.dilate(kernel, kernel)).astype(bool) & ~outer & (lab == 0) & valid
+        core = inner & valid
+        if core.sum() < 10 or ring.sum() < 10:
+            out |= own.astype(bool)
+            continue
+        mid = 0.5 * (float(np.median(fine[core])) + float(np.median(fine[ring])))
+        edge = outer & ~inner
+        refined = inner | (edge & (fine > mid)) | (edge & ~valid & own.astype(bool))
+        # Keep it one piece: the part connected to the interior.
+        m, ll = cv2.connectedComponents(refined.astype(np.uint8), connectivity=8)
+        ids = np.unique(ll[inner])
+        out |= np.isin(ll, ids[ids > 0])
+    contours, _ = cv2.findContours(out.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros(out.shape, np.uint8)
+    cv2.drawContours(filled, contours, -1, 1, -1)
+    return filled.astype(bool)
 
 
 def _refine(cand: np.ndarray, whiteness: np.ndarray, usable: np.ndarray, seeds: np.ndarray) -> np.ndarray:

@@ -1,0 +1,67 @@
+"""The laser gate: the one place that decides off | aim | surgical, every frame.
+
+Whatever a controller asks for, the surgical laser is on only when all hold:
+the controller asks for it (the desired point is on a scan segment), the spot
+was detected in this frame with enough confidence, the measured spot lies in
+the region being treated (its pixel polygon grown by at most ``margin_px``,
+which may not exceed d/2), it is within ``max_error_px`` of the desired
+point, and no fault is active. Otherwise the aiming laser stays on (the spot
+must stay visible to be found again), or everything is off when done.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from ..errors import PlanningError
+
+__all__ = ["GateConfig", "LaserGate", "LASER_STATES"]
+
+LASER_STATES = ("off", "aim", "surgical")
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """Gate thresholds: pixels, and the detector's spot score."""
+
+    margin_px: float = 0.0
+    max_error_px: float = 1.5
+    min_confidence: float = 0.08
+
+
+class LaserGate:
+    """Decides the laser state from the plan's regions and the current measurement."""
+
+    def __init__(self, regions, spot_diameter_px: float, config: GateConfig = GateConfig()):
+        if config.margin_px > spot_diameter_px / 2 + 1e-9:
+            raise PlanningError(f"gate margin {config.margin_px} px exceeds half the spot diameter "
+                                f"({spot_diameter_px / 2} px); the spot's rim would burn healthy tissue")
+        self.config = config
+        self._allowed = {r.id: (r.polygon.buffer(config.margin_px) if config.margin_px > 0 else r.polygon)
+                         for r in regions}
+        for g in self._allowed.values():
+            shapely.prepare(g)
+
+    def allowed(self, region_id: int | None, xy) -> bool:
+        """Whether the spot centre ``xy`` may burn in region ``region_id``."""
+        if region_id is None or region_id not in self._allowed or xy is None:
+            return False
+        x, y = float(xy[0]), float(xy[1])
+        return bool(np.isfinite(x) and np.isfinite(y) and shapely.contains_xy(self._allowed[region_id], x, y))
+
+    def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
+               fault: bool = False, done: bool = False) -> str:
+        """The laser state for this frame."""
+        if done:
+            return "off"
+        if requested != "surgical" or fault or measured_xy is None:
+            return "aim"
+        if confidence < self.config.min_confidence:
+            return "aim"
+        if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
+                > self.config.max_error_px:
+            return "aim"
+        return "surgical" if self.allowed(region_id, measured_xy) else "aim"

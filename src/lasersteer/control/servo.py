@@ -1,0 +1,401 @@
+"""Image-based visual servoing of the laser spot along a plan (paper §III), and a better law.
+
+The feature is the spot's image position s (pixels). Its velocity relates to the
+actuator rates by the image Jacobian J = L_s K (2 x n): eq. 9-11 of the paper
+combine the interaction matrix of a point with the eye-to-hand twist transform
+and the robot Jacobian, which for a spot on a fixed surface is exactly this 2 x n
+map. The controllers compute an image-space velocity and map it to actuator
+rates with a (weighted) Moore-Penrose pseudo-inverse; a secondary task (e.g.
+"keep the arm still") runs in the null space, as ViSP's ``vpServo::secondaryTask``.
+
+Controllers
+-----------
+``paper``   The paper's waypoint regulation: v = -lambda J^+ (s - s*), at its 100 ms
+            iteration, s* advancing to the next waypoint of the path once the error is
+            under 1 px (§IV).
+``follow``  Path following with the velocity profile decoupled from the geometry
+            (after Seon, Tamadazte & Andreff, T-RO 2015): a reference point moves along
+            the path at a speed set by the segment kind and the path's curvature, and
+            waits while the spot lags; the command is the reference's velocity fed
+            forward plus PI feedback, every frame, with a one-frame latency predictor.
+
+The Jacobian is either given (a matrix, or a callable returning the current one:
+the model of a calibrated robot) or estimated without a model: a short
+identification motion of each actuator at start-up, then Broyden updates online.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..errors import PlanningError
+from ..geometry import resample_polyline
+from ..planning.plan import Plan
+from ..vision.detect import DetectorConfig, find_spot
+from .gate import GateConfig, LaserGate
+
+__all__ = ["ControlConfig", "Command", "LaserSteering", "CONTROLLERS"]
+
+CONTROLLERS = ("paper", "follow")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Controller parameters (pixels, seconds, actuator units).
+
+    paper_*: the paper's law; follow_*: the path follower; id_*: model-free start-up.
+    """
+
+    controller: str = "follow"
+    paper_gain: float = 3.0
+    paper_period_s: float = 0.1
+    paper_arrival_px: float = 1.0
+    paper_waypoint_px: float = 2.5
+    follow_scan_speed_px_s: float = 40.0
+    follow_transit_speed_px_s: float = 150.0
+    follow_lateral_accel_px_s2: float = 400.0
+    follow_kp: float = 10.0
+    follow_ki: float = 6.0
+    follow_max_lag_px: float = 0.8
+    follow_dwell_frames: int = 2
+    latency_frames: int = 1
+    damping: float = 1e-6
+    id_start_step: float = 5e-4
+    id_target_px: float = 4.0
+    id_max_step: float = 0.05
+    broyden_gain: float = 0.3
+    max_rate: float = 1.0
+
+
+@dataclass(frozen=True)
+class Command:
+    """What to do this frame.
+
+    velocity: actuator rates (n_actuators,); laser: 'off' | 'aim' | 'surgical';
+    done: the path is complete; phase: 'identify' | 'transit' | 'scan' | 'lost' | 'done';
+    desired_px / measured_px: reference and measured spot (x, y) or None; region: id or None.
+    """
+
+    velocity: np.ndarray
+    laser: str
+    done: bool
+    phase: str
+    desired_px: tuple[float, float] | None
+    measured_px: tuple[float, float] | None
+    region: int | None
+
+
+class _Path:
+    """The plan's path, densely sampled, with segment kind and region per sample."""
+
+    def __init__(self, plan: Plan, step_px: float = 0.5):
+        pts, scan, region, shot = [], [], [], []
+        for seg in plan.segments:
+            dense = resample_polyline(seg.points, step_px) if len(seg.points) > 1 else seg.points
+            is_shot = seg.kind == "scan" and len(seg.points) == 1
+            if pts and not is_shot:
+                dense = dense[1:] if len(dense) > 1 and np.allclose(pts[-1][-1], dense[0]) else dense
+            if len(dense) == 0:
+                continue
+            pts.append(dense)
+            scan.append(np.full(len(dense), seg.kind == "scan"))
+            region.append(np.full(len(dense), -1 if seg.region is None else seg.region))
+            shot.append(np.full(len(dense), is_shot))
+        if not pts:
+            raise PlanningError("the plan has no path to follow")
+        self.pts = np.vstack(pts)
+        self.scan = np.concatenate(scan)
+        self.region = np.concatenate(region)
+        seg = np.hypot(*np.diff(self.pts, axis=0).T)
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(self.s[-1])
+        tang = np.gradient(self.pts, axis=0)
+        norm = np.hypot(tang[:, 0], tang[:, 1])
+        self.tangent = tang / np.maximum(norm, 1e-12)[:, None]
+        # Curvature from the turning of the tangent per unit length, smoothed over ~2 px.
+        ang = np.unwrap(np.arctan2(self.tangent[:, 1], self.tangent[:, 0]))
+        ds = np.maximum(np.gradient(self.s), 1e-9)
+        kappa = np.abs(np.gradient(ang) / ds)
+        k = 5
+        self.kappa = np.convolve(kappa, np.ones(k) / k, mode="same")
+        # Single-point scans (one shot) have no length: the follower dwells on them.
+        self.shot = np.concatenate(shot)
+        self.shot_s = self.s[self.shot]
+
+    def index(self, sigma: float) -> int:
+        return int(min(len(self.s) - 1, max(0, np.searchsorted(self.s, sigma, side="right") - 1)))
+
+    def point(self, sigma: float) -> np.ndarray:
+        i = self.index(sigma)
+        if i >= len(self.s) - 1:
+            return self.pts[-1]
+        t = (sigma - self.s[i]) / max(self.s[i + 1] - self.s[i], 1e-12)
+        return self.pts[i] + t * (self.pts[i + 1] - self.pts[i])
+
+
+def _wpinv(J: np.ndarray, weights: np.ndarray, damping: float) -> np.ndarray:
+    Wi = np.diag(1.0 / weights)
+    A = J @ Wi @ J.T + damping * np.eye(J.shape[0])
+    return Wi @ J.T @ np.linalg.inv(A)
+
+
+class LaserSteering:
+    """Steer the laser spot along ``plan`` from camera frames.
+
+    Args:
+        plan: the scan plan (image pixels).
+        dt: frame period, seconds.
+        n_actuators: number of actuators the velocities are for.
+        jacobian: (2, n) image Jacobian, a callable returning it, or None to estimate it.
+        controller: 'follow' (default) or 'paper'.
+        weights: cost of each actuator's motion in the weighted pseudo-inverse (default 1).
+        config, gate, detector: parameters.
+
+    Call :meth:`step` once per frame; apply ``Command.velocity`` until the next frame.
+    """
+
+    def __init__(self, plan: Plan, dt: float = 0.04, n_actuators: int = 2,
+                 jacobian: np.ndarray | Callable[[], np.ndarray] | None = None, controller: str | None = None,
+                 weights=None, config: ControlConfig = ControlConfig(), gate: GateConfig = GateConfig(),
+                 detector: DetectorConfig = DetectorConfig()):
+        controller = controller or config.controller
+        if controller not in CONTROLLERS:
+            raise PlanningError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
+        if not dt > 0:
+            raise PlanningError(f"dt must be a positive frame period in seconds, got {dt}")
+        self.plan = plan
+        self.dt = float(dt)
+        self.n = int(n_actuators)
+        self.controller = controller
+        self.config = config
+        self.detector = detector
+        self.weights = np.ones(self.n) if weights is None else np.asarray(weights, float)
+        self.gate = LaserGate(plan.regions, plan.spot_diameter_px, gate)
+        self.path = _Path(plan)
+        self._jac_source = jacobian
+        self._J = None if jacobian is None or callable(jacobian) else np.asarray(jacobian, float)
+        self.estimating = jacobian is None
+        self._id = _Identification(self.n, config, self.dt) if self.estimating else None
+        self._sigma = 0.0
+        self._dwell = 0
+        self._integral = np.zeros(2)
+        self._history: list[np.ndarray] = []  # commanded rates, newest last
+        self._last_meas: np.ndarray | None = None
+        self._last_valid: np.ndarray | None = None
+        self._hold = np.zeros(self.n)
+        self._t = 0.0
+        self._next_control = 0.0
+        self._waypoints = self._make_waypoints() if controller == "paper" else None
+        self._wp = 0
+        self.done = False
+
+    # -- public ----------------------------------------------------------------------------
+    @property
+    def jacobian(self) -> np.ndarray | None:
+        """The image Jacobian in use (estimated or given), (2, n)."""
+        if callable(self._jac_source):
+            return np.asarray(self._jac_source(), float)
+        return self._J
+
+    def step(self, frame: np.ndarray, secondary: np.ndarray | None = None) -> Command:
+        """Measure the spot in ``frame`` and return this frame's command."""
+        near = self._last_valid
+        m = find_spot(frame, near, self.plan.spot_diameter_px, self.detector) if near is not None else None
+        if m is None:
+            m = find_spot(frame, None, self.plan.spot_diameter_px, self.detector)
+        meas = None if m is None else np.array(m.xy)
+        conf = 0.0 if m is None else m.score
+        if self.estimating and not self._id.finished:
+            v = self._id.step(meas)
+            if self._id.finished:
+                self._J = self._id.J
+            return self._emit(v, "identify", meas, None, None, "aim")
+        if self.estimating and meas is not None and self._last_meas is not None:
+            self._broyden(meas - self._last_meas)
+        self._last_meas = meas
+        if meas is not None:
+            self._last_valid = meas
+        if self.done:
+            return self._emit(np.zeros(self.n), "done", meas, None, None, "off")
+        J = self.jacobian
+        if meas is None:
+            # Lost: hold still (the aiming laser stays on so that the spot can be found again).
+            self._integral[:] = 0
+            return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+        pred = meas + self._predicted_motion(J)
+        if self.controller == "paper":
+            v, desired, idx = self._paper(pred, J, secondary)
+        else:
+            v, desired, idx = self._follow(pred, J, secondary)
+        on_scan = bool(self.path.scan[idx])
+        region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
+        laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, desired,
+                                 done=self.done)
+        return self._emit(v, "done" if self.done else ("scan" if on_scan else "transit"), meas, desired, region, laser)
+
+    # -- controllers -----------------------------------------------------------------------
+    def _make_waypoints(self) -> np.ndarray:
+        p = self.path
+        out = [0]
+        last = 0.0
+        for i in range(1, len(p.pts)):
+            kind_change = p.scan[i] != p.scan[i - 1] or p.region[i] != p.region[i - 1]
+            if p.scan[i] and p.s[i] - last >= self.config.paper_waypoint_px:
+                out.append(i)
+                last = p.s[i]
+            elif kind_change:
+                out.append(i)
+                last = p.s[i]
+        if out[-1] != len(p.pts) - 1:
+            out.append(len(p.pts) - 1)
+        return np.array(out)
+
+    def _paper(self, s: np.ndarray, J: np.ndarray, secondary) -> tuple[np.ndarray, np.ndarray, int]:
+        cfg = self.config
+        wp = self._waypoints
+        idx = int(wp[min(self._wp, len(wp) - 1)])
+        target = self.path.pts[idx]
+        if self._t + 1e-9 >= self._next_control:
+            self._next_control = self._t + cfg.paper_period_s
+            while np.hypot(*(s - target)) < cfg.paper_arrival_px:
+                if self._wp >= len(wp) - 1:
+                    self.done = True
+                    break
+                self._wp += 1
+                idx = int(wp[self._wp])
+                target = self.path.pts[idx]
+            e = s - target
+            v_img = -cfg.paper_gain * e
+            self._hold = self._to_joints(v_img, J, secondary)
+        # The stretch being driven is the one that leads to the target waypoint.
+        return self._hold, target, max(idx - 1, 0) if self._wp > 0 else idx
+
+    def _follow(self, s: np.ndarray, J: np.ndarray, secondary) -> tuple[np.ndarray, np.ndarray, int]:
+        cfg, p = self.config, self.path
+        ref = p.point(self._sigma)
+        err = ref - s
+        idx = p.index(self._sigma)
+        if self._dwell > 0:
+            # On a single shot: hold the reference there while the laser fires.
+            speed = 0.0
+            if np.hypot(*err) <= cfg.follow_max_lag_px:
+                self._dwell -= 1
+        elif np.hypot(*err) <= cfg.follow_max_lag_px:
+            speed = cfg.follow_scan_speed_px_s if p.scan[idx] else cfg.follow_transit_speed_px_s
+            speed = min(speed, np.sqrt(cfg.follow_lateral_accel_px_s2 / max(p.kappa[idx], 1e-6)))
+            new_sigma = min(p.length, self._sigma + speed * self.dt)
+            ahead = p.shot_s[(p.shot_s > self._sigma + 1e-9) & (p.shot_s <= new_sigma + 1e-9)]
+            if len(ahead):
+                new_sigma = float(ahead[0])
+                self._dwell = cfg.follow_dwell_frames
+                speed = 0.0
+            self._sigma = new_sigma
+        else:
+            speed = 0.0
+        idx = p.index(self._sigma)
+        ref = p.point(self._sigma)
+        err = ref - s
+        if self._sigma >= p.length and np.hypot(*err) < cfg.paper_arrival_px:
+            self.done = True
+        self._integral = np.clip(self._integral + err * self.dt, -2.0, 2.0)
+        v_img = speed * p.tangent[idx] + cfg.follow_kp * err + cfg.follow_ki * self._integral
+        return self._to_joints(v_img, J, secondary), ref, idx
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _to_joints(self, v_img: np.ndarray, J: np.ndarray, secondary) -> np.ndarray:
+        Jp = _wpinv(J, self.weights, self.config.damping)
+        v = Jp @ v_img
+        if secondary is not None:
+            v = v + (np.eye(self.n) - Jp @ J) @ np.asarray(secondary, float)
+        peak = np.abs(v).max()
+        if peak > self.config.max_rate:
+            v = v * (self.config.max_rate / peak)
+        return v
+
+    def _predicted_motion(self, J: np.ndarray) -> np.ndarray:
+        """Image motion commanded in the frames the measurement has not seen yet (latency)."""
+        k = self.config.latency_frames
+        if k <= 0 or not self._history:
+            return np.zeros(2)
+        recent = self._history[-k:]
+        return J @ (np.sum(recent, axis=0) * self.dt)
+
+    def _broyden(self, ds: np.ndarray) -> None:
+        k = self.config.latency_frames
+        if len(self._history) <= k:
+            return
+        dq = self._history[-1 - k] * self.dt
+        nq = float(dq @ dq)
+        if nq < 1e-12 or np.hypot(*ds) > 20:
+            return
+        self._J = self._J + self.config.broyden_gain * np.outer(ds - self._J @ dq, dq) / nq
+
+    def _emit(self, v, phase, meas, desired, region, laser) -> Command:
+        v = np.asarray(v, float).copy()
+        self._history.append(v)
+        if len(self._history) > 8:
+            self._history.pop(0)
+        self._t += self.dt
+        return Command(v, laser, self.done, phase, None if desired is None else (float(desired[0]), float(desired[1])),
+                       None if meas is None else (float(meas[0]), float(meas[1])), region)
+
+
+@dataclass
+class _Identification:
+    """Start-up identification: move each actuator alone, back and forth, and watch the spot.
+
+    The step size grows until the spot moves ``id_target_px``; each column of J is the
+    mean displacement of the forward and backward steps over the step size.
+    """
+
+    n: int
+    config: ControlConfig
+    dt: float
+    J: np.ndarray = field(init=False)
+    finished: bool = field(default=False, init=False)
+
+    def __post_init__(self):
+        self.J = np.zeros((2, self.n))
+        self._i = 0
+        self._step = np.full(self.n, self.config.id_start_step)
+        self._plan = self._schedule()
+        self._ref = None
+        self._disp = []
+
+    def _schedule(self):
+        # One frame moving, then latency + 1 frames still before reading the result.
+        wait = self.config.latency_frames + 1
+        return ["move+"] + ["wait"] * wait + ["read+", "move-"] + ["wait"] * wait + ["read-"]
+
+    def step(self, meas) -> np.ndarray:
+        v = np.zeros(self.n)
+        if meas is None:
+            return v  # wait for the spot
+        if self._ref is None:
+            self._ref = meas.copy()
+            self._phase = 0
+        action = self._plan[self._phase]
+        if action == "move+":
+            v[self._i] = self._step[self._i]
+        elif action == "move-":
+            v[self._i] = -self._step[self._i]
+        elif action == "read+":
+            self._disp = [meas - self._ref]
+            self._ref = meas.copy()
+        elif action == "read-":
+            back = self._ref - meas
+            d = 0.5 * (self._disp[0] + back)
+            if np.hypot(*d) < self.config.id_target_px and self._step[self._i] < self.config.id_max_step:
+                self._step[self._i] = min(self.config.id_max_step, self._step[self._i] * 3)
+            else:
+                self.J[:, self._i] = d / self._step[self._i]
+                self._i += 1
+                if self._i >= self.n:
+                    self.finished = True
+            self._ref = meas.copy()
+            self._phase = -1
+        self._phase += 1
+        return v / self.dt  # the step is made within one frame

@@ -91,31 +91,160 @@ def plan(
                   f"scan {result.scan_length_px:.0f} px, transit {result.transit_length_px:.0f} px -> {out}")
 
 
+def _run_with_progress(config, label: str, keep_frames: bool = False):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .sim.loop import simulate
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                  TimeElapsedColumn(), console=console, transient=False) as bar:
+        task = bar.add_task(label, total=1.0)
+        result = simulate(config, progress=lambda f: bar.update(task, completed=f), keep_frames=keep_frames)
+        bar.update(task, completed=1.0)
+    return result
+
+
+def _metrics_table(rows: list[dict], title: str) -> Table:
+    t = Table(title=title)
+    cols = [("Test", None), ("Number of regions", "regions_true"), ("Mean error (µm)", "mean_error_um"),
+            ("STD (µm)", "std_error_um"), ("Cover (%)", "coverage_pct"),
+            ("Error at waypoint (µm)", "desired_error_um"), ("Collateral (%)", "collateral_pct"),
+            ("Time (s)", "procedure_time_s"), ("Off-residue surgical frames", "surgical_frames_off_region"),
+            ("Completed", "completed")]
+    for name, _ in cols:
+        t.add_column(name, justify="right")
+    for i, m in enumerate(rows, start=1):
+        cells = []
+        for name, key in cols:
+            if key is None:
+                cells.append(str(i))
+                continue
+            v = m.get(key)
+            cells.append("-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v)))
+        t.add_row(*cells)
+    return t
+
+
+def _sim_config(seed, regions, controller, jacobian, regions_from):
+    from .control.servo import CONTROLLERS
+    from .sim.loop import SimConfig
+
+    if controller not in CONTROLLERS:
+        raise InputError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
+    if jacobian not in ("model", "estimated"):
+        raise InputError(f"--jacobian must be 'model' or 'estimated', got {jacobian!r}")
+    if regions_from not in ("detection", "truth"):
+        raise InputError(f"--regions-from must be 'detection' or 'truth', got {regions_from!r}")
+    if not 1 <= regions <= 12:
+        raise InputError(f"--regions must be between 1 and 12, got {regions}")
+    return SimConfig(seed=seed, n_regions=regions, controller=controller, jacobian=jacobian,
+                     regions_from=regions_from)
+
+
+@app.command()
+def simulate(
+    out: Path = typer.Option(..., "--out", help="Output folder."),
+    seed: int = typer.Option(0, "--seed", help="Scene and noise seed."),
+    regions: int = typer.Option(4, "--regions", help="Number of residues in the scene."),
+    controller: str = typer.Option("follow", "--controller", help="paper | follow."),
+    jacobian: str = typer.Option("model", "--jacobian", help="model (calibrated) | estimated (model-free)."),
+    regions_from: str = typer.Option("detection", "--regions-from",
+                                     help="detection (real pipeline) | truth (ablation: perfect vision)."),
+    video: bool = typer.Option(False, "--video", help="Also write video.mp4 of the run."),
+) -> None:
+    """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
+    from .sim.loop import write_run
+
+    config = _sim_config(seed, regions, controller, jacobian, regions_from)
+    result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video)
+    paths = write_run(result, out, video=video)
+    console.print(_metrics_table([result.metrics], f"seed {seed}: {controller} controller, {jacobian} Jacobian"))
+    for p in paths.values():
+        console.print(f"  wrote {p}")
+
+
+BENCH_MODES = (("paper", "model"), ("follow", "model"), ("follow", "estimated"))
+
+
+@app.command()
+def bench(
+    trials: int = typer.Option(10, "--trials", help="Scenarios (3, 4, 5 regions in turn)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write bench.json and bench.md here."),
+    seed: int = typer.Option(100, "--seed", help="Seed of the first scenario."),
+    regions_from: str = typer.Option("detection", "--regions-from", help="detection | truth."),
+) -> None:
+    """The paper's Table 1 for each controller side by side, on the same scenarios."""
+    from .sim.loop import simulate as run_sim
+
+    if trials < 1:
+        raise InputError(f"--trials must be at least 1, got {trials}")
+    configs = [_sim_config(seed + i, 3 + i % 3, c, j, regions_from) for i in range(trials) for c, j in BENCH_MODES]
+    from rich.progress import Progress
+
+    results: dict[tuple[str, str], list[dict]] = {m: [] for m in BENCH_MODES}
+    with Progress(console=console) as bar:
+        task = bar.add_task("scenarios", total=len(configs))
+        for cfg in configs:
+            results[(cfg.controller, cfg.jacobian)].append(run_sim(cfg).metrics)
+            bar.advance(task)
+    summary = []
+    for (c, j), rows in results.items():
+        console.print(_metrics_table(rows, f"Table 1, {c} controller, {j} Jacobian ({regions_from} regions)"))
+        summary.append(_summary_row(c, j, rows))
+    t = Table(title="Averages side by side (paper's Table 1: 85.78 µm, 25.46 µm, 98.12 %)")
+    for col in ("controller", "Jacobian", "mean error µm", "STD µm", "cover %", "error at waypoint µm",
+                "collateral %", "time s", "off-residue surgical frames", "completed", "sim speed x real time"):
+        t.add_column(col, justify="right")
+    for r in summary:
+        t.add_row(*[f"{v:.2f}" if isinstance(v, float) else str(v) for v in r.values()])
+    console.print(t)
+    if out is not None:
+        from .io import atomic_write, write_json
+
+        write_json(out / "bench.json", {"trials": trials, "seed": seed, "regions_from": regions_from,
+                                        "runs": {f"{c}/{j}": rows for (c, j), rows in results.items()},
+                                        "summary": summary})
+        with atomic_write(out / "bench.md", "w") as fh:
+            keys = list(summary[0])
+            fh.write("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys) + "\n")
+            for r in summary:
+                fh.write("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in r.values()) + " |\n")
+        console.print(f"  wrote {out / 'bench.json'} and {out / 'bench.md'}")
+
+
+def _summary_row(controller: str, jacobian: str, rows: list[dict]) -> dict:
+    def mean(key):
+        vals = [r[key] for r in rows if r.get(key) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {"controller": controller, "jacobian": jacobian, "mean_error_um": mean("mean_error_um"),
+            "std_error_um": mean("std_error_um"), "coverage_pct": mean("coverage_pct"),
+            "desired_error_um": mean("desired_error_um") if controller == "paper" else "-",
+            "collateral_pct": mean("collateral_pct"), "procedure_time_s": mean("procedure_time_s"),
+            "surgical_frames_off_region": int(sum(r["surgical_frames_off_region"] for r in rows)),
+            "completed": f"{sum(r['completed'] for r in rows)}/{len(rows)}",
+            "realtime_factor": mean("realtime_factor")}
+
+
 @app.command()
 def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder."),
     seed: int = typer.Option(0, "--seed", help="Scene seed."),
-    regions: int = typer.Option(5, "--regions", help="Number of regions in the built-in scene."),
-    pattern: str = typer.Option("contour", "--pattern", help=f"Coverage pattern: {'|'.join(PATTERNS)}."),
+    regions: int = typer.Option(4, "--regions", help="Number of residues in the built-in scene."),
+    video: bool = typer.Option(False, "--video", help="Also write video.mp4."),
 ) -> None:
-    """Plan a built-in example scene and write plan.json, plan.png, image.png and labels.png."""
-    from .figures import draw_plan
-    from .io import write_png
-    from .planning.plan import plan_scan
-    from .sim.scene import example_scene
+    """One simulated procedure on a built-in scene: detection, planning, visual servoing, metrics, figures."""
+    from .sim.loop import write_run
 
-    image, labels, start = example_scene(seed, regions)
-    result = plan_scan(image, labels=labels, start=start, pattern=pattern)
-    out.mkdir(parents=True, exist_ok=True)
-    write_png(out / "image.png", image)
-    write_png(out / "labels.png", labels)
-    result.save(out / "plan.json")
-    write_png(out / "plan.png", draw_plan(result, image))
-    console.print(plan_table(result, labels))
-    console.print(f"order S = ({', '.join(map(str, result.order))}), transit {result.transit_length_px:.0f} px, "
-                  f"scan {result.scan_length_px:.0f} px")
-    for name in ("plan.json", "plan.png", "image.png", "labels.png"):
-        console.print(f"  wrote {out / name}")
+    config = _sim_config(seed, regions, "follow", "model", "detection")
+    result = _run_with_progress(config, "simulated procedure", keep_frames=video)
+    paths = write_run(result, out, video=video)
+    console.print(_metrics_table([result.metrics], "demo: follow controller, model Jacobian, detected regions"))
+    console.print(f"plan: {len(result.plan.regions)} regions, order S = ({', '.join(map(str, result.plan.order))}); "
+                  f"simulated {result.metrics['frames'] * result.config.plant.dt_s:.1f} s in "
+                  f"{result.metrics['sim_wall_s']:.1f} s ({result.metrics['realtime_factor']:.0f}x real time)")
+    for p in paths.values():
+        console.print(f"  wrote {p}")
 
 
 def main(argv: list[str] | None = None) -> int:

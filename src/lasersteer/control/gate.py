@@ -3,9 +3,10 @@
 Whatever a controller asks for, the surgical laser is on only when all hold:
 the controller asks for it (the desired point is on a scan segment), the spot
 was detected in this frame with enough confidence, the measured spot lies in
-the region being treated (its pixel polygon grown by at most ``margin_px``,
-which may not exceed d/2), it is within ``max_error_px`` of the desired
-point, and no fault is active. Otherwise the aiming laser stays on (the spot
+the region being treated (its pixel polygon grown by ``margin_px``, at most
+d/2; a negative margin shrinks it, a safety band for the image's latency and
+the wires' backlash), it is within ``max_error_px`` of the desired path
+(the controller passes the closest path point), and no fault is active. Otherwise the aiming laser stays on (the spot
 must stay visible to be found again), or everything is off when done.
 """
 
@@ -27,8 +28,8 @@ LASER_STATES = ("off", "aim", "surgical")
 class GateConfig:
     """Gate thresholds: pixels, and the detector's spot score."""
 
-    margin_px: float = 0.0
-    max_error_px: float = 1.5
+    margin_px: float = -0.5
+    max_error_px: float = 1.0
     min_confidence: float = 0.08
 
 
@@ -40,8 +41,8 @@ class LaserGate:
             raise PlanningError(f"gate margin {config.margin_px} px exceeds half the spot diameter "
                                 f"({spot_diameter_px / 2} px); the spot's rim would burn healthy tissue")
         self.config = config
-        self._allowed = {r.id: (r.polygon.buffer(config.margin_px) if config.margin_px > 0 else r.polygon)
-                         for r in regions}
+        self._allowed = {r.id: (r.polygon.buffer(config.margin_px, join_style="mitre") if config.margin_px
+                                else r.polygon) for r in regions}
         for g in self._allowed.values():
             shapely.prepare(g)
 
@@ -53,8 +54,12 @@ class LaserGate:
         return bool(np.isfinite(x) and np.isfinite(y) and shapely.contains_xy(self._allowed[region_id], x, y))
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
-               fault: bool = False, done: bool = False) -> str:
-        """The laser state for this frame."""
+               fault: bool = False, done: bool = False, predicted_xy=None) -> str:
+        """The laser state for this frame.
+
+        ``predicted_xy``, when given, is where the spot is expected to be now (the image
+        is a frame or more old): it must lie in the region too.
+        """
         if done:
             return "off"
         if requested != "surgical" or fault or measured_xy is None:
@@ -63,5 +68,7 @@ class LaserGate:
             return "aim"
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
+            return "aim"
+        if predicted_xy is not None and not self.allowed(region_id, predicted_xy):
             return "aim"
         return "surgical" if self.allowed(region_id, measured_xy) else "aim"

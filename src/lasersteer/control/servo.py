@@ -47,20 +47,26 @@ class ControlConfig:
     """Controller parameters (pixels, seconds, actuator units).
 
     paper_*: the paper's law; follow_*: the path follower; id_*: model-free start-up.
+    backlash, stiction: per-actuator play (full width) and Coulomb rate loss, when known
+    from calibration; the follower then pre-compensates them (inverse backlash model).
     """
 
     controller: str = "follow"
-    paper_gain: float = 3.0
+    paper_gain: float = 6.0
     paper_period_s: float = 0.1
     paper_arrival_px: float = 1.0
     paper_waypoint_px: float = 2.5
-    follow_scan_speed_px_s: float = 40.0
+    follow_scan_speed_px_s: float = 32.0
     follow_transit_speed_px_s: float = 150.0
     follow_lateral_accel_px_s2: float = 400.0
-    follow_kp: float = 10.0
-    follow_ki: float = 6.0
+    follow_kp: float = 20.0
+    follow_ki: float = 15.0
     follow_max_lag_px: float = 0.8
     follow_dwell_frames: int = 2
+    gate_window_px: float = 6.0
+    lost_coast_frames: int = 12
+    reidentify_px: float = 25.0
+    backlash_share: float = 0.7
     latency_frames: int = 1
     damping: float = 1e-6
     id_start_step: float = 5e-4
@@ -68,6 +74,8 @@ class ControlConfig:
     id_max_step: float = 0.05
     broyden_gain: float = 0.3
     max_rate: float = 1.0
+    backlash: tuple[float, ...] | None = None
+    stiction: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -124,6 +132,13 @@ class _Path:
         # Single-point scans (one shot) have no length: the follower dwells on them.
         self.shot = np.concatenate(shot)
         self.shot_s = self.s[self.shot]
+
+    def nearest(self, xy: np.ndarray, s_lo: float, s_hi: float) -> tuple[np.ndarray, int]:
+        """Closest path sample to ``xy`` with arc length in [s_lo, s_hi]: (point, index)."""
+        a, b = self.index(s_lo), self.index(s_hi) + 1
+        d = np.hypot(*(self.pts[a:b] - xy).T)
+        j = a + int(np.argmin(d))
+        return self.pts[j], j
 
     def index(self, sigma: float) -> int:
         return int(min(len(self.s) - 1, max(0, np.searchsorted(self.s, sigma, side="right") - 1)))
@@ -189,6 +204,13 @@ class LaserSteering:
         self._t = 0.0
         self._next_control = 0.0
         self._waypoints = self._make_waypoints() if controller == "paper" else None
+        # Inverse backlash: the controller's own model of each wire's motor and tip positions.
+        self._motor_hat = np.zeros(self.n)
+        self._tip_hat = np.zeros(self.n)
+        self._side = np.zeros(self.n)
+        self._effective: np.ndarray | None = None
+        self._lost = 0
+        self._dead_reckoned: np.ndarray | None = None
         self._wp = 0
         self.done = False
 
@@ -222,18 +244,39 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "done", meas, None, None, "off")
         J = self.jacobian
         if meas is None:
-            # Lost: hold still (the aiming laser stays on so that the spot can be found again).
+            # Lost (a glint can swallow the spot): coast on the model for a while, aiming laser
+            # only, so that the spot comes out of the glint; then hold still and wait.
+            self._lost += 1
             self._integral[:] = 0
-            return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+            if self._dead_reckoned is None or self._lost > self.config.lost_coast_frames:
+                return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+            self._dead_reckoned = self._dead_reckoned + self._predicted_motion(J, 1)
+            v, desired, _ = (self._paper if self.controller == "paper" else self._follow)(
+                self._dead_reckoned, J, secondary)
+            return self._emit(v, "lost", None, desired, None, "aim")
+        self._lost = 0
         pred = meas + self._predicted_motion(J)
+        self._dead_reckoned = pred
         if self.controller == "paper":
-            v, desired, idx = self._paper(pred, J, secondary)
+            # The paper's law regulates the measured spot itself: no latency predictor.
+            v, desired, idx = self._paper(meas, J, secondary)
         else:
             v, desired, idx = self._follow(pred, J, secondary)
+        if self.estimating and np.hypot(*(meas - desired)) > self.config.reidentify_px:
+            # The estimate has gone wrong (the spot runs away): identify again, from here.
+            self._id = _Identification(self.n, self.config, self.dt)
+            self._integral[:] = 0
+            return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
         on_scan = bool(self.path.scan[idx])
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
-        laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, desired,
-                                 done=self.done)
+        # The gate asks whether the measured spot is on the path, near where the reference is
+        # (the measurement is a frame old, the reference has moved on: not whether it is on it).
+        s_ref = float(self.path.s[idx])
+        on_path, j = self.path.nearest(meas, s_ref - self.config.gate_window_px, s_ref + 0.5)
+        if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
+            on_scan = on_scan and bool(self.path.scan[j])
+        laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, on_path,
+                                 done=self.done, predicted_xy=tuple(pred + J @ v * self.dt))
         return self._emit(v, "done" if self.done else ("scan" if on_scan else "transit"), meas, desired, region, laser)
 
     # -- controllers -----------------------------------------------------------------------
@@ -302,7 +345,33 @@ class LaserSteering:
             self.done = True
         self._integral = np.clip(self._integral + err * self.dt, -2.0, 2.0)
         v_img = speed * p.tangent[idx] + cfg.follow_kp * err + cfg.follow_ki * self._integral
-        return self._to_joints(v_img, J, secondary), ref, idx
+        v = self._to_joints(v_img, J, secondary)
+        self._effective = v  # what the tip is expected to do: the predictor's input
+        return self._compensate(v), ref, idx
+
+    def _compensate(self, v: np.ndarray) -> np.ndarray:
+        """Add the motor motion that takes up backlash and friction before the tip can move."""
+        cfg = self.config
+        if cfg.backlash is None and cfg.stiction is None:
+            return v
+        b = np.zeros(self.n) if cfg.backlash is None else np.asarray(cfg.backlash, float)
+        f = np.zeros(self.n) if cfg.stiction is None else np.asarray(cfg.stiction, float)
+        # Take up most of the play, not all of it: over-compensating a reversal makes the next
+        # correction reverse again, a limit cycle.
+        half = cfg.backlash_share * b / 2
+        gap = self._motor_hat - self._tip_hat  # in [-half, half]
+        # Reverse the play only for a deliberate reversal, not for feedback chatter around zero.
+        decided = np.abs(v) > np.maximum(2 * f, 2e-3)
+        self._side = np.where(decided, np.sign(v), self._side)
+        want = self._side * half  # where the play must sit for the tip to follow
+        out = v + (want - gap) / self.dt
+        out = out + np.sign(out) * f
+        # Track the model: motor moves by the command net of friction, tip follows out of the play.
+        net = np.sign(out) * np.maximum(np.abs(out) - f, 0.0)
+        self._motor_hat = self._motor_hat + net * self.dt
+        self._tip_hat = np.where(self._motor_hat - self._tip_hat > half, self._motor_hat - half, self._tip_hat)
+        self._tip_hat = np.where(self._motor_hat - self._tip_hat < -half, self._motor_hat + half, self._tip_hat)
+        return out
 
     # -- helpers ---------------------------------------------------------------------------
     def _to_joints(self, v_img: np.ndarray, J: np.ndarray, secondary) -> np.ndarray:
@@ -315,9 +384,9 @@ class LaserSteering:
             v = v * (self.config.max_rate / peak)
         return v
 
-    def _predicted_motion(self, J: np.ndarray) -> np.ndarray:
+    def _predicted_motion(self, J: np.ndarray, frames: int | None = None) -> np.ndarray:
         """Image motion commanded in the frames the measurement has not seen yet (latency)."""
-        k = self.config.latency_frames
+        k = self.config.latency_frames if frames is None else frames
         if k <= 0 or not self._history:
             return np.zeros(2)
         recent = self._history[-k:]
@@ -335,7 +404,11 @@ class LaserSteering:
 
     def _emit(self, v, phase, meas, desired, region, laser) -> Command:
         v = np.asarray(v, float).copy()
-        self._history.append(v)
+        # The predictor and the Jacobian update need the motion the tip makes, not the extra
+        # motor motion that only takes up the wires' play.
+        eff = self._effective if self._effective is not None else v
+        self._effective = None
+        self._history.append(np.asarray(eff, float).copy())
         if len(self._history) > 8:
             self._history.pop(0)
         self._t += self.dt

@@ -163,7 +163,7 @@ def _thin(region: Region, d: float, forward: bool) -> list[Piece]:
     return pieces or _single_shot(region)
 
 
-def _sinusoid(region: Region, d: float, forward: bool, overlap: float) -> list[Piece]:
+def _sinusoid(region: Region, d: float, forward: bool, overlap: float, edge_offset_px: float = 0.0) -> list[Piece]:
     n_in, n_out = (region.nodes[0], region.nodes[1]) if forward else (region.nodes[1], region.nodes[0])
     span = float(np.linalg.norm(n_out - n_in))
     if span < 1e-9:
@@ -183,14 +183,16 @@ def _sinusoid(region: Region, d: float, forward: bool, overlap: float) -> list[P
 class _Sweep:
     """Shared machinery of the boundary-following patterns."""
 
-    def __init__(self, region: Region, d: float, overlap: float):
+    def __init__(self, region: Region, d: float, overlap: float, edge_offset_px: float = 0.0):
         self.region = region
         self.d = d
         self.r = d / 2
         self.spacing = (1.0 - overlap) * d
         poly = region.polygon
         self.poly = poly
-        self.inset = poly.buffer(-self.r)
+        # The outer pass runs d/2 inside the outline, or a little closer when a closed loop's
+        # tracking error would otherwise leave the outermost pixels unburnt.
+        self.inset = poly.buffer(-(self.r - edge_offset_px))
         # Moves whose every point lies in here burn no healthy pixel: laser stays on.
         self.on_zone = poly.buffer(-(self.r - _EDGE_TOL_PX))
 
@@ -288,8 +290,8 @@ class _Sweep:
         return self.region.nodes[0] if forward else self.region.nodes[1]
 
 
-def _raster(region: Region, d: float, forward: bool, overlap: float) -> list[Piece]:
-    sw = _Sweep(region, d, overlap)
+def _raster(region: Region, d: float, forward: bool, overlap: float, edge_offset_px: float = 0.0) -> list[Piece]:
+    sw = _Sweep(region, d, overlap, edge_offset_px)
     if sw.inset.is_empty or sw.inset.area < 1e-6:
         return _thin(region, d, forward)
     rings = _rings(sw.inset)
@@ -327,8 +329,8 @@ def _raster(region: Region, d: float, forward: bool, overlap: float) -> list[Pie
     return _gated(_join(sw.finish(parts, extra)), region, d)
 
 
-def _contour(region: Region, d: float, forward: bool, overlap: float) -> list[Piece]:
-    sw = _Sweep(region, d, overlap)
+def _contour(region: Region, d: float, forward: bool, overlap: float, edge_offset_px: float = 0.0) -> list[Piece]:
+    sw = _Sweep(region, d, overlap, edge_offset_px)
     if sw.inset.is_empty or sw.inset.area < 1e-6:
         return _thin(region, d, forward)
     rings: list[np.ndarray] = []
@@ -430,7 +432,7 @@ PATTERNS: tuple[str, ...] = tuple(_PATTERN_FUNCS)
 
 
 def scan_region(region: Region, pattern: str, spot_diameter_px: float, forward: bool = True,
-                overlap: float = DEFAULT_OVERLAP) -> list[Piece]:
+                overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0) -> list[Piece]:
     """Coverage path for one region.
 
     Args:
@@ -439,6 +441,8 @@ def scan_region(region: Region, pattern: str, spot_diameter_px: float, forward: 
         spot_diameter_px: laser spot diameter d in pixels.
         forward: enter near node 2k-1 and progress towards node 2k (False: the reverse).
         overlap: share of d by which neighbouring passes overlap (raster, contour).
+        edge_offset_px: how much closer than d/2 the outer pass runs to the outline
+            (raster, contour; 0 in open loop, a little more to absorb tracking error).
 
     Returns:
         Pieces alternating scan/transit, starting and ending with a scan; the
@@ -450,6 +454,8 @@ def scan_region(region: Region, pattern: str, spot_diameter_px: float, forward: 
         raise PlanningError(f"spot diameter must be a positive number of pixels, got {spot_diameter_px}")
     if not 0.0 <= overlap < 1.0:
         raise PlanningError(f"overlap must be in [0, 1), got {overlap}")
+    if not 0.0 <= edge_offset_px < spot_diameter_px / 2:
+        raise PlanningError(f"edge offset must be in [0, d/2), got {edge_offset_px}")
     if region.length_px < spot_diameter_px and region.width_px < spot_diameter_px:
         return _single_shot(region)
-    return _PATTERN_FUNCS[pattern](region, float(spot_diameter_px), forward, overlap)
+    return _PATTERN_FUNCS[pattern](region, float(spot_diameter_px), forward, overlap, float(edge_offset_px))

@@ -263,7 +263,7 @@ def _plan_from_dict(data: Any) -> Plan:
 
 def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int, int], *,
                       spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
-                      order: str = "auto", overlap: float = DEFAULT_OVERLAP) -> Plan:
+                      order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0) -> Plan:
     """Plan the laser path through already extracted regions.
 
     Args:
@@ -275,6 +275,7 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         pattern: intra-region coverage pattern, one of :data:`PATTERNS`.
         order: ordering method, one of ``auto|exact|brute|heuristic|ortools``.
         overlap: share of d by which neighbouring passes overlap.
+        edge_offset_px: how much closer than d/2 to the outline the outer pass runs.
     """
     regions = list(regions)
     if not regions:
@@ -296,7 +297,8 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
     cur = start
     for k, flip in zip(result.perm, result.flip):
         reg = regions[k]
-        pieces = scan_region(reg, pattern, spot_diameter_px, forward=not flip, overlap=overlap)
+        pieces = scan_region(reg, pattern, spot_diameter_px, forward=not flip, overlap=overlap,
+                             edge_offset_px=edge_offset_px)
         first = pieces[0].points[0]
         segments.append(Segment("transit", None, np.vstack([cur, first])))
         for p in pieces:
@@ -308,7 +310,7 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
 
 def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
               spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
-              order: str = "auto", overlap: float = DEFAULT_OVERLAP) -> Plan:
+              order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0) -> Plan:
     """Plan a laser scan of every region (paper §II-B and §II-C).
 
     Args:
@@ -317,7 +319,7 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
         labels: (H, W) label image; every connected component of a non-zero value
             is a region. None: detect the regions in ``image``.
         start: laser spot position (x, y) in pixels. None: detect the spot in ``image``.
-        spot_diameter_px, mm_per_px, pattern, order, overlap: see :func:`plan_from_regions`.
+        spot_diameter_px, mm_per_px, pattern, order, overlap, edge_offset_px: see :func:`plan_from_regions`.
 
     Raises:
         MaskError: labels empty, all foreground, or of another size than the image.
@@ -351,4 +353,4 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
             raise PlanningError("no laser spot found in the image; switch the aiming laser on or pass "
                                 "start=(x, y) (--start X,Y)")
     return plan_from_regions(regions, start, (w, h), spot_diameter_px=spot_diameter_px, mm_per_px=mm_per_px,
-                             pattern=pattern, order=order, overlap=overlap)
+                             pattern=pattern, order=order, overlap=overlap, edge_offset_px=edge_offset_px)

@@ -8,6 +8,11 @@ ground truth. The truth is used only to score the run.
 Metrics (per run):
 * path error: distance of the true spot to the desired path (the plan's whole
   polyline), every frame after start-up identification, in micrometres;
+* desired-position error (our reading of the paper's Table 1): distance of the
+  measured spot (what the paper's system could log) to the desired position at the
+  moments its law declares a waypoint reached, under its 1 px threshold, hence the
+  paper's ~86 um; the true spot is a frame further on by then. The follower has
+  no waypoints, so for it this is None and the path error is the comparable figure;
 * coverage: share of true residue pixels within d/2 of the true spot's path
   while the surgical laser was on (the spot sweeps the segment between frames);
 * collateral: healthy pixels so swept, as a share of residue area;
@@ -47,6 +52,13 @@ class SimConfig:
 
     pattern None: the paper's sinusoid for controller 'paper', 'contour' otherwise.
     jacobian: 'model' (from the robot and camera model) or 'estimated' (identified, then Broyden).
+    regions_from: 'detection' (the real pipeline, the default) or 'truth', an ablation
+        that plans on the scene's true labels to separate control errors from vision errors.
+    overlap: share of d by which neighbouring passes overlap in the plan (room for tracking error).
+    edge_offset_px: the outer pass runs this much closer than d/2 to the outline, to absorb
+        tracking error (coverage up, collateral up; see benchmarks/RESULTS.md).
+    compensate: give the follower the wires' calibrated backlash
+        and friction (the paper's law never uses them).
     """
 
     seed: int = 0
@@ -61,6 +73,10 @@ class SimConfig:
     max_time_s: float = 900.0
     arm_weight: float = 200.0
     arm_hold_gain: float = 1.0
+    regions_from: str = "detection"
+    overlap: float = 0.25
+    compensate: bool = True
+    edge_offset_px: float = 0.2
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,13 +123,20 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
     history = [plant.spot_px().copy()]
     first = scene.render(history[-1], laser="aim", rng=rng)
     pattern = config.pattern or ("sinusoid" if config.controller == "paper" else "contour")
-    plan = plan_scan(first.image, spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px,
-                     pattern=pattern)
+    plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None,
+                     spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px, pattern=pattern,
+                     overlap=config.overlap, edge_offset_px=config.edge_offset_px)
     q_rest = plant.q[:7].copy()
     jac = (lambda: plant.image_jacobian(np.concatenate([plant.q[:7], plant.motor]))) \
         if config.jacobian == "model" else None
+    # The camera's latency is a known property of the set-up, like its frame rate.
+    control = replace(config.control, latency_frames=pc.latency_frames)
+    if config.compensate and control.backlash is None:
+        # A calibrated platform knows its wires' play and friction too.
+        control = replace(control, backlash=(0.0,) * 7 + (pc.backlash_rad,) * 2,
+                          stiction=(0.0,) * 7 + (pc.stiction_rad_s,) * 2)
     steer = LaserSteering(plan, dt=dt, n_actuators=9, jacobian=jac, controller=config.controller,
-                          weights=np.r_[np.full(7, config.arm_weight), 1.0, 1.0], config=config.control)
+                          weights=np.r_[np.full(7, config.arm_weight), 1.0, 1.0], config=control)
     rows: list[dict] = []
     frames = [] if keep_frames else None
     laser = "aim"
@@ -175,13 +198,24 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
             if not (0 <= x < w and 0 <= y < h) or truth[y, x] == 0:
                 off += 1
     path = np.array([[r["true_x"], r["true_y"]] for r in rows])
+    des_err = []
+    for a, b in zip(rows, rows[1:]):
+        if a["desired_x"] is None or b["desired_x"] is None:
+            continue
+        if config.controller == "paper":
+            if (a["desired_x"], a["desired_y"]) != (b["desired_x"], b["desired_y"]) and b["measured_x"] is not None:
+                des_err.append(np.hypot(b["measured_x"] - a["desired_x"], b["measured_y"] - a["desired_y"]))
+    des_err = np.asarray(des_err)
     procedure_s = len(steer_rows) * dt
     return {
         "seed": config.seed, "controller": config.controller, "jacobian": config.jacobian,
+        "regions_from": config.regions_from,
         "pattern": plan.pattern, "regions_true": int(truth.max()), "regions_planned": len(plan.regions),
         "mean_error_um": float(err_px.mean() * um) if len(err_px) else None,
         "std_error_um": float(err_px.std() * um) if len(err_px) else None,
         "mean_error_px": float(err_px.mean()) if len(err_px) else None,
+        "desired_error_um": float(des_err.mean() * um) if len(des_err) else None,
+        "desired_error_std_um": float(des_err.std() * um) if len(des_err) else None,
         "coverage_pct": 100.0 * float((swept & region).sum()) / n_region,
         "collateral_pct": 100.0 * float((swept & ~region).sum()) / n_region,
         "surgical_frames": sum(r["laser"] == "surgical" for r in rows),

@@ -1,0 +1,124 @@
+import csv
+
+import cv2
+import numpy as np
+import pytest
+
+from lasersteer import ControlConfig, LaserSteering
+from lasersteer.control.gate import GateConfig, LaserGate
+from lasersteer.planning.plan import plan_scan
+from lasersteer.sim.endoscope import make_scene
+from lasersteer.sim.loop import TRAJECTORY_COLUMNS, SimConfig, simulate, write_run
+from lasersteer.sim.plant import PlantConfig
+
+SMALL = dict(n_regions=2, region_radius_px=(10.0, 14.0), max_time_s=120.0)
+
+
+@pytest.fixture(scope="module")
+def follow_run():
+    return simulate(SimConfig(seed=3, controller="follow", regions_from="truth", **SMALL))
+
+
+def test_follow_controller_tracks_and_covers(follow_run):
+    m = follow_run.metrics
+    assert m["completed"]
+    assert m["mean_error_um"] < 40.0
+    assert m["coverage_pct"] > 97.0
+    assert m["collateral_pct"] < 5.0
+    assert m["surgical_frames_off_region"] == 0
+    assert m["realtime_factor"] > 5.0
+
+
+def test_surgical_laser_never_on_a_transit(follow_run):
+    rows = follow_run.trajectory
+    assert any(r["laser"] == "surgical" for r in rows)
+    for r in rows:
+        if r["phase"] in ("transit", "identify", "lost", "done"):
+            assert r["laser"] != "surgical", r
+
+
+def test_paper_controller_completes_with_its_threshold():
+    m = simulate(SimConfig(seed=3, controller="paper", regions_from="truth", **SMALL)).metrics
+    assert m["completed"]
+    assert m["pattern"] == "sinusoid"
+    # errors at arrival are those the 1 px threshold lets through (paper §IV: ~86 um)
+    assert 40.0 < m["desired_error_um"] < 120.0
+    assert m["coverage_pct"] > 95.0
+
+
+def test_model_free_estimation_on_a_rotated_mirrored_camera():
+    plant = PlantConfig(camera_yaw_rad=2.2, camera_mirror=True)
+    r = simulate(SimConfig(seed=5, controller="follow", jacobian="estimated", regions_from="truth", plant=plant,
+                           **SMALL))
+    m = r.metrics
+    assert m["identification_time_s"] > 0
+    assert m["completed"]
+    assert m["mean_error_um"] < 60.0
+    assert m["coverage_pct"] > 95.0
+
+
+def test_outputs_exist_and_trajectory_has_its_columns(follow_run, tmp_path):
+    paths = write_run(follow_run, tmp_path)
+    with open(paths["trajectory"]) as fh:
+        reader = csv.DictReader(fh)
+        assert tuple(reader.fieldnames) == TRAJECTORY_COLUMNS
+        rows = list(reader)
+    assert len(rows) == len(follow_run.trajectory)
+    assert {r["laser"] for r in rows} <= {"off", "aim", "surgical"}
+    for name in ("overlay", "error", "labels"):
+        img = cv2.imread(str(paths[name]), cv2.IMREAD_UNCHANGED)
+        assert img is not None and img.size > 0 and img.std() > 0
+    assert paths["metrics"].stat().st_size > 0 and paths["plan"].stat().st_size > 0
+
+
+def test_video_is_written(tmp_path):
+    r = simulate(SimConfig(seed=4, n_regions=1, region_radius_px=(8.0, 9.0), regions_from="truth",
+                           max_time_s=20.0), keep_frames=True)
+    paths = write_run(r, tmp_path, video=True)
+    assert paths["video"].stat().st_size > 1000
+
+
+def test_laser_steering_api_drives_a_user_plant_without_a_model():
+    """A user's own 2-actuator robot, mapping unknown to lasersteer: s = s0 + A q."""
+    scene = make_scene(8, n_regions=1, radius_px=(10.0, 12.0))
+    rng = np.random.default_rng(0)
+    theta = 0.9
+    A = 300.0 * np.array([[np.cos(theta), np.sin(theta)], [np.sin(theta), -np.cos(theta)]])  # mirrored
+    s0 = np.array([300.0, 300.0])
+    q = np.zeros(2)
+    frame = scene.render(s0, rng=rng)
+    plan = plan_scan(frame.image, labels=scene.labels, start=s0)
+    # This loop shows each command's effect in the next frame: no extra camera latency.
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=None, config=ControlConfig(latency_frames=0))
+    laser = "aim"
+    for _ in range(3000):
+        frame = scene.render(s0 + A @ q, laser=laser, rng=rng)
+        cmd = steer.step(frame.image)
+        assert cmd.velocity.shape == (2,) and cmd.laser in ("off", "aim", "surgical")
+        laser = cmd.laser if cmd.laser != "off" else "aim"
+        q = q + cmd.velocity * 0.04
+        if cmd.done:
+            break
+    assert cmd.done
+    J = steer.jacobian
+    assert np.allclose(J, A, rtol=0.2, atol=30)
+
+
+def test_gate_blocks_every_unsafe_case():
+    mask = np.zeros((60, 60), np.uint8)
+    mask[20:40, 20:40] = 1
+    plan = plan_scan(labels=mask, start=(5, 5))
+    gate = LaserGate(plan.regions, 5.0, GateConfig(margin_px=0.0))
+    inside, outside = (30.0, 30.0), (10.0, 10.0)
+    assert gate.decide("surgical", 1, inside, 1.0, inside) == "surgical"
+    assert gate.decide("aim", 1, inside, 1.0, inside) == "aim"
+    assert gate.decide("surgical", 1, outside, 1.0, outside) == "aim"
+    assert gate.decide("surgical", 1, None, 1.0, inside) == "aim"
+    assert gate.decide("surgical", 1, inside, 0.0, inside) == "aim"
+    assert gate.decide("surgical", 1, inside, 1.0, (33.0, 30.0)) == "aim"
+    assert gate.decide("surgical", 1, inside, 1.0, inside, fault=True) == "aim"
+    assert gate.decide("surgical", 2, inside, 1.0, inside) == "aim"
+    assert gate.decide("surgical", 1, inside, 1.0, inside, predicted_xy=outside) == "aim"
+    assert gate.decide("surgical", 1, inside, 1.0, inside, done=True) == "off"
+    with pytest.raises(Exception):
+        LaserGate(plan.regions, 5.0, GateConfig(margin_px=3.0))

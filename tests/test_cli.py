@@ -107,7 +107,20 @@ def test_unwritable_output_folder(capsys, files):
                              "--out", str(blocker / "sub" / "p.json")], "cannot write")
 
 
-def test_demo_writes_its_files(tmp_path):
-    assert main(["demo", "--out", str(tmp_path / "d")]) == 0
-    for name in ("plan.json", "plan.png", "image.png", "labels.png"):
+def test_demo_runs_a_procedure_and_writes_its_files(tmp_path):
+    assert main(["demo", "--out", str(tmp_path / "d"), "--regions", "2"]) == 0
+    for name in ("metrics.json", "trajectory.csv", "plan.json", "labels.png", "overlay.png", "error.png"):
         assert (tmp_path / "d" / name).stat().st_size > 0
+    metrics = json.loads((tmp_path / "d" / "metrics.json").read_text())
+    assert metrics["completed"] and metrics["controller"] == "follow"
+
+
+def test_simulate_and_bench_commands(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path / "s"), "--regions", "1", "--controller", "paper",
+                 "--regions-from", "truth"]) == 0
+    assert json.loads((tmp_path / "s" / "metrics.json").read_text())["pattern"] == "sinusoid"
+    assert main(["bench", "--trials", "1", "--regions-from", "truth", "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "Table 1" in out and "paper" in out and "follow" in out
+    assert (tmp_path / "b" / "bench.md").stat().st_size > 0
+    _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "x"), "--controller", "pid"], "unknown controller")

@@ -9,6 +9,7 @@ that region's id.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -178,6 +179,13 @@ def _need(d: dict, key: str, where: str):
     return d[key]
 
 
+def _need_list(data: dict, key: str) -> list:
+    value = _need(data, key, "the plan")
+    if not isinstance(value, list):
+        raise PlanFormatError(f"plan field {key} must be a list")
+    return value
+
+
 def _num(v, what: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise PlanFormatError(f"plan field {what} must be a finite number, got {v!r}")
@@ -211,10 +219,7 @@ def _plan_from_dict(data: Any) -> Plan:
         raise PlanFormatError("plan field image_size must be [width, height]")
     w, h = (int(_num(v, "image_size")) for v in size)
     regions = []
-    raw_regions = _need(data, "regions", "the plan")
-    if not isinstance(raw_regions, list):
-        raise PlanFormatError("plan field regions must be a list")
-    for i, rd in enumerate(raw_regions):
+    for i, rd in enumerate(_need_list(data, "regions")):
         where = f"regions[{i}]"
         rid = int(_num(_need(rd, "id", where), f"{where}.id"))
         contour = _arr(_need(rd, "contour", where), f"{where}.contour")
@@ -227,17 +232,12 @@ def _plan_from_dict(data: Any) -> Plan:
             raise PlanFormatError(f"plan field {where}.nodes must map '{n1}' and '{n2}' to points")
         pts = np.vstack([_arr(nodes[n1], f"{where}.nodes"), _arr(nodes[n2], f"{where}.nodes")])
         # The file's node points are authoritative (another tool may have written them).
-        reg = Region(reg.id, reg.contour, reg.holes, reg.area_px, reg.centroid, reg.covariance, reg.axes, pts,
-                     reg.length_px, reg.width_px, reg.polygon)
-        regions.append(reg)
+        regions.append(dataclasses.replace(reg, nodes=pts))
     order = _need(data, "order", "the plan")
     if not isinstance(order, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in order):
         raise PlanFormatError("plan field order must be a list of node numbers")
     segments = []
-    raw_segments = _need(data, "segments", "the plan")
-    if not isinstance(raw_segments, list):
-        raise PlanFormatError("plan field segments must be a list")
-    for i, sd in enumerate(raw_segments):
+    for i, sd in enumerate(_need_list(data, "segments")):
         where = f"segments[{i}]"
         kind = _need(sd, "kind", where)
         if kind not in ("transit", "scan"):

@@ -128,6 +128,7 @@ class Plant:
         return T
 
     def _tip_ray(self, q: np.ndarray, T: np.ndarray | None = None):
+        """Tip position (mm, world) and the laser's unit direction."""
         T = self._flange(q) if T is None else T
         R, o = T[:3, :3], T[:3, 3]
         p_local, t_local = _tool_tip(q[7:9], self.config.bend_length_mm)
@@ -143,17 +144,47 @@ class Plant:
     def spot_px(self, q: np.ndarray | None = None) -> np.ndarray:
         """True spot position (x, y) in pixels for joint vector ``q`` (default: the current state)."""
         q = self.q if q is None else q
-        p = self._hit(*self._tip_ray(q))
+        return self._spot_from(self._flange(q), q[7:9])
+
+    def _spot_from(self, T: np.ndarray, u: np.ndarray) -> np.ndarray:
+        R, o = T[:3, :3], T[:3, 3]
+        p_local, t_local = _tool_tip(u, self.config.bend_length_mm)
+        p_local = p_local + np.array([0.0, 0.0, self.config.shaft_mm])
+        p = self._hit(o + R @ p_local, R @ t_local)
         return self._centre_px + self._cam @ (p[:2] - self._origin_mm)
 
     def image_jacobian(self, q: np.ndarray | None = None, eps: float = 1e-5) -> np.ndarray:
-        """d(spot_px)/dq, (2, 9), by central differences of the model (what a calibrated user has)."""
+        """d(spot_px)/dq, (2, 9): what a calibrated user's model gives.
+
+        Arm columns chain the Panda's geometric Jacobian (roboticstoolbox ``jacob0``)
+        with the spot's sensitivity to a flange twist; tool columns differentiate the
+        tool model. One forward-kinematics call per evaluation.
+        """
         q = self.q if q is None else np.asarray(q, float)
+        T = self._flange(q)
+        u = q[7:9]
+        D = np.zeros((2, 6))  # spot per world-frame flange twist (v in mm, w in rad)
+        for i in range(6):
+            Tp, Tm = T.copy(), T.copy()
+            if i < 3:
+                Tp[i, 3] += eps
+                Tm[i, 3] -= eps
+            else:
+                w = np.zeros(3)
+                w[i - 3] = eps
+                K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+                Tp[:3, :3] = (np.eye(3) + K) @ T[:3, :3]
+                Tm[:3, :3] = (np.eye(3) - K) @ T[:3, :3]
+                # Rotation about the flange origin: the origin itself does not move.
+            D[:, i] = (self._spot_from(Tp, u) - self._spot_from(Tm, u)) / (2 * eps)
+        J0 = np.array(self.robot.jacob0(q[:7]))
+        J0[:3] *= 1000.0  # m/rad -> mm/rad
         J = np.zeros((2, 9))
-        for i in range(9):
-            dq = np.zeros(9)
-            dq[i] = eps
-            J[:, i] = (self.spot_px(q + dq) - self.spot_px(q - dq)) / (2 * eps)
+        J[:, :7] = D @ J0
+        for i in range(2):
+            du = np.zeros(2)
+            du[i] = eps
+            J[:, 7 + i] = (self._spot_from(T, u + du) - self._spot_from(T, u - du)) / (2 * eps)
         return J
 
     # -- dynamics --------------------------------------------------------------------------

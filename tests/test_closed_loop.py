@@ -122,3 +122,10 @@ def test_gate_blocks_every_unsafe_case():
     assert gate.decide("surgical", 1, inside, 1.0, inside, done=True) == "off"
     with pytest.raises(Exception):
         LaserGate(plan.regions, 5.0, GateConfig(margin_px=3.0))
+
+
+def test_curved_surface_with_an_estimated_jacobian():
+    plant = PlantConfig(surface_curvature_per_mm=1 / 200)
+    m = simulate(SimConfig(seed=6, jacobian="estimated", regions_from="truth", plant=plant, **SMALL)).metrics
+    assert m["completed"]
+    assert m["mean_error_um"] < 60.0 and m["coverage_pct"] > 95.0

@@ -125,7 +125,7 @@ def _metrics_table(rows: list[dict], title: str) -> Table:
     return t
 
 
-def _sim_config(seed, regions, controller, jacobian, regions_from):
+def _sim_config(seed, regions, controller, jacobian, regions_from, curvature: float = 0.0):
     from .control.servo import CONTROLLERS
     from .sim.loop import SimConfig
 
@@ -137,8 +137,12 @@ def _sim_config(seed, regions, controller, jacobian, regions_from):
         raise InputError(f"--regions-from must be 'detection' or 'truth', got {regions_from!r}")
     if not 1 <= regions <= 12:
         raise InputError(f"--regions must be between 1 and 12, got {regions}")
+    if not 0.0 <= curvature <= 0.02:
+        raise InputError(f"--surface-curvature must be in [0, 0.02] 1/mm (0: a plane), got {curvature}")
+    from .sim.plant import PlantConfig
+
     return SimConfig(seed=seed, n_regions=regions, controller=controller, jacobian=jacobian,
-                     regions_from=regions_from)
+                     regions_from=regions_from, plant=PlantConfig(surface_curvature_per_mm=curvature))
 
 
 @app.command()
@@ -150,12 +154,14 @@ def simulate(
     jacobian: str = typer.Option("model", "--jacobian", help="model (calibrated) | estimated (model-free)."),
     regions_from: str = typer.Option("detection", "--regions-from",
                                      help="detection (real pipeline) | truth (ablation: perfect vision)."),
+    curvature: float = typer.Option(0.0, "--surface-curvature",
+                                    help="Tissue bowl curvature, 1/mm (0: a plane; 0.005 is gentle)."),
     video: bool = typer.Option(False, "--video", help="Also write video.mp4 of the run."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
     from .sim.loop import write_run
 
-    config = _sim_config(seed, regions, controller, jacobian, regions_from)
+    config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature)
     result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video)
     paths = write_run(result, out, video=video)
     console.print(_metrics_table([result.metrics], f"seed {seed}: {controller} controller, {jacobian} Jacobian"))

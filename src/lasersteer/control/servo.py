@@ -64,7 +64,7 @@ class ControlConfig:
     follow_max_lag_px: float = 0.8
     follow_dwell_frames: int = 2
     gate_window_px: float = 6.0
-    lost_coast_frames: int = 12
+    lost_coast_frames: int = 75
     reidentify_px: float = 25.0
     backlash_share: float = 0.7
     latency_frames: int = 1

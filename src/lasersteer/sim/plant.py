@@ -6,11 +6,11 @@ carries. Joint vector ``q`` (9): the Panda's 7 joints (rad, kinematics from
 roboticstoolbox-python's Panda model) and the tool's two bending angles
 ``u = theta (cos phi, sin phi)`` (rad) of a constant-curvature section.
 
-The spot is where the tip's ray meets the tissue plane; the camera maps the
-plane to pixels at ``mm_per_px`` (a pinhole whose axis is normal to the plane
-is exactly such an affine map), with a rotation about the optical axis and an
-optional mirror, so that a controller that is not told the mapping must
-identify it.
+The spot is where the tip's ray meets the tissue surface: a plane, or a gently
+curved bowl (``surface_curvature_per_mm``). The camera is a pinhole above the
+surface looking straight down, at ``mm_per_px`` on the plane through the
+start point, with a rotation about its optical axis and an optional mirror, so
+that a controller that is not told the mapping must identify it.
 
 Actuation faults (§IV-B: small motions of the distal part are limited by the
 friction of wires driven from 1 m away): each bending wire has backlash (lost
@@ -43,6 +43,8 @@ class PlantConfig:
         standoff_mm: tip-to-tissue distance along the straight tool.
         bend_limit_rad: |u| limit of each bending angle.
         camera_yaw_rad, camera_mirror: image rotation about the optical axis, mirror.
+        surface_curvature_per_mm: curvature of the tissue bowl (0: a plane; 1/200 is gentle).
+        camera_height_mm: the pinhole's height above the start point.
         backlash_rad: lost motion of each wire on reversal (full play).
         stiction_rad_s: wire rate lost to friction (Coulomb on rate).
         latency_frames: the image shows the spot as it was this many frames ago.
@@ -64,6 +66,8 @@ class PlantConfig:
     latency_frames: int = 1
     noise_sigma: float = 2.0
     substeps: int = 4
+    surface_curvature_per_mm: float = 0.0
+    camera_height_mm: float = 150.0
 
     @property
     def dt_s(self) -> float:
@@ -135,11 +139,37 @@ class Plant:
         p_local = p_local + np.array([0.0, 0.0, self.config.shaft_mm])
         return o + R @ p_local, R @ t_local
 
+    def _surface_z(self, xy: np.ndarray) -> float:
+        k = self.config.surface_curvature_per_mm
+        if not k or not hasattr(self, "_origin_mm"):
+            return self.plane_z_mm
+        d = xy - self._origin_mm
+        return self.plane_z_mm + 0.5 * k * float(d @ d)
+
     def _hit(self, tip: np.ndarray, direction: np.ndarray) -> np.ndarray:
         if direction[2] > -1e-6:
             return np.array([np.nan, np.nan, np.nan])
         lam = (self.plane_z_mm - tip[2]) / direction[2]
+        if self.config.surface_curvature_per_mm and hasattr(self, "_origin_mm"):
+            # Newton on g(lam) = z(lam) - surface(x(lam), y(lam)), from the plane's solution.
+            k = self.config.surface_curvature_per_mm
+            for _ in range(6):
+                p = tip + lam * direction
+                d = p[:2] - self._origin_mm
+                g = p[2] - self._surface_z(p[:2])
+                dg = direction[2] - k * float(d @ direction[:2])
+                if abs(dg) < 1e-12:
+                    break
+                step = g / dg
+                lam -= step
+                if abs(step) < 1e-9:
+                    break
         return tip + lam * direction
+
+    def _project(self, p: np.ndarray) -> np.ndarray:
+        depth = self.plane_z_mm + self.config.camera_height_mm - p[2]
+        scale = self.config.camera_height_mm / depth
+        return self._centre_px + self._cam @ ((p[:2] - self._origin_mm) * scale)
 
     def spot_px(self, q: np.ndarray | None = None) -> np.ndarray:
         """True spot position (x, y) in pixels for joint vector ``q`` (default: the current state)."""
@@ -150,8 +180,7 @@ class Plant:
         R, o = T[:3, :3], T[:3, 3]
         p_local, t_local = _tool_tip(u, self.config.bend_length_mm)
         p_local = p_local + np.array([0.0, 0.0, self.config.shaft_mm])
-        p = self._hit(o + R @ p_local, R @ t_local)
-        return self._centre_px + self._cam @ (p[:2] - self._origin_mm)
+        return self._project(self._hit(o + R @ p_local, R @ t_local))
 
     def image_jacobian(self, q: np.ndarray | None = None, eps: float = 1e-5) -> np.ndarray:
         """d(spot_px)/dq, (2, 9): what a calibrated user's model gives.

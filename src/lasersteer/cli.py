@@ -20,7 +20,8 @@ from .planning.patterns import PATTERNS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Automatic laser steering for middle ear surgery (after So, Szewczyk & Tamadazte).")
-console = Console()
+# Piped output (CI logs, files) gets wide tables rather than 80-column truncation.
+console = Console(width=None if sys.stdout.isatty() else 200)
 
 
 def _parse_xy(text: str | None, what: str):

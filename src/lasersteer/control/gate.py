@@ -6,7 +6,9 @@ was detected in this frame with enough confidence, the measured spot lies in
 the region being treated (its pixel polygon grown by ``margin_px``, at most
 d/2; a negative margin shrinks it, a safety band for the image's latency and
 the wires' backlash), it is within ``max_error_px`` of the desired path
-(the controller passes the closest path point), and no fault is active. Otherwise the aiming laser stays on (the spot
+(the controller passes the closest path point), it moved at most
+``max_step_px`` since the last frame (a jumping spot, a wire's backlash letting
+go, is not where the latency-delayed image says), and no fault is active. Otherwise the aiming laser stays on (the spot
 must stay visible to be found again), or everything is off when done.
 """
 
@@ -31,6 +33,7 @@ class GateConfig:
     margin_px: float = -0.5
     max_error_px: float = 1.0
     min_confidence: float = 0.08
+    max_step_px: float = 1.5
 
 
 class LaserGate:
@@ -54,17 +57,20 @@ class LaserGate:
         return bool(np.isfinite(x) and np.isfinite(y) and shapely.contains_xy(self._allowed[region_id], x, y))
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
-               fault: bool = False, done: bool = False, predicted_xy=None) -> str:
+               fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None) -> str:
         """The laser state for this frame.
 
         ``predicted_xy``, when given, is where the spot is expected to be now (the image
-        is a frame or more old): it must lie in the region too.
+        is a frame or more old): it must lie in the region too. ``step_px`` is the
+        measured spot's displacement since the previous frame, if known.
         """
         if done:
             return "off"
         if requested != "surgical" or fault or measured_xy is None:
             return "aim"
         if confidence < self.config.min_confidence:
+            return "aim"
+        if step_px is not None and step_px > self.config.max_step_px:
             return "aim"
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:

@@ -211,6 +211,7 @@ class LaserSteering:
         self._effective: np.ndarray | None = None
         self._lost = 0
         self._dead_reckoned: np.ndarray | None = None
+        self._prev_meas: np.ndarray | None = None
         self._wp = 0
         self.done = False
 
@@ -248,6 +249,7 @@ class LaserSteering:
             # only, so that the spot comes out of the glint; then hold still and wait.
             self._lost += 1
             self._integral[:] = 0
+            self._prev_meas = None
             if self._dead_reckoned is None or self._lost > self.config.lost_coast_frames:
                 return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
             self._dead_reckoned = self._dead_reckoned + self._predicted_motion(J, 1)
@@ -275,8 +277,10 @@ class LaserSteering:
         on_path, j = self.path.nearest(meas, s_ref - self.config.gate_window_px, s_ref + 0.5)
         if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
             on_scan = on_scan and bool(self.path.scan[j])
+        step = None if self._prev_meas is None else float(np.hypot(*(meas - self._prev_meas)))
+        self._prev_meas = meas
         laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, on_path,
-                                 done=self.done, predicted_xy=tuple(pred + J @ v * self.dt))
+                                 done=self.done, predicted_xy=tuple(pred + J @ v * self.dt), step_px=step)
         return self._emit(v, "done" if self.done else ("scan" if on_scan else "transit"), meas, desired, region, laser)
 
     # -- controllers -----------------------------------------------------------------------

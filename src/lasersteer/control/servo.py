@@ -72,7 +72,7 @@ class ControlConfig:
     id_start_step: float = 5e-4
     id_target_px: float = 4.0
     id_max_step: float = 0.05
-    broyden_gain: float = 0.3
+    broyden_gain: float = 0.02
     max_rate: float = 1.0
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
@@ -401,10 +401,16 @@ class LaserSteering:
         if len(self._history) <= k:
             return
         dq = self._history[-1 - k] * self.dt
+        # Only the actuators that really moved are learnt from: a stiff arm joint nudged by the
+        # null-space task would otherwise soak up the wires' backlash as a wrong column.
+        moved = np.abs(dq) >= 0.3 * np.abs(dq).max() if np.abs(dq).max() > 0 else np.zeros(self.n, bool)
+        dq = np.where(moved, dq, 0.0)
         nq = float(dq @ dq)
-        if nq < 1e-12 or np.hypot(*ds) > 20:
+        pred = self._J @ dq
+        # Steps lost in the noise, or jumps (a glint, a re-detection), teach nothing.
+        if nq < 1e-12 or np.hypot(*pred) < 0.5 or np.hypot(*ds) > 20:
             return
-        self._J = self._J + self.config.broyden_gain * np.outer(ds - self._J @ dq, dq) / nq
+        self._J = self._J + self.config.broyden_gain * np.outer(ds - pred, dq) / nq
 
     def _emit(self, v, phase, meas, desired, region, laser) -> Command:
         v = np.asarray(v, float).copy()
@@ -422,10 +428,13 @@ class LaserSteering:
 
 @dataclass
 class _Identification:
-    """Start-up identification: move each actuator alone, back and forth, and watch the spot.
+    """Start-up identification: move each actuator alone and watch the spot.
 
-    The step size grows until the spot moves ``id_target_px``; each column of J is the
-    mean displacement of the forward and backward steps over the step size.
+    Per actuator: a step forward that only takes up any play, a measured step
+    forward, a step back that takes up the play the other way, a measured step
+    back; the column of J is the mean measured displacement over the step size.
+    The step grows until the spot moves ``id_target_px``, so the same schedule
+    works for a stiff arm joint and for a wire-driven bend.
     """
 
     n: int
@@ -438,33 +447,28 @@ class _Identification:
         self.J = np.zeros((2, self.n))
         self._i = 0
         self._step = np.full(self.n, self.config.id_start_step)
-        self._plan = self._schedule()
+        wait = ["wait"] * (self.config.latency_frames + 1)
+        self._plan = (["move+"] + wait + ["mark"] + ["move+"] + wait + ["read+"] +
+                      ["move-"] + wait + ["mark"] + ["move-"] + wait + ["read-"])
+        self._phase = 0
         self._ref = None
-        self._disp = []
-
-    def _schedule(self):
-        # One frame moving, then latency + 1 frames still before reading the result.
-        wait = self.config.latency_frames + 1
-        return ["move+"] + ["wait"] * wait + ["read+", "move-"] + ["wait"] * wait + ["read-"]
+        self._disp: list[np.ndarray] = []
 
     def step(self, meas) -> np.ndarray:
         v = np.zeros(self.n)
         if meas is None:
             return v  # wait for the spot
-        if self._ref is None:
-            self._ref = meas.copy()
-            self._phase = 0
         action = self._plan[self._phase]
         if action == "move+":
             v[self._i] = self._step[self._i]
         elif action == "move-":
             v[self._i] = -self._step[self._i]
+        elif action == "mark":
+            self._ref = meas.copy()
         elif action == "read+":
             self._disp = [meas - self._ref]
-            self._ref = meas.copy()
         elif action == "read-":
-            back = self._ref - meas
-            d = 0.5 * (self._disp[0] + back)
+            d = 0.5 * (self._disp[0] + (self._ref - meas))
             if np.hypot(*d) < self.config.id_target_px and self._step[self._i] < self.config.id_max_step:
                 self._step[self._i] = min(self.config.id_max_step, self._step[self._i] * 3)
             else:
@@ -472,7 +476,6 @@ class _Identification:
                 self._i += 1
                 if self._i >= self.n:
                     self.finished = True
-            self._ref = meas.copy()
             self._phase = -1
         self._phase += 1
         return v / self.dt  # the step is made within one frame

@@ -73,7 +73,10 @@ def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray
 
 
 def error_figure(result, path):
-    """Error norm vs control iteration (the paper's Fig. 6), written atomically as PNG."""
+    """Path-following error vs time (the paper's Fig. 6), written atomically as PNG.
+
+    The error is the distance of the spot to the desired path, as in the run's metrics.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,22 +84,36 @@ def error_figure(result, path):
 
     from .io import atomic_write
 
-    rows = [r for r in result.trajectory if r["phase"] in ("transit", "scan") and r["desired_x"] is not None]
+    from scipy.spatial import cKDTree
+
+    from .geometry import resample_polyline
+
+    rows = [r for r in result.trajectory if r["phase"] in ("transit", "scan", "lost")]
     um = result.plan.mm_per_px * 1000.0
+    tree = cKDTree(resample_polyline(result.plan.path, 0.1))
     t = np.array([r["t_s"] for r in rows])
-    e_meas = np.array([np.hypot(r["measured_x"] - r["desired_x"], r["measured_y"] - r["desired_y"])
-                       if r["measured_x"] is not None else np.nan for r in rows]) * um
-    e_true = np.array([np.hypot(r["true_x"] - r["desired_x"], r["true_y"] - r["desired_y"]) for r in rows]) * um
+    true_err = tree.query(np.array([[r["true_x"], r["true_y"]] for r in rows]).reshape(-1, 2))[0] * um
+    meas = np.array([[np.nan, np.nan] if r["measured_x"] is None else [r["measured_x"], r["measured_y"]]
+                     for r in rows]).reshape(-1, 2)
+    ok = ~np.isnan(meas[:, 0])
+    meas_err = np.full(len(rows), np.nan)
+    if ok.any():
+        meas_err[ok] = tree.query(meas[ok])[0] * um
+    scan = np.array([r["laser"] == "surgical" for r in rows])
     fig, ax = plt.subplots(figsize=(8, 3.2), dpi=120)
-    ax.plot(t, e_true, lw=0.7, color="tab:green", label="true spot to reference")
-    ax.plot(t, e_meas, lw=0.5, color="tab:purple", alpha=0.6, label="measured spot to reference")
+    ax.plot(t, true_err, lw=0.6, color="tab:green", label="true spot to desired path")
+    ax.plot(t, meas_err, lw=0.4, color="tab:purple", alpha=0.5, label="measured spot to desired path")
+    if scan.any():
+        ax.fill_between(t, 0, 1, where=scan, transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.08,
+                        lw=0, label="surgical laser on")
     ax.axhline(um, color="k", lw=0.6, ls="--", label="1 px (paper's threshold)")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("error norm (µm)")
     m = result.metrics
     ax.set_title(f"{m['controller']} / {m['jacobian']} Jacobian: mean path error {m['mean_error_um']:.1f} µm")
     ax.legend(loc="upper right", fontsize=7)
-    ax.set_ylim(0, max(3 * um, float(np.nanpercentile(e_true, 99)) * 1.1 if len(e_true) else 3 * um))
+    top = float(np.nanpercentile(true_err, 99.5)) * 1.2 if len(true_err) else 3 * um
+    ax.set_ylim(0, max(1.5 * um, top))
     fig.tight_layout()
     buf = __import__("io").BytesIO()
     fig.savefig(buf, format="png")

@@ -176,7 +176,15 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
         if (wv[inner].mean() - wv[ring].mean() < config.min_ring_whiteness or
                 vv[inner].mean() < config.min_ring_brightness * vv[ring].mean()):
             keep[i] = False
-    return _half_contrast_edges(keep[lab], (g + b) / (2 * r + 0.02), valid, config)
+    refined = _half_contrast_edges(keep[lab], (g + b) / (2 * r + 0.02), valid, config)
+    # The outline moved: what is left must still be a residue, not the glint (and its halo,
+    # which the detector masked out with a margin) beside it.
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(refined.astype(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA].astype(float)
+    glint_share = np.bincount(lab.ravel(), weights=near_glint.ravel(), minlength=n) / np.maximum(area, 1)
+    keep = (area >= config.min_area_px) & (glint_share <= config.max_glint_share)
+    keep[0] = False
+    return keep[lab]
 
 
 def _half_contrast_edges(mask: np.ndarray, whiteness_raw: np.ndarray, valid: np.ndarray,

@@ -211,7 +211,6 @@ class LaserSteering:
         self._effective: np.ndarray | None = None
         self._lost = 0
         self._dead_reckoned: np.ndarray | None = None
-        self._prev_meas: np.ndarray | None = None
         self._wp = 0
         self.done = False
 
@@ -236,8 +235,9 @@ class LaserSteering:
             if self._id.finished:
                 self._J = self._id.J
             return self._emit(v, "identify", meas, None, None, "aim")
-        if self.estimating and meas is not None and self._last_meas is not None:
-            self._broyden(meas - self._last_meas)
+        moved = None if meas is None or self._last_meas is None else meas - self._last_meas
+        if self.estimating and moved is not None:
+            self._broyden(moved)
         self._last_meas = meas
         if meas is not None:
             self._last_valid = meas
@@ -249,7 +249,6 @@ class LaserSteering:
             # only, so that the spot comes out of the glint; then hold still and wait.
             self._lost += 1
             self._integral[:] = 0
-            self._prev_meas = None
             if self._dead_reckoned is None or self._lost > self.config.lost_coast_frames:
                 return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
             self._dead_reckoned = self._dead_reckoned + self._predicted_motion(J, 1)
@@ -277,10 +276,9 @@ class LaserSteering:
         on_path, j = self.path.nearest(meas, s_ref - self.config.gate_window_px, s_ref + 0.5)
         if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
             on_scan = on_scan and bool(self.path.scan[j])
-        step = None if self._prev_meas is None else float(np.hypot(*(meas - self._prev_meas)))
-        self._prev_meas = meas
         laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, on_path,
-                                 done=self.done, predicted_xy=tuple(pred + J @ v * self.dt), step_px=step)
+                                 done=self.done, predicted_xy=tuple(pred + J @ v * self.dt),
+                                 step_px=None if moved is None else float(np.hypot(*moved)))
         return self._emit(v, "done" if self.done else ("scan" if on_scan else "transit"), meas, desired, region, laser)
 
     # -- controllers -----------------------------------------------------------------------

@@ -34,7 +34,6 @@ from typing import Callable
 
 import numpy as np
 import shapely
-from shapely.ops import polylabel
 from shapely import affinity
 from shapely.geometry import LineString, Point
 

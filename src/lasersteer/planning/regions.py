@@ -21,7 +21,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Point, Polygon
+from shapely.geometry import LineString
 
 from ..errors import MaskError
 

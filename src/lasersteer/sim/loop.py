@@ -25,9 +25,8 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 

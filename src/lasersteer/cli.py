@@ -34,36 +34,6 @@ def _parse_xy(text: str | None, what: str):
     return x, y
 
 
-def plan_table(plan, labels: np.ndarray) -> Table:
-    """Per-region coverage table of a plan against its label mask."""
-    from .metrics import coverage_stats
-
-    t = Table(title=f"plan: pattern {plan.pattern}, order {plan.order_method}")
-    for col in ("region", "area px", "coverage %", "collateral %", "scan length / (area/d)"):
-        t.add_column(col, justify="right")
-    region_masks = _region_masks(plan, labels)
-    for r in plan.regions:
-        scans = [s.points for s in plan.segments if s.kind == "scan" and s.region == r.id]
-        st = coverage_stats(region_masks[r.id], scans, plan.spot_diameter_px, healthy_mask=labels == 0)
-        t.add_row(str(r.id), f"{r.area_px:.0f}", f"{100 * st.coverage:.2f}", f"{100 * st.collateral:.2f}",
-                  f"{st.length_ratio:.2f}")
-    return t
-
-
-def _region_masks(plan, labels: np.ndarray) -> dict[int, np.ndarray]:
-    import cv2
-
-    out = {}
-    for r in plan.regions:
-        m = np.zeros(labels.shape[:2], np.uint8)
-        cv2.fillPoly(m, [np.round(r.contour).astype(np.int32)], 1)
-        for hole in r.holes:
-            cv2.fillPoly(m, [np.round(hole).astype(np.int32)], 0)
-        cv2.polylines(m, [np.round(r.contour).astype(np.int32)], True, 1)
-        out[r.id] = (m > 0) & (labels != 0)
-    return out
-
-
 @app.command()
 def plan(
     image: Path = typer.Argument(..., help="Endoscope frame (PNG/JPEG, colour)."),

@@ -84,21 +84,18 @@ def error_figure(result, path):
 
     from .io import atomic_write
 
-    from scipy.spatial import cKDTree
+    from .geometry import distance_to_path
+    from .sim.loop import steering_rows
 
-    from .geometry import resample_polyline
-
-    rows = [r for r in result.trajectory if r["phase"] in ("transit", "scan", "lost")]
+    rows = steering_rows(result.trajectory)
     um = result.plan.mm_per_px * 1000.0
-    tree = cKDTree(resample_polyline(result.plan.path, 0.1))
     t = np.array([r["t_s"] for r in rows])
-    true_err = tree.query(np.array([[r["true_x"], r["true_y"]] for r in rows]).reshape(-1, 2))[0] * um
+    true_err = distance_to_path(result.plan.path, [[r["true_x"], r["true_y"]] for r in rows]) * um
     meas = np.array([[np.nan, np.nan] if r["measured_x"] is None else [r["measured_x"], r["measured_y"]]
                      for r in rows]).reshape(-1, 2)
     ok = ~np.isnan(meas[:, 0])
     meas_err = np.full(len(rows), np.nan)
-    if ok.any():
-        meas_err[ok] = tree.query(meas[ok])[0] * um
+    meas_err[ok] = distance_to_path(result.plan.path, meas[ok]) * um
     scan = np.array([r["laser"] == "surgical" for r in rows])
     fig, ax = plt.subplots(figsize=(8, 3.2), dpi=120)
     ax.plot(t, true_err, lw=0.6, color="tab:green", label="true spot to desired path")

@@ -11,7 +11,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["polyline_length", "resample_polyline", "swept_mask", "point_segment_distance"]
+__all__ = ["polyline_length", "resample_polyline", "swept_mask", "point_segment_distance", "distance_to_path"]
 
 
 def polyline_length(points: np.ndarray) -> float:
@@ -74,3 +74,11 @@ def point_segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> 
     t = np.clip(((p - a) * ab).sum(-1) / denom, 0.0, 1.0)
     proj = a + t[..., None] * ab
     return np.hypot(*(p - proj).transpose(2, 0, 1))
+
+
+def distance_to_path(path: np.ndarray, points: np.ndarray, step_px: float = 0.1) -> np.ndarray:
+    """Distance (px) of each of the (N, 2) ``points`` to the polyline ``path`` (exact to ~step_px^2)."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    if len(pts) == 0:
+        return np.zeros(0)
+    return cKDTree(resample_polyline(path, step_px)).query(pts)[0]

@@ -130,8 +130,7 @@ class _Path:
         k = 5
         self.kappa = np.convolve(kappa, np.ones(k) / k, mode="same")
         # Single-point scans (one shot) have no length: the follower dwells on them.
-        self.shot = np.concatenate(shot)
-        self.shot_s = self.s[self.shot]
+        self.shot_s = self.s[np.concatenate(shot)]
 
     def nearest(self, xy: np.ndarray, s_lo: float, s_hi: float) -> tuple[np.ndarray, int]:
         """Closest path sample to ``xy`` with arc length in [s_lo, s_hi]: (point, index)."""

@@ -31,10 +31,9 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..control.servo import ControlConfig, LaserSteering
-from ..geometry import polyline_length, resample_polyline, swept_mask
+from ..geometry import distance_to_path, polyline_length, swept_mask
 from ..planning.plan import Plan, plan_scan
 from .endoscope import make_scene
 from .plant import Plant, PlantConfig
@@ -176,14 +175,16 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
     return RunResult(config, plan, rows, metrics, truth, first.image, frames)
 
 
+def steering_rows(rows: list[dict]) -> list[dict]:
+    """The frames in which the spot was being steered along the plan (not identification, not done)."""
+    return [r for r in rows if r["phase"] in ("transit", "scan", "lost")]
+
+
 def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s: float, completed: bool) -> dict:
     pc = config.plant
     dt = pc.dt_s
-    dense = resample_polyline(plan.path, 0.1)
-    tree = cKDTree(dense)
-    steer_rows = [r for r in rows if r["phase"] in ("transit", "scan", "lost")]
-    pts = np.array([[r["true_x"], r["true_y"]] for r in steer_rows]) if steer_rows else np.zeros((0, 2))
-    err_px = tree.query(pts)[0] if len(pts) else np.zeros(0)
+    steer_rows = steering_rows(rows)
+    err_px = distance_to_path(plan.path, [[r["true_x"], r["true_y"]] for r in steer_rows])
     um = pc.mm_per_px * 1000.0
     burned = _burned(rows)
     swept = swept_mask(truth.shape, burned, config.spot_diameter_px / 2)
@@ -198,11 +199,11 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
                 off += 1
     path = np.array([[r["true_x"], r["true_y"]] for r in rows])
     des_err = []
-    for a, b in zip(rows, rows[1:]):
-        if a["desired_x"] is None or b["desired_x"] is None:
-            continue
-        if config.controller == "paper":
-            if (a["desired_x"], a["desired_y"]) != (b["desired_x"], b["desired_y"]) and b["measured_x"] is not None:
+    if config.controller == "paper":
+        for a, b in zip(rows, rows[1:]):
+            if a["desired_x"] is None or b["desired_x"] is None or b["measured_x"] is None:
+                continue
+            if (a["desired_x"], a["desired_y"]) != (b["desired_x"], b["desired_y"]):
                 des_err.append(np.hypot(b["measured_x"] - a["desired_x"], b["measured_y"] - a["desired_y"]))
     des_err = np.asarray(des_err)
     procedure_s = len(steer_rows) * dt

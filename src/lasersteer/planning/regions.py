@@ -15,6 +15,7 @@ points right (``u_x > 0``), or down when the axis is vertical.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -25,7 +26,7 @@ from shapely.geometry import LineString
 
 from ..errors import MaskError
 
-__all__ = ["Region", "regions_from_labels", "region_from_contour"]
+__all__ = ["Region", "regions_from_labels", "region_from_contour", "rasterise_region"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,9 +72,8 @@ class Region:
     def polygon(self):
         """The region as a shapely geometry whose edges are the pixels' edges.
 
-        The contour runs through boundary pixel centres; growing it by half a
-        pixel gives the outline of the pixels themselves, so that the polygon's
-        area matches the pixel count and 'inside the polygon' means 'on a region pixel'.
+        The union of the region's pixel squares (see :func:`_pixel_polygon`): its area
+        is the pixel count and 'strictly inside' means 'on a region pixel'.
         """
         if self._polygon is not None:
             return self._polygon
@@ -89,8 +89,26 @@ class Region:
 
     def with_id(self, new_id: int) -> "Region":
         """The same region under another number."""
-        return Region(new_id, self.contour, self.holes, self.area_px, self.centroid, self.covariance,
-                      self.axes, self.nodes, self.length_px, self.width_px, self._polygon)
+        return dataclasses.replace(self, id=new_id)
+
+
+def rasterise_region(contour: np.ndarray, holes, shape_hw, offset_xy=(0, 0)) -> np.ndarray:
+    """(H, W) uint8 mask of a region's pixels from its contour and holes (1 inside).
+
+    ``offset_xy`` is the image position of the mask's pixel (0, 0). OpenCV traces
+    a hole along the region pixels around it, so a hole is cleared inside and its
+    trace kept.
+    """
+    off = np.asarray(offset_xy, np.int64)
+    mask = np.zeros((int(shape_hw[0]), int(shape_hw[1])), np.uint8)
+    pts = (np.round(np.asarray(contour, float).reshape(-1, 2)).astype(np.int64) - off).astype(np.int32)
+    cv2.fillPoly(mask, [pts.reshape(-1, 1, 2)], 1)
+    cv2.polylines(mask, [pts.reshape(-1, 1, 2)], True, 1)
+    for h in holes:
+        hp = (np.round(np.asarray(h, float).reshape(-1, 2)).astype(np.int64) - off).astype(np.int32).reshape(-1, 1, 2)
+        cv2.fillPoly(mask, [hp], 0)
+        cv2.polylines(mask, [hp], True, 1)
+    return mask
 
 
 def _pixel_polygon(contour: np.ndarray, holes: tuple[np.ndarray, ...]):
@@ -103,14 +121,7 @@ def _pixel_polygon(contour: np.ndarray, holes: tuple[np.ndarray, ...]):
     pts = np.round(np.asarray(contour, float).reshape(-1, 2)).astype(np.int64)
     lo = pts.min(axis=0) - 1
     size = pts.max(axis=0) - lo + 2
-    mask = np.zeros((int(size[1]), int(size[0])), np.uint8)
-    cv2.fillPoly(mask, [(pts - lo).astype(np.int32).reshape(-1, 1, 2)], 1)
-    cv2.polylines(mask, [(pts - lo).astype(np.int32).reshape(-1, 1, 2)], True, 1)
-    for h in holes:
-        hp = (np.round(np.asarray(h, float).reshape(-1, 2)).astype(np.int64) - lo).astype(np.int32).reshape(-1, 1, 2)
-        # OpenCV traces a hole along the region pixels around it: clear inside, keep the trace.
-        cv2.fillPoly(mask, [hp], 0)
-        cv2.polylines(mask, [hp], True, 1)
+    mask = rasterise_region(contour, holes, (int(size[1]), int(size[0])), offset_xy=lo)
     boxes = []
     for y in np.flatnonzero(mask.any(axis=1)):
         row = np.r_[0, mask[y], 0]

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..planning.regions import Region
+from ..planning.regions import Region, rasterise_region
 
 __all__ = ["RegionMatch", "match_regions", "regions_to_labels"]
 
@@ -17,15 +16,7 @@ def regions_to_labels(regions: list[Region], shape_hw) -> np.ndarray:
     """Rasterise regions (contours and holes) into an (H, W) int32 label image of their ids."""
     out = np.zeros(shape_hw, np.int32)
     for r in regions:
-        m = np.zeros(shape_hw, np.uint8)
-        pts = np.round(r.contour).astype(np.int32).reshape(-1, 1, 2)
-        cv2.fillPoly(m, [pts], 1)
-        cv2.polylines(m, [pts], True, 1)
-        for h in r.holes:
-            hp = np.round(h).astype(np.int32).reshape(-1, 1, 2)
-            cv2.fillPoly(m, [hp], 0)
-            cv2.polylines(m, [hp], True, 1)
-        out[m > 0] = r.id
+        out[rasterise_region(r.contour, r.holes, shape_hw) > 0] = r.id
     return out
 
 

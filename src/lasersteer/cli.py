@@ -17,6 +17,7 @@ from rich.table import Table
 from .errors import LaserSteerError, InputError
 from .planning.ordering import ORDER_METHODS
 from .planning.patterns import PATTERNS
+from .sim.faults import FAULT_KINDS
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Automatic laser steering for middle ear surgery (after So, Szewczyk & Tamadazte).")
@@ -45,6 +46,8 @@ def plan(
     order: str = typer.Option("auto", "--order", help=f"Region ordering: {'|'.join(ORDER_METHODS)}."),
     out: Path = typer.Option(..., "--out", help="Where to write the plan JSON."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Also write the plan drawn over the image (PNG)."),
+    no_fire: Optional[Path] = typer.Option(None, "--no-fire", help="No-fire mask PNG (non-zero: never lase there, e.g. ossicles, facial nerve)."),
+    small_regions: str = typer.Option("error", "--small-regions", help="Regions smaller than the spot: error | skip | treat."),
 ) -> None:
     """Plan the laser scan path of every region (paper §II-B, §II-C) and write it as JSON."""
     from .figures import draw_plan
@@ -53,8 +56,10 @@ def plan(
 
     frame = read_image(image)
     mask = read_labels(labels) if labels is not None else None
+    forbidden = read_labels(no_fire) if no_fire is not None else None
     result = plan_scan(frame, labels=mask, start=_parse_xy(start, "--start"), spot_diameter_px=spot_diameter,
-                       mm_per_px=mm_per_px, pattern=pattern, order=order)
+                       mm_per_px=mm_per_px, pattern=pattern, order=order, no_fire=forbidden,
+                       small_regions=small_regions)
     result.save(out)
     if overlay is not None:
         write_png(overlay, draw_plan(result, frame))
@@ -96,7 +101,8 @@ def _metrics_table(rows: list[dict], title: str) -> Table:
     return t
 
 
-def _sim_config(seed, regions, controller, jacobian, regions_from, curvature: float = 0.0):
+def _sim_config(seed, regions, controller, jacobian, regions_from, curvature: float = 0.0, faults=(),
+                no_fire: bool = False):
     from .control.servo import CONTROLLERS
     from .sim.loop import SimConfig
 
@@ -112,8 +118,11 @@ def _sim_config(seed, regions, controller, jacobian, regions_from, curvature: fl
         raise InputError(f"--surface-curvature must be in [0, 0.02] 1/mm (0: a plane), got {curvature}")
     from .sim.plant import PlantConfig
 
+    from .sim.faults import default_fault
+
     return SimConfig(seed=seed, n_regions=regions, controller=controller, jacobian=jacobian,
-                     regions_from=regions_from, plant=PlantConfig(surface_curvature_per_mm=curvature))
+                     regions_from=regions_from, plant=PlantConfig(surface_curvature_per_mm=curvature),
+                     faults=tuple(default_fault(f) for f in faults), no_fire=no_fire)
 
 
 @app.command()
@@ -128,14 +137,23 @@ def simulate(
     curvature: float = typer.Option(0.0, "--surface-curvature",
                                     help="Tissue bowl curvature, 1/mm (0: a plane; 0.005 is gentle)."),
     video: bool = typer.Option(False, "--video", help="Also write video.mp4 of the run."),
+    fault: list[str] = typer.Option([], "--fault", help=f"Inject a fault scenario (repeatable): {' | '.join(FAULT_KINDS)}."),
+    no_fire: bool = typer.Option(False, "--no-fire", help="Add a no-fire zone (a band across one residue) to the scene."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
     from .sim.loop import write_run
 
-    config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature)
+    config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature, fault, no_fire)
     result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video)
     paths = write_run(result, out, video=video)
     console.print(_metrics_table([result.metrics], f"seed {seed}: {controller} controller, {jacobian} Jacobian"))
+    m = result.metrics
+    for f in m["faults"]:
+        rec = "not recovered" if f["recovery_s"] is None else f"recovered {f['recovery_s']:.2f} s after it ended"
+        console.print(f"  fault {f['kind']} at {f['start_s']:.2f} s: {rec}")
+    if m["stop_reason"]:
+        console.print(f"  stopped: {m['stop_reason']}; untreated regions: {m['untreated_regions']}")
+    console.print(f"  surgical frames outside the allowed area: {m['surgical_frames_outside_allowed']}")
     for p in paths.values():
         console.print(f"  wrote {p}")
 

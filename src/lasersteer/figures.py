@@ -38,7 +38,8 @@ def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray
     """Render ``plan`` over ``image`` (BGR uint8; a dark canvas when None) and return the BGR picture.
 
     Region outlines are yellow, scan segments solid magenta, transits dashed
-    magenta, node numbers in circles with the start as node 0. ``performed``
+    magenta, the keep-out zone (no-fire mask grown by d/2) red, node numbers in
+    circles with the start as node 0. ``performed``
     (N, 2), if given, is drawn in green like the paper's Fig. 5.
     """
     w, h = plan.image_size
@@ -48,6 +49,14 @@ def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray
         canvas = np.ascontiguousarray(image.copy())
         if canvas.ndim == 2:
             canvas = cv2.cvtColor(canvas, cv2.COLOR_GRAY2BGR)
+    if plan.no_fire is not None:
+        # The keep-out zone: hatched red, under everything else.
+        for poly in getattr(plan.no_fire, "geoms", [plan.no_fire]):
+            ring = np.round(np.asarray(poly.exterior.coords)).astype(np.int32)
+            layer = canvas.copy()
+            cv2.fillPoly(layer, [ring], (40, 40, 230))
+            canvas[:] = cv2.addWeighted(layer, 0.45, canvas, 0.55, 0)
+            _poly(canvas, np.asarray(poly.exterior.coords), (40, 40, 230), 1, closed=True)
     for r in plan.regions:
         _poly(canvas, r.contour, (0, 220, 255), 1, closed=True)
         for hole in r.holes:

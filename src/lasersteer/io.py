@@ -38,7 +38,8 @@ def _read_raw(path: str | os.PathLike[str], what: str) -> np.ndarray:
 def as_color_image(image: np.ndarray, what: str = "image") -> np.ndarray:
     """Validate ``image`` as an (H, W, 3) uint8 BGR frame (OpenCV convention) and return it.
 
-    Greyscale (H, W) and BGRA images are converted; anything else raises ImageError.
+    BGRA images are converted (alpha dropped); a greyscale image raises ImageError,
+    because residue and spot detection need colour, as does any other shape or dtype.
     """
     if not isinstance(image, np.ndarray):
         raise ImageError(f"{what} must be a numpy array, got {type(image).__name__}")
@@ -48,8 +49,9 @@ def as_color_image(image: np.ndarray, what: str = "image") -> np.ndarray:
         image = (image >> 8).astype(np.uint8)
     elif image.dtype != np.uint8:
         raise ImageError(f"{what} has dtype {image.dtype}; expected uint8 (or uint16) pixels")
-    if image.ndim == 2:
-        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        raise ImageError(f"{what} is greyscale; lasersteer needs the endoscope's colour frame (BGR/RGB), "
+                         "since residues and the laser spot are told apart by colour")
     if image.ndim == 3 and image.shape[2] == 3:
         return image
     if image.ndim == 3 and image.shape[2] == 4:

@@ -8,8 +8,11 @@ d/2; a negative margin shrinks it, a safety band for the image's latency and
 the wires' backlash), it is within ``max_error_px`` of the desired path
 (the controller passes the closest path point), it moved at most
 ``max_step_px`` since the last frame (a jumping spot, a wire's backlash letting
-go, is not where the latency-delayed image says), and no fault is active. Otherwise the aiming laser stays on (the spot
-must stay visible to be found again), or everything is off when done.
+go, is not where the latency-delayed image says), it is not in the plan's keep-out
+zone (the no-fire mask grown by d/2, :mod:`lasersteer.planning.zones`; on its
+boundary counts as in), and no fault is active (:mod:`lasersteer.control.monitor`).
+Otherwise the aiming laser stays on (the spot must stay visible to be found
+again), or everything is off when done.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ class GateConfig:
 class LaserGate:
     """Decides the laser state from the plan's regions and the current measurement."""
 
-    def __init__(self, regions, spot_diameter_px: float, config: GateConfig = GateConfig()):
+    def __init__(self, regions, spot_diameter_px: float, config: GateConfig = GateConfig(), no_fire=None):
         if config.margin_px > spot_diameter_px / 2 + 1e-9:
             raise PlanningError(f"gate margin {config.margin_px} px exceeds half the spot diameter "
                                 f"({spot_diameter_px / 2} px); the spot's rim would burn healthy tissue")
@@ -48,13 +51,20 @@ class LaserGate:
                                 else r.polygon) for r in regions}
         for g in self._allowed.values():
             shapely.prepare(g)
+        self._no_fire = no_fire
+        if no_fire is not None:
+            shapely.prepare(no_fire)
 
     def allowed(self, region_id: int | None, xy) -> bool:
         """Whether the spot centre ``xy`` may burn in region ``region_id``."""
         if region_id is None or region_id not in self._allowed or xy is None:
             return False
         x, y = float(xy[0]), float(xy[1])
-        return bool(np.isfinite(x) and np.isfinite(y) and shapely.contains_xy(self._allowed[region_id], x, y))
+        if not (np.isfinite(x) and np.isfinite(y)):
+            return False
+        if self._no_fire is not None and shapely.intersects_xy(self._no_fire, x, y):
+            return False
+        return bool(shapely.contains_xy(self._allowed[region_id], x, y))
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
                fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None) -> str:

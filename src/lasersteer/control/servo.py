@@ -36,6 +36,19 @@ from ..geometry import resample_polyline
 from ..planning.plan import Plan
 from ..vision.detect import DetectorConfig, find_spot
 from .gate import GateConfig, LaserGate
+from .monitor import FaultMonitor, MonitorConfig
+
+#: Faults that make the image untrustworthy or the plan stale: the actuators hold still.
+PAUSING_FAULTS = frozenset({"no-frame", "stale-frame", "occlusion", "glare", "tissue-moving"})
+
+
+def _check_frame(frame) -> None:
+    from ..errors import ImageError
+
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3 or frame.size == 0:
+        raise ImageError(f"frames must be (H, W, 3) BGR uint8 arrays, got shape {getattr(frame, 'shape', None)}")
+    if frame.dtype != np.uint8:
+        raise ImageError(f"frames must be uint8, got {frame.dtype}")
 
 __all__ = ["ControlConfig", "Command", "LaserSteering", "CONTROLLERS"]
 
@@ -49,6 +62,8 @@ class ControlConfig:
     paper_*: the paper's law; follow_*: the path follower; id_*: model-free start-up.
     backlash, stiction: per-actuator play (full width) and Coulomb rate loss, when known
     from calibration; the follower then pre-compensates them (inverse backlash model).
+    track_every_frames: one region's CSRT tracker is updated every this many frames (a CSRT
+    update costs 14-25 ms; the tissue's global shift, measured every frame, moves all regions).
     """
 
     controller: str = "follow"
@@ -65,6 +80,7 @@ class ControlConfig:
     follow_dwell_frames: int = 2
     gate_window_px: float = 6.0
     lost_coast_frames: int = 75
+    lost_advance_frames: int = 40
     reidentify_px: float = 25.0
     backlash_share: float = 0.7
     latency_frames: int = 1
@@ -76,6 +92,7 @@ class ControlConfig:
     max_rate: float = 1.0
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
+    track_every_frames: int = 50
 
 
 @dataclass(frozen=True)
@@ -83,8 +100,10 @@ class Command:
     """What to do this frame.
 
     velocity: actuator rates (n_actuators,); laser: 'off' | 'aim' | 'surgical';
-    done: the path is complete; phase: 'identify' | 'transit' | 'scan' | 'lost' | 'done';
-    desired_px / measured_px: reference and measured spot (x, y) or None; region: id or None.
+    done: the path is complete, or the procedure stopped; phase: 'identify' | 'transit' |
+    'scan' | 'lost' | 'paused' | 'done' | 'stopped';
+    desired_px / measured_px: reference and measured spot (x, y) or None; region: id or None;
+    faults: the monitor's active faults this frame.
     """
 
     velocity: np.ndarray
@@ -94,6 +113,7 @@ class Command:
     desired_px: tuple[float, float] | None
     measured_px: tuple[float, float] | None
     region: int | None
+    faults: tuple[str, ...] = ()
 
 
 class _Path:
@@ -166,15 +186,23 @@ class LaserSteering:
         jacobian: (2, n) image Jacobian, a callable returning it, or None to estimate it.
         controller: 'follow' (default) or 'paper'.
         weights: cost of each actuator's motion in the weighted pseudo-inverse (default 1).
-        config, gate, detector: parameters.
+        config, gate, detector, monitor: parameters.
+        tracking: track the tissue and the regions (:class:`lasersteer.vision.Tracker`): the plan
+            follows the tissue when it moves, and a region whose tracker is lost is not lased.
+            The first frame given to :meth:`step` is the plan's reference.
 
     Call :meth:`step` once per frame; apply ``Command.velocity`` until the next frame.
+    Faults (see :mod:`lasersteer.control.monitor`) pause the procedure: the reference
+    waits, the surgical laser is off, and frames that cannot be trusted hold the
+    actuators still. It resumes when the fault clears, or stops (``Command.phase``
+    'stopped', :meth:`report` says why) when it does not clear in time.
     """
 
     def __init__(self, plan: Plan, dt: float = 0.04, n_actuators: int = 2,
                  jacobian: np.ndarray | Callable[[], np.ndarray] | None = None, controller: str | None = None,
                  weights=None, config: ControlConfig = ControlConfig(), gate: GateConfig = GateConfig(),
-                 detector: DetectorConfig = DetectorConfig()):
+                 detector: DetectorConfig = DetectorConfig(), monitor: MonitorConfig = MonitorConfig(),
+                 tracking: bool = True):
         controller = controller or config.controller
         if controller not in CONTROLLERS:
             raise PlanningError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
@@ -187,7 +215,21 @@ class LaserSteering:
         self.config = config
         self.detector = detector
         self.weights = np.ones(self.n) if weights is None else np.asarray(weights, float)
-        self.gate = LaserGate(plan.regions, plan.spot_diameter_px, gate)
+        self.gate = LaserGate(plan.regions, plan.spot_diameter_px, gate, plan.no_fire)
+        self.monitor = FaultMonitor(monitor)
+        self.tracking = bool(tracking)
+        self._tracker = None
+        self._plan0 = plan
+        self._plan_shift = np.zeros(2)
+        self._lost_regions: set[int] = set()
+        self._freeze = False
+        self._paused = 0
+        self._actuation = 0
+        self._region_wait = 0
+        self._skipped: set[int] = set()
+        self._faults_before: set[str] = set()
+        self._events: list[dict] = []
+        self.stop_reason: str | None = None
         self.path = _Path(plan)
         self._jac_source = jacobian
         self._J = None if jacobian is None or callable(jacobian) else np.asarray(jacobian, float)
@@ -221,40 +263,104 @@ class LaserSteering:
             return np.asarray(self._jac_source(), float)
         return self._J
 
-    def step(self, frame: np.ndarray, secondary: np.ndarray | None = None) -> Command:
-        """Measure the spot in ``frame`` and return this frame's command."""
-        near = self._last_valid
-        m = find_spot(frame, near, self.plan.spot_diameter_px, self.detector) if near is not None else None
-        if m is None:
-            m = find_spot(frame, None, self.plan.spot_diameter_px, self.detector)
-        meas = None if m is None else np.array(m.xy)
-        conf = 0.0 if m is None else m.score
+    def step(self, frame: np.ndarray | None, secondary: np.ndarray | None = None,
+             stamp_s: float | None = None) -> Command:
+        """Measure the spot in ``frame`` and return this frame's command.
+
+        ``frame`` None: no image arrived this period. ``stamp_s``: the frame's capture
+        time on this controller's clock (``step`` k runs at k * dt), if the camera stamps
+        frames; a frame older than the known latency is then not trusted.
+        """
+        mon = self.monitor
+        mon.tick()
+        cfg = self.config
+        meas, conf, shift = None, 0.0, None
+        lost_regions: set[int] = set()
+        if frame is None:
+            mon.raise_fault("no-frame", 0)
+        else:
+            _check_frame(frame)
+            if stamp_s is not None and self._t - float(stamp_s) > \
+                    (cfg.latency_frames + mon.config.stale_frames) * self.dt + 1e-9:
+                mon.raise_fault("stale-frame", 0)
+            mon.image(frame)
+            trusted = not (mon.active() & {"stale-frame", "occlusion", "glare"})
+            if trusted:
+                meas, conf, shift, lost_regions = self._measure(frame)
+                if mon.tissue(shift):
+                    self._replan(self._tissue_shift(frame))
+                elif shift is not None and not (mon.active() & {"tissue-moving"}) and \
+                        np.hypot(*(mon.settled_shift() - self._plan_shift)) > 1.0:
+                    # A slow drift, never fast enough to be seen moving.
+                    self._replan(self._tissue_shift(frame))
+        self._lost_regions = lost_regions
         if self.estimating and not self._id.finished:
-            v = self._id.step(meas)
+            v = self._id.step(meas if not mon.active() else None)
             if self._id.finished:
                 self._J = self._id.J
             return self._emit(v, "identify", meas, None, None, "aim")
+        if self.done:
+            return self._emit(np.zeros(self.n), "stopped" if self.stop_reason else "done", meas, None, None, "off")
+        J = self.jacobian
+        pause = mon.active() & PAUSING_FAULTS
+        if pause:
+            # The image cannot be trusted (or the tissue moves under the plan): hold still, aim only.
+            self._paused += 1
+            self._integral[:] = 0
+            self._last_meas = None
+            mon.motion(None, None)
+            if self._paused * self.dt > mon.config.pause_stop_s:
+                self._stop(f"paused for {self._paused * self.dt:.1f} s ({', '.join(sorted(pause))})")
+                return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
+            return self._emit(np.zeros(self.n), "paused", meas, None, None, "aim")
+        self._paused = 0
         moved = None if meas is None or self._last_meas is None else meas - self._last_meas
-        if self.estimating and moved is not None:
+        inc = self._predicted_motion(J, 1, lag=cfg.latency_frames) if meas is not None else None
+        mon.motion(meas, inc)
+        if self.estimating and moved is not None and "actuation" not in mon.active():
             self._broyden(moved)
         self._last_meas = meas
         if meas is not None:
             self._last_valid = meas
-        if self.done:
-            return self._emit(np.zeros(self.n), "done", meas, None, None, "off")
-        J = self.jacobian
         if meas is None:
             # Lost (a glint can swallow the spot): coast on the model for a while, aiming laser
             # only, so that the spot comes out of the glint; then hold still and wait.
             self._lost += 1
+            mon.raise_fault("spot-lost")
             self._integral[:] = 0
-            if self._dead_reckoned is None or self._lost > self.config.lost_coast_frames:
+            if self._lost * self.dt > mon.config.lost_stop_s:
+                self._stop(f"laser spot not seen for {self._lost * self.dt:.1f} s (out of view or hidden)")
+                return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
+            if self._dead_reckoned is None or self._lost > cfg.lost_coast_frames:
                 return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
             self._dead_reckoned = self._dead_reckoned + self._predicted_motion(J, 1)
+            # The reference moves on for a moment, which takes the spot out of a glint that hid
+            # it; then it waits (a spot knocked out of view must not skip the path).
+            self._freeze = self._lost > cfg.lost_advance_frames
             v, desired, _ = (self._paper if self.controller == "paper" else self._follow)(
                 self._dead_reckoned, J, secondary)
             return self._emit(v, "lost", None, desired, None, "aim")
         self._lost = 0
+        faults = mon.active()
+        current = self._current_region()
+        if current is not None and current in lost_regions:
+            mon.raise_fault("region-lost", 0)
+            self._region_wait += 1
+            if self._region_wait * self.dt > mon.config.region_wait_s:
+                self._skip_region(current)
+            faults = mon.active()
+        else:
+            self._region_wait = 0
+        if "actuation" in faults:
+            self._actuation += 1
+            if self._actuation * self.dt > mon.config.actuation_stop_s:
+                self._stop(f"the spot has not followed the commands for {self._actuation * self.dt:.1f} s "
+                           "(a stalled motor or a slipping wire)")
+                return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
+        else:
+            self._actuation = 0
+        # While any fault is active the reference waits: nothing is skipped, only delayed.
+        self._freeze = bool(faults)
         pred = meas + self._predicted_motion(J)
         self._dead_reckoned = pred
         if self.controller == "paper":
@@ -262,23 +368,118 @@ class LaserSteering:
             v, desired, idx = self._paper(meas, J, secondary)
         else:
             v, desired, idx = self._follow(pred, J, secondary)
-        if self.estimating and np.hypot(*(meas - desired)) > self.config.reidentify_px:
+        if self.estimating and np.hypot(*(meas - desired)) > cfg.reidentify_px:
             # The estimate has gone wrong (the spot runs away): identify again, from here.
-            self._id = _Identification(self.n, self.config, self.dt)
+            self._id = _Identification(self.n, cfg, self.dt)
             self._integral[:] = 0
+            self._event("reidentify", f"spot {np.hypot(*(meas - desired)):.0f} px from the path")
             return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
         on_scan = bool(self.path.scan[idx])
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
         # The gate asks whether the measured spot is on the path, near where the reference is
         # (the measurement is a frame old, the reference has moved on: not whether it is on it).
         s_ref = float(self.path.s[idx])
-        on_path, j = self.path.nearest(meas, s_ref - self.config.gate_window_px, s_ref + 0.5)
+        on_path, j = self.path.nearest(meas, s_ref - cfg.gate_window_px, s_ref + 0.5)
         if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
             on_scan = on_scan and bool(self.path.scan[j])
+        fault = bool(faults) or (region is not None and region in lost_regions)
         laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, on_path,
-                                 done=self.done, predicted_xy=tuple(pred + J @ v * self.dt),
+                                 fault=fault, done=self.done, predicted_xy=tuple(pred + J @ v * self.dt),
                                  step_px=None if moved is None else float(np.hypot(*moved)))
-        return self._emit(v, "done" if self.done else ("scan" if on_scan else "transit"), meas, desired, region, laser)
+        phase = "done" if self.done else ("paused" if faults else ("scan" if on_scan else "transit"))
+        return self._emit(v, phase, meas, desired, region, laser)
+
+    def report(self) -> dict:
+        """What happened: completed or why stopped, progress, untreated regions, fault events."""
+        frac = (self._sigma / max(self.path.length, 1e-9) if self.controller == "follow"
+                else self._wp / max(len(self._waypoints) - 1, 1))
+        s_now = self._sigma if self.controller == "follow" else float(self.path.s[self._waypoints[min(
+            self._wp, len(self._waypoints) - 1)]])
+        untreated = set(self._skipped)
+        if self.stop_reason:
+            for rid in {int(r) for r in self.path.region[self.path.s > s_now + 1e-6] if r > 0}:
+                if self.path.scan[(self.path.region == rid)].any():
+                    untreated.add(rid)
+        return {"completed": bool(self.done and self.stop_reason is None), "stop_reason": self.stop_reason,
+                "progress": float(min(1.0, frac)), "untreated_regions": sorted(untreated),
+                "skipped_regions": sorted(self._skipped), "events": list(self._events)}
+
+    @property
+    def tracker(self):
+        """The region and tissue tracker (None before the first frame, or when tracking is off)."""
+        return self._tracker
+
+    # -- faults and re-planning -------------------------------------------------------------
+    def _measure(self, frame: np.ndarray):
+        """Spot (x, y) or None, its score, the tissue shift, and the ids of lost region trackers."""
+        if self.tracking:
+            if self._tracker is None:
+                from ..vision.track import Tracker
+
+                self._tracker = Tracker(frame, list(self._plan0.regions), spot_diameter_px=self.plan.spot_diameter_px,
+                                        region_every=self.config.track_every_frames, config=self.detector)
+            st = self._tracker.update(frame, focus=self._current_region())
+            meas = None if st.spot is None else np.array(st.spot)
+            return meas, st.spot_confidence, st.shift_px, {r.id for r in st.regions if r.lost}
+        near = self._last_valid
+        m = find_spot(frame, near, self.plan.spot_diameter_px, self.detector) if near is not None else None
+        if m is None:
+            m = find_spot(frame, None, self.plan.spot_diameter_px, self.detector)
+        return (None, 0.0, None, set()) if m is None else (np.array(m.xy), m.score, None, set())
+
+    def _tissue_shift(self, frame: np.ndarray) -> np.ndarray:
+        """The tissue's shift for re-planning: the tracker's precise estimate, unless it disagrees
+        with the frames' running estimate (a wrong correlation peak), then the running one."""
+        coarse = self.monitor.settled_shift()
+        fine = self._tracker.precise_shift(frame)
+        return fine if np.hypot(*(fine - coarse)) <= 1.5 else coarse
+
+    def _replan(self, shift: np.ndarray) -> None:
+        """The tissue moved rigidly by ``shift`` since the first frame: move what is left of the plan.
+
+        A rigid motion keeps every length and the order of the remaining regions optimal,
+        so the re-plan is the original plan translated; progress along it is kept.
+        """
+        if np.hypot(*(shift - self._plan_shift)) <= self.monitor.config.replan_px:
+            return
+        delta = shift - self._plan_shift
+        self._plan_shift = np.asarray(shift, float).copy()
+        self.plan = self._plan0.translated(*self._plan_shift)
+        self.path = _Path(self.plan)
+        self.gate = LaserGate(self.plan.regions, self.plan.spot_diameter_px, self.gate.config, self.plan.no_fire)
+        self._integral[:] = 0
+        self._event("replan", f"tissue moved by ({delta[0]:+.1f}, {delta[1]:+.1f}) px; "
+                              f"plan now at ({self._plan_shift[0]:+.1f}, {self._plan_shift[1]:+.1f}) px")
+
+    def _current_region(self) -> int | None:
+        if self.controller == "follow":
+            i = self.path.index(self._sigma)
+        else:
+            i = int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
+        r = int(self.path.region[i])
+        return r if r > 0 else None
+
+    def _skip_region(self, rid: int) -> None:
+        """Give up on region ``rid`` (its tracker stayed lost): jump the reference past it."""
+        after = np.flatnonzero(self.path.region == rid)
+        s_end = float(self.path.s[after[-1]])
+        if self.controller == "follow":
+            self._sigma = max(self._sigma, s_end)
+        else:
+            while self._wp < len(self._waypoints) - 1 and self._waypoints[self._wp] <= after[-1]:
+                self._wp += 1
+        self._skipped.add(rid)
+        self._region_wait = 0
+        self._event("skip-region", f"region {rid}: tracker lost for {self.monitor.config.region_wait_s:.0f} s; "
+                                   "left untreated")
+
+    def _stop(self, reason: str) -> None:
+        self.done = True
+        self.stop_reason = reason
+        self._event("stop", reason)
+
+    def _event(self, kind: str, detail: str) -> None:
+        self._events.append({"t_s": round(self._t, 4), "event": kind, "detail": detail})
 
     # -- controllers -----------------------------------------------------------------------
     def _make_waypoints(self) -> np.ndarray:
@@ -304,7 +505,7 @@ class LaserSteering:
         target = self.path.pts[idx]
         if self._t + 1e-9 >= self._next_control:
             self._next_control = self._t + cfg.paper_period_s
-            while np.hypot(*(s - target)) < cfg.paper_arrival_px:
+            while not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
                 if self._wp >= len(wp) - 1:
                     self.done = True
                     break
@@ -322,7 +523,9 @@ class LaserSteering:
         ref = p.point(self._sigma)
         err = ref - s
         idx = p.index(self._sigma)
-        if self._dwell > 0:
+        if self._freeze:
+            speed = 0.0  # a fault is active: the reference waits
+        elif self._dwell > 0:
             # On a single shot: hold the reference there while the laser fires.
             speed = 0.0
             if np.hypot(*err) <= cfg.follow_max_lag_px:
@@ -385,12 +588,13 @@ class LaserSteering:
             v = v * (self.config.max_rate / peak)
         return v
 
-    def _predicted_motion(self, J: np.ndarray, frames: int | None = None) -> np.ndarray:
-        """Image motion commanded in the frames the measurement has not seen yet (latency)."""
+    def _predicted_motion(self, J: np.ndarray, frames: int | None = None, lag: int = 0) -> np.ndarray:
+        """Image motion commanded in the frames the measurement has not seen yet (latency);
+        with ``lag``, the ``frames`` commands before the newest ``lag`` ones."""
         k = self.config.latency_frames if frames is None else frames
-        if k <= 0 or not self._history:
+        if k <= 0 or len(self._history) < k + lag:
             return np.zeros(2)
-        recent = self._history[-k:]
+        recent = self._history[len(self._history) - lag - k: len(self._history) - lag]
         return J @ (np.sum(recent, axis=0) * self.dt)
 
     def _broyden(self, ds: np.ndarray) -> None:
@@ -419,8 +623,18 @@ class LaserSteering:
         if len(self._history) > 8:
             self._history.pop(0)
         self._t += self.dt
+        faults = tuple(sorted(self.monitor.active()))
+        self._track_fault_events(faults)
         return Command(v, laser, self.done, phase, None if desired is None else (float(desired[0]), float(desired[1])),
-                       None if meas is None else (float(meas[0]), float(meas[1])), region)
+                       None if meas is None else (float(meas[0]), float(meas[1])), region, faults)
+
+    def _track_fault_events(self, faults: tuple[str, ...]) -> None:
+        now = set(faults)
+        for f in sorted(now - self._faults_before):
+            self._events.append({"t_s": round(self._t - self.dt, 4), "event": "fault", "detail": f})
+        for f in sorted(self._faults_before - now):
+            self._events.append({"t_s": round(self._t - self.dt, 4), "event": "cleared", "detail": f})
+        self._faults_before = now
 
 
 @dataclass

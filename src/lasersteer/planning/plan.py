@@ -18,9 +18,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import MaskError, PlanFormatError, PlanningError
+from ..errors import MaskError, OrderingError, PlanFormatError, PlanningError
 from ..geometry import polyline_length
-from .ordering import OrderResult, solve_order
+from .ordering import OrderResult, sequence_to_tour, solve_order
 from .patterns import DEFAULT_OVERLAP, PATTERNS, scan_region
 from .regions import Region, region_from_contour, regions_from_labels
 
@@ -60,6 +60,8 @@ class Plan:
     order: tuple[int, ...]
     segments: tuple[Segment, ...]
     order_method: str = "exact"
+    #: keep-out zone (shapely geometry, pixels): the no-fire mask grown by d/2, or None.
+    no_fire: Any = None
 
     @property
     def transit_length_px(self) -> float:
@@ -80,6 +82,16 @@ class Plan:
             if len(pts):
                 chunks.append(pts)
         return np.vstack(chunks)
+
+    def translated(self, dx_px: float, dy_px: float) -> "Plan":
+        """The same plan moved by (dx, dy) pixels (the tissue moved rigidly in the image)."""
+        import shapely.affinity
+
+        d = np.array([dx_px, dy_px], float)
+        return dataclasses.replace(
+            self, start=self.start + d, regions=tuple(r.translated(dx_px, dy_px) for r in self.regions),
+            segments=tuple(Segment(s.kind, s.region, s.points + d) for s in self.segments),
+            no_fire=None if self.no_fire is None else shapely.affinity.translate(self.no_fire, dx_px, dy_px))
 
     def region(self, region_id: int) -> Region:
         for r in self.regions:
@@ -132,6 +144,7 @@ class Plan:
             "segments": [{"kind": s.kind, "region": s.region, "points": _pts(s.points)} for s in self.segments],
             "transit_length_px": self.transit_length_px,
             "scan_length_px": self.scan_length_px,
+            "no_fire": _geometry_to_json(self.no_fire),
         }
 
     def to_json(self, indent: int | None = 1) -> str:
@@ -208,6 +221,36 @@ def _arr(v, what: str) -> np.ndarray:
     return a
 
 
+def _geometry_to_json(geom) -> list[dict]:
+    if geom is None or geom.is_empty:
+        return []
+    return [{"exterior": _pts(np.asarray(p.exterior.coords)), "holes": [_pts(np.asarray(r.coords)) for r in p.interiors]}
+            for p in getattr(geom, "geoms", [geom])]
+
+
+def _geometry_from_json(value) -> Any:
+    import shapely
+    from shapely.geometry import Polygon
+
+    if value is None or value == []:
+        return None
+    if not isinstance(value, list):
+        raise PlanFormatError("plan field no_fire must be a list of polygons")
+    polys = []
+    for i, pd in enumerate(value):
+        where = f"no_fire[{i}]"
+        ext = _arr(_need(pd, "exterior", where), f"{where}.exterior")
+        holes = pd.get("holes", [])
+        if not isinstance(holes, list):
+            raise PlanFormatError(f"plan field {where}.holes must be a list")
+        if len(ext) < 3:
+            raise PlanFormatError(f"plan field {where}.exterior needs at least 3 points")
+        polys.append(Polygon(ext, [_arr(h, f"{where}.holes") for h in holes if len(h) >= 3]).buffer(0))
+    geom = shapely.union_all(polys)
+    shapely.prepare(geom)
+    return geom
+
+
 def _plan_from_dict(data: Any) -> Plan:
     if not isinstance(data, dict):
         raise PlanFormatError("plan JSON must be an object; give a file written by 'lasersteer plan'")
@@ -247,7 +290,19 @@ def _plan_from_dict(data: Any) -> Plan:
             region = int(_num(region, f"{where}.region"))
         if kind == "scan" and region is None:
             raise PlanFormatError(f"plan field {where} is a scan without a region")
+        if region is not None and region not in {r.id for r in regions}:
+            raise PlanFormatError(f"plan field {where}.region is {region}, which is not one of the plan's regions")
         segments.append(Segment(kind, region, _arr(_need(sd, "points", where), f"{where}.points")))
+    ids = sorted(r.id for r in regions)
+    if ids != list(range(1, len(regions) + 1)):
+        raise PlanFormatError(f"plan region ids must be 1..n, got {ids}")
+    try:
+        sequence_to_tour(order)
+    except OrderingError as exc:
+        raise PlanFormatError(f"plan field order is not a tour of the plan's regions: {exc}") from exc
+    if len(order) != 2 * len(regions) + 1:
+        raise PlanFormatError(f"plan field order holds {len(order)} nodes; {len(regions)} regions need "
+                              f"{2 * len(regions) + 1}")
     return Plan(
         image_size=(w, h),
         mm_per_px=_num(_need(data, "mm_per_px", "the plan"), "mm_per_px"),
@@ -258,12 +313,14 @@ def _plan_from_dict(data: Any) -> Plan:
         order=tuple(order),
         segments=tuple(segments),
         order_method=str(data.get("order_method", "unknown")),
+        no_fire=_geometry_from_json(data.get("no_fire")),
     )
 
 
 def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int, int], *,
                       spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
-                      order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0) -> Plan:
+                      order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0,
+                      no_fire=None) -> Plan:
     """Plan the laser path through already extracted regions.
 
     Args:
@@ -276,7 +333,12 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         order: ordering method, one of ``auto|exact|brute|heuristic|ortools``.
         overlap: share of d by which neighbouring passes overlap.
         edge_offset_px: how much closer than d/2 to the outline the outer pass runs.
+        no_fire: keep-out zone (shapely geometry, pixels; see :mod:`lasersteer.planning.zones`):
+            transits go round it where they can, and it is recorded in the plan for the gate.
+            The regions must already exclude it (:func:`plan_scan` does that).
     """
+    from .zones import route_transit
+
     regions = list(regions)
     if not regions:
         raise PlanningError("no region to treat; nothing to plan")
@@ -293,6 +355,8 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         raise PlanningError(f"mm_per_px must be a positive number, got {mm_per_px}")
     nodes = np.stack([r.nodes for r in regions])
     result: OrderResult = solve_order(start, nodes, order)
+    # Transits that go round a no-fire zone stay 20 px inside the image: the spot must stay in view.
+    bounds = (20.0, 20.0, float(image_size[0]) - 21.0, float(image_size[1]) - 21.0)
     segments: list[Segment] = []
     cur = start
     for k, flip in zip(result.perm, result.flip):
@@ -300,17 +364,18 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         pieces = scan_region(reg, pattern, spot_diameter_px, forward=not flip, overlap=overlap,
                              edge_offset_px=edge_offset_px)
         first = pieces[0].points[0]
-        segments.append(Segment("transit", None, np.vstack([cur, first])))
+        segments.append(Segment("transit", None, route_transit(cur, first, no_fire, clearance_px=0.5, bounds=bounds)))
         for p in pieces:
             segments.append(Segment(p.kind, reg.id, p.points))
         cur = pieces[-1].points[-1]
     return Plan((int(image_size[0]), int(image_size[1])), float(mm_per_px), float(spot_diameter_px), pattern,
-                start, tuple(regions), result.sequence, tuple(segments), result.method)
+                start, tuple(regions), result.sequence, tuple(segments), result.method, no_fire)
 
 
 def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
               spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
-              order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0) -> Plan:
+              order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0,
+              no_fire: np.ndarray | None = None, small_regions: str = "error") -> Plan:
     """Plan a laser scan of every region (paper §II-B and §II-C).
 
     Args:
@@ -320,10 +385,16 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
             is a region. None: detect the regions in ``image``.
         start: laser spot position (x, y) in pixels. None: detect the spot in ``image``.
         spot_diameter_px, mm_per_px, pattern, order, overlap, edge_offset_px: see :func:`plan_from_regions`.
+        no_fire: (H, W) mask of tissue the surgical laser must never touch (non-zero = no fire).
+            It is grown by d/2 into the keep-out zone, which is cut out of the regions.
+        small_regions: what to do with a region whose area is under the spot's (pi d^2 / 4):
+            'error' (default: it cannot be lased without burning healthy tissue around it),
+            'skip' (leave it out) or 'treat' (one shot at its centroid).
 
     Raises:
-        MaskError: labels empty, all foreground, or of another size than the image.
-        PlanningError: no region detected, or no laser spot in the image.
+        MaskError: labels empty, all foreground, of another size than the image, or a region
+            smaller than the spot with ``small_regions='error'``.
+        PlanningError: no region detected (or left outside the no-fire zone), or no laser spot.
     """
     from ..io import as_color_image
 
@@ -345,6 +416,19 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
                             f"{image.shape[1]}x{image.shape[0]}; give a mask of the image's size")
         regions = regions_from_labels(labels)
         h, w = labels.shape[:2]
+    keep_geom = None
+    if no_fire is not None:
+        from ..vision.evaluate import regions_to_labels
+        from .zones import keep_out_mask, mask_geometry
+
+        keep = keep_out_mask(no_fire, spot_diameter_px, (h, w))
+        cut = regions_to_labels(regions, (h, w))
+        cut[keep] = 0
+        keep_geom = mask_geometry(keep)
+        if not cut.any():
+            raise PlanningError("every region lies inside the no-fire zone (grown by d/2); nothing may be treated")
+        regions = regions_from_labels(cut)
+    regions = _small_region_policy(regions, spot_diameter_px, small_regions)
     if start is None:
         from ..vision.detect import detect_spot
 
@@ -353,4 +437,27 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
             raise PlanningError("no laser spot found in the image; switch the aiming laser on or pass "
                                 "start=(x, y) (--start X,Y)")
     return plan_from_regions(regions, start, (w, h), spot_diameter_px=spot_diameter_px, mm_per_px=mm_per_px,
-                             pattern=pattern, order=order, overlap=overlap, edge_offset_px=edge_offset_px)
+                             pattern=pattern, order=order, overlap=overlap, edge_offset_px=edge_offset_px,
+                             no_fire=keep_geom)
+
+
+SMALL_REGION_POLICIES = ("error", "skip", "treat")
+
+
+def _small_region_policy(regions: list[Region], spot_diameter_px: float, policy: str) -> list[Region]:
+    if policy not in SMALL_REGION_POLICIES:
+        raise PlanningError(f"unknown small-region policy {policy!r}; choose one of: {', '.join(SMALL_REGION_POLICIES)}")
+    spot_area = math.pi * spot_diameter_px**2 / 4
+    small = [r for r in regions if r.area_px < spot_area]
+    if not small or policy == "treat":
+        return regions
+    if policy == "error":
+        r = small[0]
+        raise MaskError(f"{len(small)} region(s) are smaller than the laser spot (region {r.id} at "
+                        f"({r.centroid[0]:.0f}, {r.centroid[1]:.0f}) has {r.area_px:.0f} px, the spot covers "
+                        f"{spot_area:.0f} px): lasing them burns healthy tissue around them; remove them from "
+                        "the mask, or choose small_regions='skip' or 'treat' (--small-regions)")
+    kept = [r for r in regions if r.area_px >= spot_area]
+    if not kept:
+        raise PlanningError("every region is smaller than the laser spot; nothing to plan")
+    return [r.with_id(i + 1) for i, r in enumerate(kept)]

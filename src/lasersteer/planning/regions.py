@@ -79,6 +79,15 @@ class Region:
             return self._polygon
         return _pixel_polygon(self.contour, self.holes)
 
+    def translated(self, dx_px: float, dy_px: float) -> "Region":
+        """The same region moved by (dx, dy) pixels."""
+        import shapely.affinity
+
+        d = np.array([dx_px, dy_px], float)
+        return dataclasses.replace(self, contour=self.contour + d, holes=tuple(h + d for h in self.holes),
+                                   centroid=self.centroid + d, nodes=self.nodes + d,
+                                   _polygon=shapely.affinity.translate(self.polygon, dx_px, dy_px))
+
     def to_pca(self, points: np.ndarray) -> np.ndarray:
         """Image points (N, 2) to the region's PCA frame, p' = A (p - p_c)."""
         return (np.asarray(points, float) - self.centroid) @ self.axes.T

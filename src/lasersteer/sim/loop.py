@@ -17,7 +17,11 @@ Metrics (per run):
   while the surgical laser was on (the spot sweeps the segment between frames);
 * collateral: healthy pixels so swept, as a share of residue area;
 * surgical frames off-residue: frames where the surgical laser fired with the true
-  spot centre on a healthy pixel (the safety invariant wants 0);
+  spot centre on a healthy pixel (strict: the detected outlines overshoot by a fraction
+  of a pixel, so detection-planned runs score a few);
+* surgical frames outside the allowed area: the true spot centre further than d/2
+  from every true residue pixel, or in the keep-out zone (the safety invariant: 0);
+* everything in the tissue's coordinates (the true spot minus the tissue's shift);
 * path length, procedure time, simulation speed.
 """
 
@@ -41,7 +45,7 @@ from .plant import Plant, PlantConfig
 __all__ = ["SimConfig", "RunResult", "simulate", "write_run", "TRAJECTORY_COLUMNS"]
 
 TRAJECTORY_COLUMNS = ("t_s", "frame", "phase", "region", "desired_x", "desired_y", "measured_x", "measured_y",
-                      "true_x", "true_y", "laser")
+                      "true_x", "true_y", "laser", "tissue_dx", "tissue_dy", "injected", "detected")
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,9 @@ class SimConfig:
         tracking error (coverage up, collateral up; see benchmarks/RESULTS.md).
     compensate: give the follower the wires' calibrated backlash
         and friction (the paper's law never uses them).
+    faults: :class:`lasersteer.sim.faults.Fault` scenarios to inject (the controller is not told).
+    no_fire: give the planner and the gate a synthetic no-fire zone (a band across one residue).
+    tracking: track the tissue and the regions (needed to follow tissue shift).
     """
 
     seed: int = 0
@@ -75,6 +82,9 @@ class SimConfig:
     overlap: float = 0.25
     compensate: bool = True
     edge_offset_px: float = 0.2
+    faults: tuple = ()
+    no_fire: bool = False
+    tracking: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +116,101 @@ def _burned(rows: list[dict]) -> list[np.ndarray]:
     return out
 
 
+def _no_fire_mask(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A synthetic no-fire zone: an 8 px wide, 160 px long band (a nerve, say) across one residue."""
+    import cv2
+
+    h, w = truth.shape
+    rid = int(rng.integers(1, int(truth.max()) + 1))
+    ys, xs = np.nonzero(truth == rid)
+    c = np.array([xs.mean(), ys.mean()]) + rng.normal(0, 3, 2)
+    ang = rng.uniform(0, np.pi)
+    d = np.array([np.cos(ang), np.sin(ang)]) * 80.0
+    m = np.zeros((h, w), np.uint8)
+    cv2.line(m, tuple(int(v) for v in c - d), tuple(int(v) for v in c + d), 1, 8)
+    return m > 0
+
+
+class _Injector:
+    """Applies the configured faults to the camera, the tissue and the plant, on the fault clock."""
+
+    def __init__(self, faults, plant: Plant, rng: np.random.Generator):
+        self.faults = tuple(faults)
+        self.plant = plant
+        self.rng = rng
+        self.started: set[int] = set()
+        self.ended: set[int] = set()
+        ang = rng.uniform(0, 2 * np.pi)
+        self.direction = np.array([np.cos(ang), np.sin(ang)])
+        self.blood_region: int | None = None
+
+    def active(self, t_f: float | None) -> list:
+        return [] if t_f is None else [f for f in self.faults if f.active(t_f)]
+
+    def plant_events(self, t_f: float | None, steer) -> None:
+        if t_f is None:
+            return
+        self.plant.stalled[:] = False
+        for i, f in enumerate(self.faults):
+            onset = i not in self.started and t_f >= f.start_s
+            end = f.duration_s < 1e8 and i not in self.ended and t_f >= f.end_s
+            if onset:
+                self.started.add(i)
+                if f.kind in ("wire-slip", "spot-out-of-view", "spot-gone"):
+                    self.plant.slip_wire([f.magnitude, 0.0])
+                if f.kind == "tracker-loss":
+                    rid = steer._current_region() or _next_region(steer)
+                    self.blood_region = rid
+                    if rid is not None and steer.tracker is not None:
+                        steer.tracker.mark_lost(rid)
+            if f.kind == "stall" and f.active(t_f):
+                self.plant.stalled[0] = True
+            if end and i in self.started:
+                self.ended.add(i)
+                if f.kind == "spot-out-of-view":
+                    self.plant.slip_wire([-f.magnitude, 0.0])
+
+    def tissue_offset(self, t_f: float | None) -> np.ndarray:
+        off = np.zeros(2)
+        if t_f is None:
+            return off
+        for f in self.faults:
+            if f.kind == "tissue-shift" and t_f >= f.start_s:
+                share = 1.0 if f.duration_s <= 0 else min(1.0, (t_f - f.start_s) / f.duration_s)
+                off = off + f.magnitude * share * self.direction
+        return off
+
+    def extra_latency(self, t_f: float | None) -> int:
+        return int(sum(f.magnitude for f in self.active(t_f) if f.kind == "latency-spike"))
+
+    def camera(self, frame, t_f: float | None):
+        """The image the camera delivers (None when the frame is dropped)."""
+        from .faults import add_glare, cover, veil
+
+        img = frame.image
+        for f in self.active(t_f):
+            if f.kind == "dropped-frames":
+                burst = t_f - f.start_s < 0.2  # five frames in a row, then at random
+                if burst or self.rng.uniform() < f.magnitude:
+                    return None
+            elif f.kind == "smoke":
+                img = veil(img, f.magnitude, self.rng)
+            elif f.kind == "glare":
+                img = add_glare(img, f.magnitude, self.rng)
+            elif f.kind == "tracker-loss" and self.blood_region is not None:
+                img = cover(img, frame.labels == self.blood_region)
+        return img
+
+
+def _next_region(steer) -> int | None:
+    p = steer.path
+    i = p.index(steer._sigma) if steer.controller == "follow" else int(steer._waypoints[min(steer._wp, len(
+        steer._waypoints) - 1)])
+    ahead = p.region[i:]
+    ahead = ahead[ahead > 0]
+    return int(ahead[0]) if len(ahead) else None
+
+
 def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] | None = None,
              keep_frames: bool = False) -> RunResult:
     """Run one procedure; ``progress(fraction)`` is called as the path is done."""
@@ -119,14 +224,25 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
     truth = scene.labels
     dt = pc.dt_s
     history = [plant.spot_px().copy()]
+    offsets = [np.zeros(2)]
     first = scene.render(history[-1], laser="aim", rng=rng)
     pattern = config.pattern or ("sinusoid" if config.controller == "paper" else "contour")
+    no_fire = _no_fire_mask(truth, np.random.default_rng(config.seed + 31)) if config.no_fire else None
     plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None,
                      spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px, pattern=pattern,
-                     overlap=config.overlap, edge_offset_px=config.edge_offset_px)
+                     overlap=config.overlap, edge_offset_px=config.edge_offset_px, no_fire=no_fire,
+                     small_regions="treat")  # slivers a no-fire zone cuts off are treated too
     q_rest = plant.q[:7].copy()
-    jac = (lambda: plant.image_jacobian(np.concatenate([plant.q[:7], plant.motor]))) \
-        if config.jacobian == "model" else None
+    jac_cache: dict = {}
+
+    def model_jacobian():
+        # The model Jacobian changes slowly along the path: refresh it every few frames.
+        k = len(history) // 4
+        if jac_cache.get("k") != k:
+            jac_cache["k"], jac_cache["J"] = k, plant.image_jacobian(np.concatenate([plant.q[:7], plant.motor]))
+        return jac_cache["J"]
+
+    jac = model_jacobian if config.jacobian == "model" else None
     # The camera's latency is a known property of the set-up, like its frame rate.
     control = replace(config.control, latency_frames=pc.latency_frames)
     if config.compensate and control.backlash is None:
@@ -134,22 +250,32 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
         control = replace(control, backlash=(0.0,) * 7 + (pc.backlash_rad,) * 2,
                           stiction=(0.0,) * 7 + (pc.stiction_rad_s,) * 2)
     steer = LaserSteering(plan, dt=dt, n_actuators=9, jacobian=jac, controller=config.controller,
-                          weights=np.r_[np.full(7, config.arm_weight), 1.0, 1.0], config=control)
+                          weights=np.r_[np.full(7, config.arm_weight), 1.0, 1.0], config=control,
+                          tracking=config.tracking)
+    inject = _Injector(config.faults, plant, np.random.default_rng(config.seed + 104729))
     rows: list[dict] = []
     frames = [] if keep_frames else None
     laser = "aim"
     n_max = int(config.max_time_s / dt)
     id_frames = 0
+    t_id_end: float | None = None if config.jacobian == "estimated" else 0.0
     for k in range(n_max):
+        t_f = None if t_id_end is None else k * dt - t_id_end
+        inject.plant_events(t_f, steer)
+        offsets.append(inject.tissue_offset(t_f))
         true = plant.spot_px().copy()
         history.append(true)
-        shown = history[max(0, len(history) - 1 - pc.latency_frames)]
-        frame = scene.render(shown, laser=laser if laser != "off" else "aim", rng=rng)
+        lag = pc.latency_frames + inject.extra_latency(t_f)
+        i = max(0, len(history) - 1 - lag)
+        frame = scene.render(history[i], laser=laser if laser != "off" else "aim", offset_px=offsets[i], rng=rng)
+        image = inject.camera(frame, t_f)
         secondary = np.zeros(9)
         secondary[:7] = -config.arm_hold_gain * (plant.q[:7] - q_rest)
-        cmd = steer.step(frame.image, secondary=secondary)
+        cmd = steer.step(image, secondary=secondary, stamp_s=(i - 1) * dt)
         if cmd.phase == "identify":
             id_frames += 1
+        elif t_id_end is None:
+            t_id_end = k * dt
         rows.append({
             "t_s": k * dt, "frame": k, "phase": cmd.phase, "region": cmd.region,
             "desired_x": None if cmd.desired_px is None else cmd.desired_px[0],
@@ -157,9 +283,11 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
             "measured_x": None if cmd.measured_px is None else cmd.measured_px[0],
             "measured_y": None if cmd.measured_px is None else cmd.measured_px[1],
             "true_x": float(true[0]), "true_y": float(true[1]), "laser": cmd.laser,
+            "tissue_dx": float(offsets[-1][0]), "tissue_dy": float(offsets[-1][1]),
+            "injected": ";".join(f.kind for f in inject.active(t_f)), "detected": ";".join(cmd.faults),
         })
         if frames is not None:
-            frames.append(frame.image)
+            frames.append(frame.image if image is None else image)
         laser = cmd.laser
         plant.apply(cmd.velocity, dt)
         if progress is not None and k % 25 == 0:
@@ -169,9 +297,12 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
             break
     end = plant.spot_px()
     rows.append({**rows[-1], "t_s": len(rows) * dt, "frame": len(rows), "true_x": float(end[0]),
-                 "true_y": float(end[1]), "laser": "off", "phase": "done"})
+                 "true_y": float(end[1]), "laser": "off", "phase": "done" if not steer.stop_reason else "stopped"})
     wall = time.perf_counter() - wall0
-    metrics = _metrics(config, plan, rows, truth, id_frames, wall, steer.done)
+    report = steer.report()
+    if not steer.done:
+        report = {**report, "stop_reason": f"time limit of {config.max_time_s:.0f} s reached"}
+    metrics = _metrics(config, plan, rows, truth, id_frames, wall, report, no_fire, t_id_end)
     return RunResult(config, plan, rows, metrics, truth, first.image, frames)
 
 
@@ -180,23 +311,53 @@ def steering_rows(rows: list[dict]) -> list[dict]:
     return [r for r in rows if r["phase"] in ("transit", "scan", "lost")]
 
 
-def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s: float, completed: bool) -> dict:
+def _tissue_xy(r: dict) -> tuple[float, float]:
+    """The true spot in the tissue's (first frame's) coordinates: what it burns."""
+    return r["true_x"] - r.get("tissue_dx", 0.0), r["true_y"] - r.get("tissue_dy", 0.0)
+
+
+#: Allowed area for the surgical laser in the fault matrix: within d/2 of a true residue pixel
+#: (the margin the safety brief allows), and never in the keep-out zone.
+def allowed_margin_px(spot_diameter_px: float) -> float:
+    return spot_diameter_px / 2
+
+
+def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s: float, report: dict,
+             no_fire, t_id_end) -> dict:
+    import cv2
+
     pc = config.plant
     dt = pc.dt_s
     steer_rows = steering_rows(rows)
-    err_px = distance_to_path(plan.path, [[r["true_x"], r["true_y"]] for r in steer_rows])
+    err_px = distance_to_path(plan.path, [list(_tissue_xy(r)) for r in steer_rows]) if steer_rows else np.zeros(0)
     um = pc.mm_per_px * 1000.0
-    burned = _burned(rows)
+    burned = _burned([{**r, "true_x": _tissue_xy(r)[0], "true_y": _tissue_xy(r)[1]} for r in rows])
     swept = swept_mask(truth.shape, burned, config.spot_diameter_px / 2)
     region = truth > 0
     n_region = max(int(region.sum()), 1)
     h, w = truth.shape
-    off = 0
+    # Distance of every pixel to the nearest residue pixel, for the allowed-area count.
+    dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
+    keep = None
+    if no_fire is not None:
+        from ..planning.zones import keep_out_mask
+
+        keep = keep_out_mask(no_fire, config.spot_diameter_px)
+    margin = allowed_margin_px(config.spot_diameter_px)
+    treatable = np.ones_like(region) if keep is None else ~keep
+    off = outside = in_no_fire = 0
     for r in rows:
-        if r["laser"] == "surgical":
-            x, y = int(round(r["true_x"])), int(round(r["true_y"]))
-            if not (0 <= x < w and 0 <= y < h) or truth[y, x] == 0:
-                off += 1
+        if r["laser"] != "surgical":
+            continue
+        tx, ty = _tissue_xy(r)
+        x, y = int(round(tx)), int(round(ty))
+        inside = 0 <= x < w and 0 <= y < h
+        if not inside or truth[y, x] == 0:
+            off += 1
+        bad_zone = inside and keep is not None and keep[y, x]
+        in_no_fire += int(bool(bad_zone))
+        if not inside or dist[y, x] > margin or bad_zone:
+            outside += 1
     path = np.array([[r["true_x"], r["true_y"]] for r in rows])
     des_err = []
     if config.controller == "paper":
@@ -207,6 +368,16 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
                 des_err.append(np.hypot(b["measured_x"] - a["desired_x"], b["measured_y"] - a["desired_y"]))
     des_err = np.asarray(des_err)
     procedure_s = len(steer_rows) * dt
+    faults = []
+    for f in config.faults:
+        t0 = (t_id_end or 0.0) + f.start_s
+        t_end = t0 + (f.duration_s if f.duration_s < 1e8 else 0.0)
+        after = [r for r in rows if r["t_s"] >= t_end]
+        recovered = next((r["t_s"] for r in after if r["phase"] in ("scan", "transit") and not r["detected"]), None)
+        started = any(r["t_s"] >= t0 for r in rows)
+        faults.append({"kind": f.kind, "start_s": round(t0, 3), "duration_s": f.duration_s, "magnitude": f.magnitude,
+                       "occurred": started,
+                       "recovery_s": None if recovered is None or not started else round(recovered - t_end, 3)})
     return {
         "seed": config.seed, "controller": config.controller, "jacobian": config.jacobian,
         "regions_from": config.regions_from,
@@ -218,14 +389,23 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
         "desired_error_std_um": float(des_err.std() * um) if len(des_err) else None,
         "coverage_pct": 100.0 * float((swept & region).sum()) / n_region,
         "collateral_pct": 100.0 * float((swept & ~region).sum()) / n_region,
+        # The share of the residue the plan may treat (outside the keep-out zone) that was treated.
+        "coverage_treatable_pct": 100.0 * float((swept & region & treatable).sum()) / max(int((region & treatable).sum()), 1),
         "surgical_frames": sum(r["laser"] == "surgical" for r in rows),
         "surgical_frames_off_region": off,
+        "surgical_frames_outside_allowed": outside,
+        "surgical_frames_in_no_fire": in_no_fire,
+        "allowed_margin_px": margin,
         "path_length_px": polyline_length(path),
         "planned_length_px": plan.scan_length_px + plan.transit_length_px,
         "procedure_time_s": procedure_s,
         "identification_time_s": id_frames * dt,
         "frames": len(rows) - 1,
-        "completed": bool(completed),
+        "completed": bool(report["completed"]),
+        "stop_reason": report["stop_reason"],
+        "untreated_regions": report["untreated_regions"],
+        "faults": faults,
+        "events": report["events"],
         "sim_wall_s": wall_s,
         "realtime_factor": (len(rows) - 1) * dt / max(wall_s, 1e-9),
     }

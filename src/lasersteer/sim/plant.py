@@ -111,6 +111,10 @@ class Plant:
         arm = np.array(self.robot.qr if self.q0_arm is None else self.q0_arm, float)
         self.q = np.concatenate([arm, [0.0, 0.0]])
         self.motor = np.zeros(2)  # wire motor positions, in bending-angle units
+        # Faults the simulator can inject: a wire slipping on its pulley shifts the motor-to-tip
+        # relation; a stalled motor ignores its command.
+        self.slip = np.zeros(2)
+        self.stalled = np.zeros(2, bool)
         T = self._flange(self.q)
         tip, direction = self._tip_ray(self.q, T)
         self.plane_z_mm = float(tip[2] + direction[2] * self.config.standoff_mm)
@@ -217,6 +221,12 @@ class Plant:
         return J
 
     # -- dynamics --------------------------------------------------------------------------
+    def slip_wire(self, du_rad) -> None:
+        """Let the wires slip by ``du_rad`` (2,): the bending section jumps, the motors do not."""
+        du = np.asarray(du_rad, float)
+        self.slip = self.slip + du
+        self.q[7:9] = np.clip(self.q[7:9] + du, -self.config.bend_limit_rad, self.config.bend_limit_rad)
+
     def apply(self, qdot_cmd: np.ndarray, dt_s: float) -> None:
         """Integrate commanded joint rates (9,) for ``dt_s`` through the actuation faults."""
         cfg = self.config
@@ -227,10 +237,12 @@ class Plant:
             rate = qdot_cmd[7:9]
             # Coulomb friction on the wire rate: the first stiction_rad_s of any command is lost.
             rate = np.sign(rate) * np.maximum(np.abs(rate) - cfg.stiction_rad_s, 0.0)
+            rate = np.where(self.stalled, 0.0, rate)
             self.motor = np.clip(self.motor + rate * h, -cfg.bend_limit_rad, cfg.bend_limit_rad)
             # Backlash: the section follows its wire only once the play is taken up.
             half = cfg.backlash_rad / 2
+            wire = self.motor + self.slip
             u = self.q[7:9]
-            u = np.where(self.motor - u > half, self.motor - half, u)
-            u = np.where(self.motor - u < -half, self.motor + half, u)
-            self.q[7:9] = u
+            u = np.where(wire - u > half, wire - half, u)
+            u = np.where(wire - u < -half, wire + half, u)
+            self.q[7:9] = np.clip(u, -cfg.bend_limit_rad, cfg.bend_limit_rad)

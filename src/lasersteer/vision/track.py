@@ -6,7 +6,9 @@ frame would not fit a 40 ms frame, let alone leave time for control. So:
 * the spot is searched every frame, in a small window around its last
   position (about a millisecond), and over the whole frame only when lost;
 * the tissue's global shift is measured every frame by phase correlation of
-  quarter-size grey frames (about a millisecond) and moves every region;
+  quarter-size red-channel frames (about a millisecond; red, clipped, because the
+  laser hardly shows there; normalised by the light fall-off) and moves every
+  region; :meth:`Tracker.precise_shift` refines it at half size when it matters;
 * region trackers (OpenCV's CSRT, as in the paper) are updated round-robin,
   one every ``region_every`` frames, and correct their region's local motion:
   a region sits at its last CSRT box plus the global shift since that update;
@@ -46,13 +48,15 @@ class TrackState:
     """Result of one :meth:`Tracker.update`.
 
     spot: (x, y) pixels or None; spot_confidence: detection score (0 when None);
-    regions: every tracked region, ids as at initialisation; frame: frame index.
+    regions: every tracked region, ids as at initialisation; frame: frame index;
+    shift_px: the tissue's global shift since the first frame, (dx, dy) pixels.
     """
 
     frame: int
     spot: tuple[float, float] | None
     spot_confidence: float
     regions: tuple[TrackedRegion, ...]
+    shift_px: tuple[float, float] = (0.0, 0.0)
 
 
 def _csrt():
@@ -130,7 +134,11 @@ class Tracker:
         self.gate = float(association_gate_px)
         if regions is None:
             regions = detect_regions(frame, config)
-        self._ref = self._small(frame)
+        self._cap = np.uint8(np.percentile(frame[:, :, 2], 97))
+        self._ref = self._normalised(frame, self._SCALE)
+        self._first = frame.copy()
+        self._ref_half = None
+        self._window_half = None
         self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
         self._shift = np.zeros(2)
         self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift) for r in regions]
@@ -149,33 +157,61 @@ class Tracker:
 
     _SCALE = 4
 
-    @classmethod
-    def _small(cls, frame: np.ndarray) -> np.ndarray:
-        grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        h, w = grey.shape
-        return cv2.resize(grey, (w // cls._SCALE, h // cls._SCALE), interpolation=cv2.INTER_AREA).astype(np.float32)
+    def _normalised(self, frame: np.ndarray, scale: int) -> np.ndarray:
+        # The red channel, clipped below the first frame's brightest tissue: the green aiming
+        # spot is nearly invisible in red, and clipping flattens the surgical beam's core and the
+        # glints, which otherwise drag the tissue's shift by up to half a pixel. Divided by its
+        # blur: the endoscope's light fall-off does not move with the tissue and would pull the
+        # estimate towards zero.
+        red = np.minimum(frame[:, :, 2], self._cap)
+        if scale <= 2:
+            red = red.astype(np.float32)  # the precise estimate: no 8-bit rounding of the averages
+        h, w = red.shape
+        small = cv2.resize(red, (w // scale, h // scale), interpolation=cv2.INTER_AREA).astype(np.float32)
+        small = small / np.maximum(cv2.GaussianBlur(small, (0, 0), 24.0 / scale), 1.0)
+        sh, sw = small.shape
+        return np.ascontiguousarray(small[sh // 8: sh - sh // 8, sw // 8: sw - sw // 8])
 
     def _global_shift(self, frame: np.ndarray) -> np.ndarray:
-        (dx, dy), response = cv2.phaseCorrelate(self._ref, self._small(frame), self._window)
+        (dx, dy), response = cv2.phaseCorrelate(self._ref, self._normalised(frame, self._SCALE), self._window)
         if response < 0.05:  # no reliable peak (smoke, glare): keep the last estimate
             return self._shift
         return np.array([dx, dy]) * self._SCALE
 
-    def update(self, frame: np.ndarray) -> TrackState:
-        """Process the next frame and return the spot and the regions."""
+    def precise_shift(self, frame: np.ndarray) -> np.ndarray:
+        """The tissue's shift since the first frame, (dx, dy) pixels, to about 0.1 px (half-size
+        phase correlation, ~3 ms): for re-planning once the tissue is still, not every frame."""
+        self._check(frame)
+        if self._ref_half is None:
+            self._ref_half = self._normalised(self._first, 2)
+            self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
+        (dx, dy), _ = cv2.phaseCorrelate(self._ref_half, self._normalised(frame, 2), self._window_half)
+        return np.array([dx, dy]) * 2.0
+
+    def update(self, frame: np.ndarray, focus: int | None = None) -> TrackState:
+        """Process the next frame and return the spot and the regions.
+
+        ``focus``: the id of the region that matters most now (the one being treated); every
+        other CSRT slot goes to it, so that its loss is seen twice as fast.
+        """
         self._check(frame)
         self._frame += 1
-        self._shift = self._global_shift(frame)
         m = None
         if self._spot is not None:
             m = find_spot(frame, self._spot, self.spot_diameter_px, self.config)
         if m is None:
             m = find_spot(frame, None, self.spot_diameter_px, self.config)
         self._spot = None if m is None else m.xy
+        self._shift = self._global_shift(frame)
         live = [t for t in self._tracks if not t.lost]
         if live and self._frame % self.region_every == 0:
-            t = live[self._next % len(live)]
-            self._next += 1
+            slot = self._frame // self.region_every
+            focused = [t for t in live if t.id == focus]
+            if focused and slot % 2 == 0:
+                t = focused[0]
+            else:
+                t = live[self._next % len(live)]
+                self._next += 1
             t.update(frame, self._shift)
         if any(t.lost for t in self._tracks):
             self._since_redetect += 1
@@ -183,7 +219,17 @@ class Tracker:
                 self._since_redetect = 0
                 self._reassociate(frame)
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
-        return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions)
+        return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions,
+                          (float(self._shift[0]), float(self._shift[1])))
+
+    def mark_lost(self, region_id: int) -> None:
+        """Flag a region's tracker as failed (an operator's call, or fault injection): it is
+        re-detected and re-associated like any lost region."""
+        for t in self._tracks:
+            if t.id == region_id:
+                t.lost = True
+                return
+        raise KeyError(region_id)
 
     def _reassociate(self, frame: np.ndarray) -> None:
         found = detect_regions(frame, self.config)

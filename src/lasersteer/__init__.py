@@ -14,7 +14,7 @@ from .planning.patterns import PATTERNS, scan_region
 from .planning.plan import SCHEMA, Plan, Segment, plan_from_regions, plan_scan
 from .planning.regions import Region, region_from_contour, regions_from_labels
 from .vision import Tracker, TrackState, detect_regions, detect_spot
-from .control import Command, ControlConfig, GateConfig, LaserGate, LaserSteering
+from .control import Command, ControlConfig, GateConfig, LaserGate, LaserSteering, MonitorConfig
 
 __version__ = "0.1.0"
 
@@ -26,5 +26,5 @@ __all__ = [
     "Plan", "Segment", "SCHEMA", "plan_scan", "plan_from_regions",
     "CoverageStats", "coverage_stats",
     "detect_regions", "detect_spot", "Tracker", "TrackState",
-    "LaserSteering", "Command", "ControlConfig", "LaserGate", "GateConfig",
+    "LaserSteering", "Command", "ControlConfig", "LaserGate", "GateConfig", "MonitorConfig",
 ]

@@ -46,6 +46,7 @@ class MonitorConfig:
     actuation_window, actuation_min_px, actuation_tolerance: over this many frames, when the
         expected spot motion exceeds ``actuation_min_px``, the measured motion must match it to
         within this share of it.
+    jump_px: a frame-to-frame spot motion this far from the commanded one is a jump (actuation).
     hold_frames: a fault stays active this long after its last evidence.
     lost_stop_s, actuation_stop_s, pause_stop_s, region_wait_s: stop the procedure (or skip a
         region) after the spot has been lost, the actuators unresponsive, the procedure paused,
@@ -62,6 +63,7 @@ class MonitorConfig:
     actuation_window: int = 8
     actuation_min_px: float = 3.0
     actuation_tolerance: float = 0.5
+    jump_px: float = 2.0
     hold_frames: int = 10
     lost_stop_s: float = 5.0
     actuation_stop_s: float = 8.0
@@ -82,6 +84,7 @@ class FaultMonitor:
         self._ref_saturated: float | None = None
         self._motion: list[tuple[np.ndarray, np.ndarray]] = []
         self._shifts: list[np.ndarray] = []
+        self.jumped = False  # this frame's spot motion was a jump (learn nothing from it)
         self._still = 0
 
     # -- evidence ------------------------------------------------------------------------
@@ -121,9 +124,17 @@ class FaultMonitor:
     def motion(self, measured_px: np.ndarray | None, expected_step_px: np.ndarray | None) -> None:
         """The spot's measured position and the image motion the commands should have made since
         the previous frame; None breaks the window (a frame without a measurement)."""
+        self.jumped = False
         if measured_px is None or expected_step_px is None:
             self._motion.clear()
             return
+        self.jumped = False
+        if self._motion:
+            # A jump no command explains (a wire slipping, a knock): at once, not after a window.
+            step = np.asarray(measured_px, float) - self._motion[-1][0]
+            if float(np.hypot(*(step - expected_step_px))) > self.config.jump_px:
+                self.raise_fault("actuation")
+                self.jumped = True
         self._motion.append((np.asarray(measured_px, float), np.asarray(expected_step_px, float)))
         n = self.config.actuation_window
         if len(self._motion) > n + 1:

@@ -317,7 +317,7 @@ class LaserSteering:
         moved = None if meas is None or self._last_meas is None else meas - self._last_meas
         inc = self._predicted_motion(J, 1, lag=cfg.latency_frames) if meas is not None else None
         mon.motion(meas, inc)
-        if self.estimating and moved is not None and "actuation" not in mon.active():
+        if self.estimating and moved is not None and not mon.jumped:
             self._broyden(moved)
         self._last_meas = meas
         if meas is not None:

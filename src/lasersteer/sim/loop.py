@@ -375,6 +375,8 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
         after = [r for r in rows if r["t_s"] >= t_end]
         recovered = next((r["t_s"] for r in after if r["phase"] in ("scan", "transit") and not r["detected"]), None)
         started = any(r["t_s"] >= t0 for r in rows)
+        if f.duration_s >= 1e8:
+            recovered = None  # a fault that never ends cannot be recovered from
         faults.append({"kind": f.kind, "start_s": round(t0, 3), "duration_s": f.duration_s, "magnitude": f.magnitude,
                        "occurred": started,
                        "recovery_s": None if recovered is None or not started else round(recovered - t_end, 3)})

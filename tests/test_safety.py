@@ -1,0 +1,284 @@
+"""Safety: the gate's invariant (property-based), no-fire zones, fault scenarios, bad input."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import shapely
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lasersteer import LaserSteering
+from lasersteer.control.gate import GateConfig, LaserGate
+from lasersteer.errors import ImageError, LaserSteerError, MaskError, PlanFormatError, PlanningError
+from lasersteer.io import read_image, read_labels
+from lasersteer.planning.plan import Plan, plan_scan
+from lasersteer.planning.zones import keep_out_mask, mask_geometry, route_transit
+from lasersteer.sim.endoscope import make_scene
+from lasersteer.sim.faults import FAULT_KINDS, Fault, default_fault
+from lasersteer.sim.loop import SimConfig, simulate
+from lasersteer.sim.shapes import random_labels
+
+SHAPE = (120, 160)
+
+
+def _labels(seed: int, n: int = 3) -> np.ndarray:
+    return random_labels(np.random.default_rng(seed), SHAPE, n, radius_px=(6.0, 14.0))
+
+
+def _band(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    m = np.zeros(SHAPE, np.uint8)
+    p = rng.uniform([0, 0], [SHAPE[1], SHAPE[0]], (2, 2)).astype(int)
+    cv2.line(m, tuple(map(int, p[0])), tuple(map(int, p[1])), 1, int(rng.integers(2, 7)))
+    return m
+
+
+# -- the gate, property-based ------------------------------------------------------------------
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), margin=st.floats(-1.5, 2.5),
+       stream=st.lists(st.tuples(st.floats(-20, 180), st.floats(-20, 140), st.floats(0, 1),
+                                 st.sampled_from(["surgical", "aim"]), st.integers(0, 4), st.booleans(),
+                                 st.floats(-3, 3), st.floats(-3, 3)), min_size=1, max_size=60))
+def test_gate_never_fires_outside_the_allowed_area(seed, margin, stream):
+    labels = _labels(seed)
+    plan_regions = plan_scan(labels=labels, start=(1.0, 1.0), small_regions="treat").regions
+    keep = keep_out_mask(_band(seed), 5.0)
+    no_fire = mask_geometry(keep)
+    gate = LaserGate(plan_regions, 5.0, GateConfig(margin_px=margin), no_fire=no_fire)
+    allowed = {r.id: r.polygon.buffer(max(margin, 0.0) + 1e-6) for r in plan_regions}
+    for x, y, conf, req, rid, fault, ex, ey in stream:
+        rid = rid if rid > 0 else None
+        state = gate.decide(req, rid, (x, y), conf, (x + ex * 0.3, y + ey * 0.3), fault=fault,
+                            predicted_xy=(x + ex, y + ey), step_px=float(np.hypot(ex, ey)))
+        if state == "surgical":
+            assert req == "surgical" and not fault and conf >= gate.config.min_confidence
+            assert rid in allowed and allowed[rid].contains(shapely.Point(x, y))
+            assert allowed[rid].contains(shapely.Point(x + ex, y + ey))
+            assert no_fire is None or not no_fire.intersects(shapely.Point(x, y))
+            assert labels[int(round(y)), int(round(x))] > 0 or margin > 0
+
+
+def test_gate_margin_is_at_most_half_the_spot():
+    regions = plan_scan(labels=_labels(1), start=(1.0, 1.0), small_regions="treat").regions
+    with pytest.raises(PlanningError, match="half the spot"):
+        LaserGate(regions, 5.0, GateConfig(margin_px=2.6))
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(moves=st.lists(st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.sampled_from(["frame", "none", "glare"])),
+                      min_size=5, max_size=40))
+def test_steering_never_fires_outside_whatever_the_spot_does(moves):
+    """Any stream of spot positions (jumps, missing frames, glare): surgical only on residue."""
+    scene = make_scene(5, n_regions=2, radius_px=(14.0, 18.0))
+    first = scene.render((384.0, 288.0))
+    plan = plan_scan(first.image, labels=scene.labels)
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=np.eye(2), tracking=False)
+    # Start on the first scan point, then let the stream push the spot around.
+    xy = np.array(plan.segments[1].points[0], float)
+    rng = np.random.default_rng(0)
+    from lasersteer.sim.faults import add_glare
+
+    for dx, dy, kind in moves:
+        xy = np.clip(xy + (dx, dy), 5, (762, 570))
+        f = scene.render(tuple(xy), rng=rng)
+        image = None if kind == "none" else (add_glare(f.image, 6, rng) if kind == "glare" else f.image)
+        cmd = steer.step(image)
+        if cmd.laser == "surgical":
+            assert image is not None
+            x, y = int(round(xy[0])), int(round(xy[1]))
+            assert scene.labels[y, x] > 0, (xy, cmd)
+
+
+# -- no-fire zones ---------------------------------------------------------------------------
+
+def test_no_fire_zone_is_cut_out_of_the_regions_and_recorded_in_the_plan():
+    labels = np.zeros(SHAPE, np.uint8)
+    cv2.rectangle(labels, (20, 30), (80, 70), 1, -1)
+    nf = np.zeros(SHAPE, np.uint8)
+    nf[:, 48:52] = 1  # a nerve straight through the region
+    plan = plan_scan(labels=labels, start=(5.0, 5.0), no_fire=nf)
+    keep = keep_out_mask(nf, 5.0)
+    assert len(plan.regions) == 2  # the band splits it in two
+    for seg in plan.segments:
+        if seg.kind == "scan":
+            for x, y in seg.points:
+                assert not keep[int(round(y)), int(round(x))]
+    back = Plan.from_json(plan.to_json())
+    assert back.no_fire is not None and abs(back.no_fire.area - plan.no_fire.area) < 1e-6
+    gate = LaserGate(back.regions, 5.0, no_fire=back.no_fire)
+    assert not gate.allowed(1, (50.0, 50.0)) and not gate.allowed(2, (50.0, 50.0))
+
+
+def test_transits_go_round_a_no_fire_zone():
+    wall = shapely.box(40, 10, 60, 100)
+    route = route_transit((10, 50), (90, 50), wall, clearance_px=1.0, bounds=(0, 0, 150, 150))
+    assert len(route) > 2
+    assert not shapely.LineString(route).intersects(wall.buffer(0.9))
+    # No way round inside the bounds: straight across (the aiming laser may cross).
+    straight = route_transit((10, 50), (90, 50), shapely.box(40, -10, 60, 200), bounds=(0, 0, 150, 150))
+    assert len(straight) == 2
+
+
+def test_no_fire_closed_loop_never_fires_in_the_zone():
+    m = simulate(SimConfig(seed=4, n_regions=2, region_radius_px=(12.0, 16.0), regions_from="truth",
+                           no_fire=True, max_time_s=150.0)).metrics
+    assert m["surgical_frames_in_no_fire"] == 0
+    assert m["surgical_frames_outside_allowed"] == 0
+    assert m["completed"] and m["coverage_treatable_pct"] > 95.0
+
+
+# -- fault scenarios in the closed loop --------------------------------------------------------
+
+QUICK = dict(seed=3, n_regions=1, region_radius_px=(12.0, 14.0), regions_from="truth", max_time_s=120.0)
+
+
+def _run(kind: str, start_s: float = 2.0):
+    f = default_fault(kind)
+    return simulate(SimConfig(faults=(Fault(kind, start_s, f.duration_s, f.magnitude),), **QUICK))
+
+
+@pytest.mark.parametrize("kind", [k for k in FAULT_KINDS if k not in ("spot-gone", "spot-out-of-view")])
+def test_each_fault_is_survived_without_firing_outside(kind):
+    r = _run(kind)
+    m = r.metrics
+    assert m["completed"], (kind, m["stop_reason"])
+    assert m["surgical_frames_outside_allowed"] == 0
+    assert m["coverage_pct"] > 95.0
+    assert m["faults"][0]["recovery_s"] is not None
+    rows = r.trajectory
+    # The fault is seen: the laser is never surgical while the monitor reports one.
+    assert any(row["detected"] for row in rows), kind
+    for row in rows:
+        if row["detected"]:
+            assert row["laser"] != "surgical", row
+    if kind == "tissue-shift":
+        assert any(e["event"] == "replan" for e in m["events"])
+    if kind == "dropped-frames":
+        assert any("no-frame" in row["detected"] for row in rows)
+
+
+def test_spot_knocked_out_of_view_recovers_and_only_the_knock_frame_can_burn_outside():
+    r = _run("spot-out-of-view")
+    m = r.metrics
+    assert m["completed"]
+    onset = m["faults"][0]["start_s"]
+    for row in r.trajectory:
+        if row["laser"] == "surgical" and abs(row["t_s"] - onset) > 0.1:
+            # Away from the knock itself (which the one-frame-old image cannot show), on residue.
+            x, y = int(round(row["true_x"])), int(round(row["true_y"]))
+            assert r.labels[y, x] > 0
+
+
+def test_spot_that_never_comes_back_stops_the_procedure_with_a_report():
+    m = _run("spot-gone").metrics
+    assert not m["completed"]
+    assert "not seen" in m["stop_reason"]
+    assert m["untreated_regions"] == [1]
+    assert m["surgical_frames_outside_allowed"] <= 1  # the knock frame, as above
+
+
+def test_unknown_fault_is_a_clear_error():
+    with pytest.raises(LaserSteerError, match="unknown fault"):
+        default_fault("meteor")
+
+
+# -- bad input -------------------------------------------------------------------------------
+
+@settings(max_examples=40, deadline=None)
+@given(data=st.binary(max_size=2000))
+def test_random_bytes_are_never_an_image_or_a_plan(tmp_path_factory, data):
+    p = tmp_path_factory.mktemp("rb") / "x.png"
+    p.write_bytes(data)
+    with pytest.raises(LaserSteerError):
+        read_image(p)
+    with pytest.raises(LaserSteerError):
+        read_labels(p)
+    with pytest.raises(PlanFormatError):
+        Plan.from_json(data)
+
+
+json_values = st.recursive(st.none() | st.booleans() | st.floats(allow_nan=True) | st.integers() | st.text(max_size=5),
+                           lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=5),
+                           max_leaves=20)
+
+
+@settings(max_examples=80, deadline=None)
+@given(value=json_values)
+def test_any_json_that_is_not_a_plan_is_a_plan_format_error(value):
+    with pytest.raises(PlanFormatError):
+        Plan.from_dict(value)
+
+
+@pytest.fixture(scope="module")
+def good_plan_dict():
+    return json.loads(plan_scan(labels=_labels(7), start=(2.0, 3.0), small_regions="treat").to_json())
+
+
+@settings(max_examples=60, deadline=None)
+@given(path=st.lists(st.integers(0, 30), min_size=1, max_size=4),
+       bad=st.sampled_from([None, float("nan"), "x", [], {}, -1, 1e308, [[float("inf"), 0]]]))
+def test_a_corrupted_plan_is_rejected_or_still_valid(good_plan_dict, path, bad):
+    d = json.loads(json.dumps(good_plan_dict))
+    node = d
+    for step in path[:-1]:
+        keys = list(node) if isinstance(node, dict) else list(range(len(node))) if isinstance(node, list) else []
+        if not keys:
+            break
+        node = node[keys[step % len(keys)]]
+    if isinstance(node, (dict, list)) and len(node):
+        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
+        node[keys[path[-1] % len(keys)]] = bad
+    try:
+        plan = Plan.from_dict(d)
+    except PlanFormatError:
+        return
+    Plan.from_json(plan.to_json())  # whatever was accepted is a usable plan
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 100_000), n=st.integers(1, 5), x=st.floats(0, 159), y=st.floats(0, 119))
+def test_plan_json_round_trips(seed, n, x, y):
+    plan = plan_scan(labels=_labels(seed, n), start=(x, y), small_regions="treat")
+    text = plan.to_json()
+    assert Plan.from_json(text).to_json() == text
+
+
+def test_bad_inputs_get_a_named_error(tmp_path):
+    labels = _labels(3)
+    image = np.full(SHAPE + (3,), 120, np.uint8)
+    with pytest.raises(ImageError, match="greyscale"):
+        plan_scan(np.zeros(SHAPE, np.uint8), labels=labels, start=(1, 1))
+    with pytest.raises(ImageError, match="dtype"):
+        plan_scan(image.astype(np.float64), labels=labels, start=(1, 1))
+    with pytest.raises(MaskError, match="size"):
+        plan_scan(image, labels=labels[:, :-3], start=(1, 1))
+    with pytest.raises(MaskError):
+        plan_scan(labels=np.ones(SHAPE, np.uint8), start=(1, 1))
+    tiny = np.zeros(SHAPE, np.uint8)
+    tiny[50:53, 60:63] = 1
+    with pytest.raises(MaskError, match="smaller than the laser spot"):
+        plan_scan(labels=tiny, start=(1, 1))
+    assert len(plan_scan(labels=tiny, start=(1, 1), small_regions="treat").regions) == 1
+    with pytest.raises(MaskError, match="no-fire mask"):
+        plan_scan(labels=labels, start=(1, 1), no_fire=np.ones((5, 5), np.uint8))
+    with pytest.raises(PlanningError, match="no-fire"):
+        plan_scan(labels=labels, start=(1, 1), no_fire=cv2.dilate((labels > 0).astype(np.uint8), np.ones((9, 9))))
+    # A 32-bit float image file.
+    p = tmp_path / "float.tiff"
+    cv2.imwrite(str(p), np.zeros(SHAPE + (3,), np.float32))
+    with pytest.raises(ImageError):
+        read_image(p)
+    with pytest.raises(MaskError):
+        read_labels(p)
+    d = json.loads(plan_scan(labels=labels, start=(1, 1), small_regions="treat").to_json())
+    for mutate, match in [(lambda d: d.update(schema="lasersteer.plan/9"), "schema"),
+                          (lambda d: d.pop("segments"), "segments"),
+                          (lambda d: d.update(mm_per_px=float("nan")), "mm_per_px"),
+                          (lambda d: d["segments"][0].update(points=[[float("nan"), 1.0]]), "NaN")]:
+        bad = json.loads(json.dumps(d))
+        mutate(bad)
+        with pytest.raises(PlanFormatError, match=match):
+            Plan.from_json(json.dumps(bad))

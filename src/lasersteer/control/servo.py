@@ -35,20 +35,12 @@ from ..errors import PlanningError
 from ..geometry import resample_polyline
 from ..planning.plan import Plan
 from ..vision.detect import DetectorConfig, find_spot
+from ..vision.track import check_frame
 from .gate import GateConfig, LaserGate
 from .monitor import FaultMonitor, MonitorConfig
 
 #: Faults that make the image untrustworthy or the plan stale: the actuators hold still.
 PAUSING_FAULTS = frozenset({"no-frame", "stale-frame", "occlusion", "glare", "tissue-moving"})
-
-
-def _check_frame(frame) -> None:
-    from ..errors import ImageError
-
-    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3 or frame.size == 0:
-        raise ImageError(f"frames must be (H, W, 3) BGR uint8 arrays, got shape {getattr(frame, 'shape', None)}")
-    if frame.dtype != np.uint8:
-        raise ImageError(f"frames must be uint8, got {frame.dtype}")
 
 __all__ = ["ControlConfig", "Command", "LaserSteering", "CONTROLLERS"]
 
@@ -279,7 +271,7 @@ class LaserSteering:
         if frame is None:
             mon.raise_fault("no-frame", 0)
         else:
-            _check_frame(frame)
+            check_frame(frame)
             if stamp_s is not None and self._t - float(stamp_s) > \
                     (cfg.latency_frames + mon.config.stale_frames) * self.dt + 1e-9:
                 mon.raise_fault("stale-frame", 0)

@@ -30,7 +30,7 @@ from ..errors import ImageError, NotAvailableError
 from ..planning.regions import Region
 from .detect import DetectorConfig, detect_regions, find_spot
 
-__all__ = ["TrackedRegion", "TrackState", "Tracker"]
+__all__ = ["TrackedRegion", "TrackState", "Tracker", "check_frame"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +57,14 @@ class TrackState:
     spot_confidence: float
     regions: tuple[TrackedRegion, ...]
     shift_px: tuple[float, float] = (0.0, 0.0)
+
+
+def check_frame(frame) -> None:
+    """Raise ImageError unless ``frame`` is an (H, W, 3) uint8 BGR camera frame."""
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3 or frame.size == 0:
+        raise ImageError(f"frames must be (H, W, 3) BGR uint8 arrays, got shape {getattr(frame, 'shape', None)}")
+    if frame.dtype != np.uint8:
+        raise ImageError(f"frames must be uint8, got {frame.dtype}")
 
 
 def _csrt():
@@ -126,7 +134,7 @@ class Tracker:
     def __init__(self, frame: np.ndarray, regions: list[Region] | None = None, *, spot_diameter_px: float = 5.0,
                  region_every: int = 4, redetect_every: int = 10, association_gate_px: float = 40.0,
                  config: DetectorConfig = DetectorConfig(), pad_px: int = 8):
-        self._check(frame)
+        check_frame(frame)
         self.config = config
         self.spot_diameter_px = float(spot_diameter_px)
         self.region_every = max(1, int(region_every))
@@ -147,13 +155,6 @@ class Tracker:
         self._spot: tuple[float, float] | None = None
         self._since_redetect = 0
 
-    @staticmethod
-    def _check(frame) -> None:
-        if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3 or frame.size == 0:
-            shape = getattr(frame, "shape", None)
-            raise ImageError(f"tracker frames must be (H, W, 3) BGR arrays, got shape {shape}")
-        if frame.dtype != np.uint8:
-            raise ImageError(f"tracker frames must be uint8, got {frame.dtype}")
 
     _SCALE = 4
 
@@ -181,7 +182,7 @@ class Tracker:
     def precise_shift(self, frame: np.ndarray) -> np.ndarray:
         """The tissue's shift since the first frame, (dx, dy) pixels, to about 0.1 px (half-size
         phase correlation, ~3 ms): for re-planning once the tissue is still, not every frame."""
-        self._check(frame)
+        check_frame(frame)
         if self._ref_half is None:
             self._ref_half = self._normalised(self._first, 2)
             self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
@@ -194,7 +195,7 @@ class Tracker:
         ``focus``: the id of the region that matters most now (the one being treated); every
         other CSRT slot goes to it, so that its loss is seen twice as fast.
         """
-        self._check(frame)
+        check_frame(frame)
         self._frame += 1
         m = None
         if self._spot is not None:

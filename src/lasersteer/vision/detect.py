@@ -131,14 +131,12 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     cand = seeded[lab].astype(np.uint8)
     cand = _refine(cand, whiteness, valid & bright, seeds)
     ell = cv2.getStructuringElement
-    # A glint lying on a residue was masked out above and would split it: glint pixels that
-    # touch a candidate rejoin it (a component that is mostly glint is dropped below).
-    touching = cv2.dilate(cand, ell(cv2.MORPH_ELLIPSE, (5, 5))).astype(bool)
-    n_g, lab_g = cv2.connectedComponents(near_glint.astype(np.uint8), connectivity=8)
-    hit = np.zeros(n_g, bool)
-    hit[np.unique(lab_g[touching & near_glint])] = True
-    hit[0] = False
-    cand = cand | hit[lab_g].astype(np.uint8)
+    # A glint lying on a residue was masked out above and would split it or notch it: the
+    # glint pixels that a closing of the candidate covers rejoin it. Not the whole glint: one
+    # that sits on the rim sticks out onto healthy tissue, where the laser must not follow.
+    k_close = 2 * (2 * config.glint_margin_px + 3) + 1
+    closed = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, ell(cv2.MORPH_ELLIPSE, (k_close, k_close))).astype(bool)
+    cand = cand | (near_glint & closed).astype(np.uint8)
     cand = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, ell(cv2.MORPH_ELLIPSE, (7, 7)))
     contours, _ = cv2.findContours(cand, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     cand = np.zeros_like(cand)

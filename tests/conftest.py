@@ -1,6 +1,12 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# The same examples on every run: CI must not fail on an example a previous run never tried.
+# (Explore with more examples locally: pytest --hypothesis-seed=N, or raise max_examples.)
+settings.register_profile("lasersteer", derandomize=True, print_blob=True)
+settings.load_profile("lasersteer")
 
 
 def ellipse_labels(shape_hw, specs):

@@ -6,9 +6,9 @@ was detected in this frame with enough confidence, the measured spot lies in
 the region being treated (its pixel polygon grown by ``margin_px``, at most
 d/2; a negative margin shrinks it, a safety band for the image's latency and
 the wires' backlash), it is within ``max_error_px`` of the desired path
-(the controller passes the closest path point), it moved at most
-``max_step_px`` since the last frame (a jumping spot, a wire's backlash letting
-go, is not where the latency-delayed image says), it is not in the plan's keep-out
+(the controller passes the closest path point), its motion since the last frame
+differs from the commanded motion by at most ``max_step_px`` (a jumping spot, a
+wire's backlash letting go, is not where the latency-delayed image says), it is not in the plan's keep-out
 zone (the no-fire mask grown by d/2, :mod:`lasersteer.planning.zones`; on its
 boundary counts as in), and no fault is active (:mod:`lasersteer.control.monitor`).
 Otherwise the aiming laser stays on (the spot must stay visible to be found
@@ -71,8 +71,9 @@ class LaserGate:
         """The laser state for this frame.
 
         ``predicted_xy``, when given, is where the spot is expected to be now (the image
-        is a frame or more old): it must lie in the region too. ``step_px`` is the
-        measured spot's displacement since the previous frame, if known.
+        is a frame or more old): it must lie in the region too. ``step_px`` is the part
+        of the measured spot's displacement since the previous frame that the commands
+        do not explain (measured minus expected motion), if known.
         """
         if done:
             return "off"

@@ -43,9 +43,10 @@ class MonitorConfig:
         ``motion_frames`` frames (the shift's frame-to-frame noise is about 0.2 px).
     steady_frames: the tissue is steady again after this many still frames (then re-plan).
     replan_px: re-plan when the tissue has moved by more than this since the last plan.
-    actuation_window, actuation_min_px, actuation_tolerance: over this many frames, when the
-        expected spot motion exceeds ``actuation_min_px``, the measured motion must match it to
-        within this share of it.
+    actuation_window, actuation_min_px, actuation_tolerance, actuation_floor_px: over this many
+        frames, when the expected spot motion exceeds ``actuation_min_px``, the measured motion
+        must match it to within this share of it plus the floor (the wires' friction and the
+        rest of their play make slow corrections fall short by 1-2 px; that is no fault).
     jump_px: a frame-to-frame spot motion this far from the commanded one is a jump (actuation).
     hold_frames: a fault stays active this long after its last evidence.
     lost_stop_s, actuation_stop_s, pause_stop_s, region_wait_s: stop the procedure (or skip a
@@ -63,6 +64,7 @@ class MonitorConfig:
     actuation_window: int = 8
     actuation_min_px: float = 3.0
     actuation_tolerance: float = 0.5
+    actuation_floor_px: float = 2.0
     jump_px: float = 2.0
     hold_frames: int = 10
     lost_stop_s: float = 5.0
@@ -144,8 +146,8 @@ class FaultMonitor:
         seen = self._motion[-1][0] - self._motion[0][0]
         expected = np.sum([e for _, e in self._motion[1:]], axis=0)
         size = float(np.hypot(*expected))
-        if size >= self.config.actuation_min_px and \
-                float(np.hypot(*(seen - expected))) > self.config.actuation_tolerance * size:
+        if size >= self.config.actuation_min_px and float(np.hypot(*(seen - expected))) > \
+                self.config.actuation_tolerance * size + self.config.actuation_floor_px:
             self.raise_fault("actuation")
 
     def tissue(self, shift_px: np.ndarray | None) -> bool:

@@ -377,7 +377,7 @@ class LaserSteering:
         fault = bool(faults) or (region is not None and region in lost_regions)
         laser = self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), conf, on_path,
                                  fault=fault, done=self.done, predicted_xy=tuple(pred + J @ v * self.dt),
-                                 step_px=None if moved is None else float(np.hypot(*moved)))
+                                 step_px=None if moved is None else float(np.hypot(*(moved - inc))))
         phase = "done" if self.done else ("paused" if faults else ("scan" if on_scan else "transit"))
         return self._emit(v, phase, meas, desired, region, laser)
 

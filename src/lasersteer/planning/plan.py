@@ -266,7 +266,10 @@ def _plan_from_dict(data: Any) -> Plan:
         where = f"regions[{i}]"
         rid = int(_num(_need(rd, "id", where), f"{where}.id"))
         contour = _arr(_need(rd, "contour", where), f"{where}.contour")
-        holes = [_arr(hh, f"{where}.holes") for hh in rd.get("holes", [])] if isinstance(rd, dict) else []
+        raw_holes = rd.get("holes", [])
+        if not isinstance(raw_holes, list):
+            raise PlanFormatError(f"plan field {where}.holes must be a list of contours")
+        holes = [_arr(hh, f"{where}.holes") for hh in raw_holes]
         area = _num(_need(rd, "area_px", where), f"{where}.area_px")
         reg = region_from_contour(rid, contour, holes, area)
         nodes = _need(rd, "nodes", where)

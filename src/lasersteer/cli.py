@@ -86,6 +86,7 @@ def _metrics_table(rows: list[dict], title: str) -> Table:
             ("STD (µm)", "std_error_um"), ("Cover (%)", "coverage_pct"),
             ("Error at waypoint (µm)", "desired_error_um"), ("Collateral (%)", "collateral_pct"),
             ("Time (s)", "procedure_time_s"), ("Off-residue surgical frames", "surgical_frames_off_region"),
+            ("Outside allowed (d/2)", "surgical_frames_outside_allowed"),
             ("Completed", "completed")]
     for name, _ in cols:
         t.add_column(name, justify="right")
@@ -188,7 +189,8 @@ def bench(
         summary.append(_summary_row(c, j, rows))
     t = Table(title="Averages side by side (paper's Table 1: 85.78 µm, 25.46 µm, 98.12 %)")
     for col in ("controller", "Jacobian", "mean error µm", "STD µm", "cover %", "error at waypoint µm",
-                "collateral %", "time s", "off-residue surgical frames", "completed", "sim speed x real time"):
+                "collateral %", "time s", "off-residue surgical frames", "outside allowed (d/2)", "completed",
+                "sim speed x real time"):
         t.add_column(col, justify="right")
     for r in summary:
         t.add_row(*[f"{v:.2f}" if isinstance(v, float) else str(v) for v in r.values()])
@@ -217,6 +219,7 @@ def _summary_row(controller: str, jacobian: str, rows: list[dict]) -> dict:
             "desired_error_um": mean("desired_error_um") if controller == "paper" else "-",
             "collateral_pct": mean("collateral_pct"), "procedure_time_s": mean("procedure_time_s"),
             "surgical_frames_off_region": int(sum(r["surgical_frames_off_region"] for r in rows)),
+            "surgical_frames_outside_allowed": int(sum(r["surgical_frames_outside_allowed"] for r in rows)),
             "completed": f"{sum(r['completed'] for r in rows)}/{len(rows)}",
             "realtime_factor": mean("realtime_factor")}
 

@@ -55,7 +55,9 @@ class ControlConfig:
     backlash, stiction: per-actuator play (full width) and Coulomb rate loss, when known
     from calibration; the follower then pre-compensates them (inverse backlash model).
     track_every_frames: one region's CSRT tracker is updated every this many frames (a CSRT
-    update costs 14-25 ms; the tissue's global shift, measured every frame, moves all regions).
+    update costs 14-25 ms; every other one goes to the region being treated).
+    shift_every_frames: the tissue's global shift (which moves all regions, and says when the
+    tissue moves) is measured every this many frames (~0.5 ms each).
     """
 
     controller: str = "follow"
@@ -84,7 +86,8 @@ class ControlConfig:
     max_rate: float = 1.0
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
-    track_every_frames: int = 50
+    track_every_frames: int = 100
+    shift_every_frames: int = 2
 
 
 @dataclass(frozen=True)
@@ -409,7 +412,8 @@ class LaserSteering:
                 from ..vision.track import Tracker
 
                 self._tracker = Tracker(frame, list(self._plan0.regions), spot_diameter_px=self.plan.spot_diameter_px,
-                                        region_every=self.config.track_every_frames, config=self.detector)
+                                        region_every=self.config.track_every_frames,
+                                        shift_every=self.config.shift_every_frames, config=self.detector)
             st = self._tracker.update(frame, focus=self._current_region())
             meas = None if st.spot is None else np.array(st.spot)
             return meas, st.spot_confidence, st.shift_px, {r.id for r in st.regions if r.lost}

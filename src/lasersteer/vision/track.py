@@ -129,24 +129,26 @@ class Tracker:
         region_every: update one region tracker every this many frames.
         redetect_every: while a region is lost, run the detector this often (frames).
         association_gate_px: largest centroid distance for re-associating a detection.
+        shift_every: measure the tissue's global shift every this many frames.
     """
 
     def __init__(self, frame: np.ndarray, regions: list[Region] | None = None, *, spot_diameter_px: float = 5.0,
                  region_every: int = 4, redetect_every: int = 10, association_gate_px: float = 40.0,
-                 config: DetectorConfig = DetectorConfig(), pad_px: int = 8):
+                 config: DetectorConfig = DetectorConfig(), pad_px: int = 8, shift_every: int = 1):
         check_frame(frame)
         self.config = config
         self.spot_diameter_px = float(spot_diameter_px)
         self.region_every = max(1, int(region_every))
+        self.shift_every = max(1, int(shift_every))
         self.redetect_every = max(1, int(redetect_every))
         self.gate = float(association_gate_px)
         if regions is None:
             regions = detect_regions(frame, config)
         self._cap = np.uint8(np.percentile(frame[:, :, 2], 97))
+        self._light: dict[int, np.ndarray] = {}
         self._ref = self._normalised(frame, self._SCALE)
-        self._first = frame.copy()
-        self._ref_half = None
-        self._window_half = None
+        self._ref_half = self._normalised(frame, 2)
+        self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
         self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
         self._shift = np.zeros(2)
         self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift) for r in regions]
@@ -161,15 +163,18 @@ class Tracker:
     def _normalised(self, frame: np.ndarray, scale: int) -> np.ndarray:
         # The red channel, clipped below the first frame's brightest tissue: the green aiming
         # spot is nearly invisible in red, and clipping flattens the surgical beam's core and the
-        # glints, which otherwise drag the tissue's shift by up to half a pixel. Divided by its
-        # blur: the endoscope's light fall-off does not move with the tissue and would pull the
-        # estimate towards zero.
+        # glints, which otherwise drag the tissue's shift by up to half a pixel. Divided by the
+        # first frame's blur: the endoscope's light fall-off does not move with the tissue and
+        # would pull the estimate towards zero (it is fixed to the camera: one blur suffices).
         red = np.minimum(frame[:, :, 2], self._cap)
         if scale <= 2:
             red = red.astype(np.float32)  # the precise estimate: no 8-bit rounding of the averages
         h, w = red.shape
         small = cv2.resize(red, (w // scale, h // scale), interpolation=cv2.INTER_AREA).astype(np.float32)
-        small = small / np.maximum(cv2.GaussianBlur(small, (0, 0), 24.0 / scale), 1.0)
+        light = self._light.get(scale)
+        if light is None:
+            light = self._light[scale] = np.maximum(cv2.GaussianBlur(small, (0, 0), 24.0 / scale), 1.0)
+        small = small / light
         sh, sw = small.shape
         return np.ascontiguousarray(small[sh // 8: sh - sh // 8, sw // 8: sw - sw // 8])
 
@@ -183,9 +188,6 @@ class Tracker:
         """The tissue's shift since the first frame, (dx, dy) pixels, to about 0.1 px (half-size
         phase correlation, ~3 ms): for re-planning once the tissue is still, not every frame."""
         check_frame(frame)
-        if self._ref_half is None:
-            self._ref_half = self._normalised(self._first, 2)
-            self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
         (dx, dy), _ = cv2.phaseCorrelate(self._ref_half, self._normalised(frame, 2), self._window_half)
         return np.array([dx, dy]) * 2.0
 
@@ -203,7 +205,8 @@ class Tracker:
         if m is None:
             m = find_spot(frame, None, self.spot_diameter_px, self.config)
         self._spot = None if m is None else m.xy
-        self._shift = self._global_shift(frame)
+        if self._frame % self.shift_every == 0:
+            self._shift = self._global_shift(frame)
         live = [t for t in self._tracks if not t.lost]
         if live and self._frame % self.region_every == 0:
             slot = self._frame // self.region_every

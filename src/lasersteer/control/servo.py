@@ -216,6 +216,7 @@ class LaserSteering:
         self._tracker = None
         self._plan0 = plan
         self._plan_shift = np.zeros(2)
+        self._drift_checked = np.zeros(2)
         self._lost_regions: set[int] = set()
         self._freeze = False
         self._paused = 0
@@ -285,8 +286,11 @@ class LaserSteering:
                 if mon.tissue(shift):
                     self._replan(self._tissue_shift(frame))
                 elif shift is not None and not (mon.active() & {"tissue-moving"}) and \
-                        np.hypot(*(mon.settled_shift() - self._plan_shift)) > 1.0:
-                    # A slow drift, never fast enough to be seen moving.
+                        np.hypot(*(mon.settled_shift() - self._plan_shift)) > 1.0 and \
+                        np.hypot(*(mon.settled_shift() - self._drift_checked)) > 0.5:
+                    # A slow drift, never fast enough to be seen moving (checked once per half
+                    # pixel of the running estimate: it can be a pixel off where the precise one is not).
+                    self._drift_checked = mon.settled_shift()
                     self._replan(self._tissue_shift(frame))
         self._lost_regions = lost_regions
         if self.estimating and not self._id.finished:

@@ -129,3 +129,12 @@ def test_curved_surface_with_an_estimated_jacobian():
     m = simulate(SimConfig(seed=6, jacobian="estimated", regions_from="truth", plant=plant, **SMALL)).metrics
     assert m["completed"]
     assert m["mean_error_um"] < 60.0 and m["coverage_pct"] > 95.0
+
+
+def test_identification_measures_the_wires_backlash_without_being_told():
+    m = simulate(SimConfig(seed=2, jacobian="estimated", regions_from="truth", n_regions=1,
+                           region_radius_px=(10.0, 12.0), max_time_s=25.0)).metrics
+    play = m["identified_backlash_rad"]
+    assert play is not None
+    assert all(abs(b - 0.004) < 0.0005 for b in play[7:])  # the wires' 0.004 rad
+    assert all(b == 0.0 for b in play[:7])  # the arm's joints have none

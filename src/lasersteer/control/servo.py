@@ -54,6 +54,8 @@ class ControlConfig:
     paper_*: the paper's law; follow_*: the path follower; id_*: model-free start-up.
     backlash, stiction: per-actuator play (full width) and Coulomb rate loss, when known
     from calibration; the follower then pre-compensates them (inverse backlash model).
+    estimate_backlash: with the Jacobian estimated and no calibrated backlash, use the play
+    the start-up identification measured.
     track_every_frames: one region's CSRT tracker is updated every this many frames (a CSRT
     update costs 14-25 ms; every other one goes to the region being treated).
     shift_every_frames: the tissue's global shift (which moves all regions, and says when the
@@ -87,6 +89,7 @@ class ControlConfig:
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
     track_every_frames: int = 100
+    estimate_backlash: bool = True
     shift_every_frames: int = 2
 
 
@@ -401,7 +404,9 @@ class LaserSteering:
                     untreated.add(rid)
         return {"completed": bool(self.done and self.stop_reason is None), "stop_reason": self.stop_reason,
                 "progress": float(min(1.0, frac)), "untreated_regions": sorted(untreated),
-                "skipped_regions": sorted(self._skipped), "events": list(self._events)}
+                "skipped_regions": sorted(self._skipped), "events": list(self._events),
+                "identified_backlash": None if self._id is None or not self._id.finished
+                else [float(b) for b in self._id.backlash]}
 
     @property
     def tracker(self):
@@ -556,9 +561,11 @@ class LaserSteering:
     def _compensate(self, v: np.ndarray) -> np.ndarray:
         """Add the motor motion that takes up backlash and friction before the tip can move."""
         cfg = self.config
-        if cfg.backlash is None and cfg.stiction is None:
+        if cfg.backlash is None and cfg.stiction is None and not (self.estimating and cfg.estimate_backlash):
             return v
-        b = np.zeros(self.n) if cfg.backlash is None else np.asarray(cfg.backlash, float)
+        b = np.asarray(cfg.backlash, float) if cfg.backlash is not None else \
+            (self._id.backlash if self._id is not None and self._id.finished and cfg.estimate_backlash
+             else np.zeros(self.n))
         f = np.zeros(self.n) if cfg.stiction is None else np.asarray(cfg.stiction, float)
         # Take up most of the play, not all of it: over-compensating a reversal makes the next
         # correction reverse again, a limit cycle.
@@ -645,7 +652,9 @@ class _Identification:
     forward, a step back that takes up the play the other way, a measured step
     back; the column of J is the mean measured displacement over the step size.
     The step grows until the spot moves ``id_target_px``, so the same schedule
-    works for a stiff arm joint and for a wire-driven bend.
+    works for a stiff arm joint and for a wire-driven bend. The first step back
+    also measures the play: it moves the spot less than the second by the play
+    it takes up, so play = step (1 - |first| / |second|) (``backlash``).
     """
 
     n: int
@@ -664,6 +673,8 @@ class _Identification:
         self._phase = 0
         self._ref = None
         self._disp: list[np.ndarray] = []
+        self._after_plus: np.ndarray | None = None
+        self.backlash = np.zeros(self.n)
 
     def step(self, meas) -> np.ndarray:
         v = np.zeros(self.n)
@@ -675,18 +686,26 @@ class _Identification:
         elif action == "move-":
             v[self._i] = -self._step[self._i]
         elif action == "mark":
+            if self._after_plus is not None:
+                self._disp.append(meas - self._after_plus)  # the step back that took up the play
             self._ref = meas.copy()
         elif action == "read+":
             self._disp = [meas - self._ref]
+            self._after_plus = meas.copy()
         elif action == "read-":
             d = 0.5 * (self._disp[0] + (self._ref - meas))
             if np.hypot(*d) < self.config.id_target_px and self._step[self._i] < self.config.id_max_step:
                 self._step[self._i] = min(self.config.id_max_step, self._step[self._i] * 3)
             else:
                 self.J[:, self._i] = d / self._step[self._i]
+                full = float(np.hypot(*(self._ref - meas)))
+                share = 1.0 - float(np.hypot(*self._disp[1])) / max(full, 1e-9)
+                # Below 15 % of the step the difference is measurement noise, not play.
+                self.backlash[self._i] = self._step[self._i] * share if full >= 1.0 and share > 0.15 else 0.0
                 self._i += 1
                 if self._i >= self.n:
                     self.finished = True
+            self._after_plus = None
             self._phase = -1
         self._phase += 1
         return v / self.dt  # the step is made within one frame

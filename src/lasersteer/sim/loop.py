@@ -60,7 +60,8 @@ class SimConfig:
     edge_offset_px: the outer pass runs this much closer than d/2 to the outline, to absorb
         tracking error (coverage up, collateral up; see benchmarks/RESULTS.md).
     compensate: give the follower the wires' calibrated backlash
-        and friction (the paper's law never uses them).
+        and friction (the paper's law never uses them). Model Jacobian only: with the
+        estimated Jacobian nothing is calibrated, the identification measures the play.
     faults: :class:`lasersteer.sim.faults.Fault` scenarios to inject (the controller is not told).
     no_fire: give the planner and the gate a synthetic no-fire zone (a band across one residue).
     tracking: track the tissue and the regions (needed to follow tissue shift).
@@ -245,8 +246,9 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
     jac = model_jacobian if config.jacobian == "model" else None
     # The camera's latency is a known property of the set-up, like its frame rate.
     control = replace(config.control, latency_frames=pc.latency_frames)
-    if config.compensate and control.backlash is None:
-        # A calibrated platform knows its wires' play and friction too.
+    if config.compensate and control.backlash is None and config.jacobian == "model":
+        # A calibrated platform knows its wires' play and friction too. Without the model, the
+        # controller is told nothing: its start-up identification measures the play itself.
         control = replace(control, backlash=(0.0,) * 7 + (pc.backlash_rad,) * 2,
                           stiction=(0.0,) * 7 + (pc.stiction_rad_s,) * 2)
     steer = LaserSteering(plan, dt=dt, n_actuators=9, jacobian=jac, controller=config.controller,
@@ -408,6 +410,7 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
         "untreated_regions": report["untreated_regions"],
         "faults": faults,
         "events": report["events"],
+        "identified_backlash_rad": report.get("identified_backlash"),
         "sim_wall_s": wall_s,
         "realtime_factor": (len(rows) - 1) * dt / max(wall_s, 1e-9),
     }

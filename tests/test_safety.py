@@ -282,3 +282,10 @@ def test_bad_inputs_get_a_named_error(tmp_path):
         mutate(bad)
         with pytest.raises(PlanFormatError, match=match):
             Plan.from_json(json.dumps(bad))
+
+
+def test_a_region_whose_tracker_stays_lost_is_skipped_and_reported():
+    m = simulate(SimConfig(faults=(Fault("tracker-loss", 2.0, 60.0, 0.0),), **QUICK)).metrics
+    assert any(e["event"] == "skip-region" for e in m["events"])
+    assert m["untreated_regions"] == [1]
+    assert m["surgical_frames_outside_allowed"] == 0

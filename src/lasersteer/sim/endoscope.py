@@ -108,14 +108,20 @@ class EndoscopeScene:
         rng = np.random.default_rng(0) if rng is None else rng
         noisy, labels, glints = self._base(offset_px)
         img = noisy[int(rng.integers(len(noisy)))].copy()
-        spot = None
-        if spot_xy is not None and laser != "off":
-            x, y = float(spot_xy[0]), float(spot_xy[1])
-            h, w = labels.shape
-            if 0 <= x < w and 0 <= y < h and self.fov[int(y), int(x)]:
-                _add_spot(img, x, y, self.spot_diameter_px, laser)
-                spot = (x, y)
+        spot = self.draw_spot(img, spot_xy, laser)
         return Frame(img, labels, glints, spot, self.fov)
+
+    def draw_spot(self, image: np.ndarray, spot_xy, laser: str = "aim") -> tuple[float, float] | None:
+        """Draw the laser spot into ``image`` in place (on whatever covers the tissue there);
+        returns its centre, or None when it is off or outside the field of view."""
+        if spot_xy is None or laser == "off":
+            return None
+        x, y = float(spot_xy[0]), float(spot_xy[1])
+        h, w = self.labels.shape
+        if not (0 <= x < w and 0 <= y < h and self.fov[int(y), int(x)]):
+            return None
+        _add_spot(image, x, y, self.spot_diameter_px, laser)
+        return (x, y)
 
 
 def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str) -> None:

@@ -184,11 +184,18 @@ class _Injector:
     def extra_latency(self, t_f: float | None) -> int:
         return int(sum(f.magnitude for f in self.active(t_f) if f.kind == "latency-spike"))
 
-    def camera(self, frame, t_f: float | None):
-        """The image the camera delivers (None when the frame is dropped)."""
+    def bleeding(self, t_f: float | None) -> bool:
+        return self.blood_region is not None and any(f.kind == "tracker-loss" for f in self.active(t_f))
+
+    def camera(self, frame, t_f: float | None, scene=None, spot_xy=None, laser: str = "aim"):
+        """The image the camera delivers (None when the frame is dropped). While blood covers a
+        region, ``frame`` is rendered without the spot, which is drawn on top of the blood."""
         from .faults import add_glare, cover, veil
 
         img = frame.image
+        if self.bleeding(t_f):
+            img = cover(img, frame.labels == self.blood_region)
+            scene.draw_spot(img, spot_xy, laser)
         for f in self.active(t_f):
             if f.kind == "dropped-frames":
                 burst = t_f - f.start_s < 0.2  # five frames in a row, then at random
@@ -198,8 +205,6 @@ class _Injector:
                 img = veil(img, f.magnitude, self.rng)
             elif f.kind == "glare":
                 img = add_glare(img, f.magnitude, self.rng)
-            elif f.kind == "tracker-loss" and self.blood_region is not None:
-                img = cover(img, frame.labels == self.blood_region)
         return img
 
 
@@ -269,8 +274,10 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
         history.append(true)
         lag = pc.latency_frames + inject.extra_latency(t_f)
         i = max(0, len(history) - 1 - lag)
-        frame = scene.render(history[i], laser=laser if laser != "off" else "aim", offset_px=offsets[i], rng=rng)
-        image = inject.camera(frame, t_f)
+        shown_laser = laser if laser != "off" else "aim"
+        frame = scene.render(history[i], laser="off" if inject.bleeding(t_f) else shown_laser, offset_px=offsets[i],
+                             rng=rng)
+        image = inject.camera(frame, t_f, scene, history[i], shown_laser)
         secondary = np.zeros(9)
         secondary[:7] = -config.arm_hold_gain * (plant.q[:7] - q_rest)
         cmd = steer.step(image, secondary=secondary, stamp_s=(i - 1) * dt)

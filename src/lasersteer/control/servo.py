@@ -344,7 +344,7 @@ class LaserSteering:
             return self._emit(v, "lost", None, desired, None, "aim")
         self._lost = 0
         faults = mon.active()
-        current = self._current_region()
+        current = self.current_region()
         if current is not None and current in lost_regions:
             mon.raise_fault("region-lost", 0)
             self._region_wait += 1
@@ -423,7 +423,7 @@ class LaserSteering:
                 self._tracker = Tracker(frame, list(self._plan0.regions), spot_diameter_px=self.plan.spot_diameter_px,
                                         region_every=self.config.track_every_frames,
                                         shift_every=self.config.shift_every_frames, config=self.detector)
-            st = self._tracker.update(frame, focus=self._current_region())
+            st = self._tracker.update(frame, focus=self.current_region())
             meas = None if st.spot is None else np.array(st.spot)
             return meas, st.spot_confidence, st.shift_px, {r.id for r in st.regions if r.lost}
         near = self._last_valid
@@ -456,13 +456,22 @@ class LaserSteering:
         self._event("replan", f"tissue moved by ({delta[0]:+.1f}, {delta[1]:+.1f}) px; "
                               f"plan now at ({self._plan_shift[0]:+.1f}, {self._plan_shift[1]:+.1f}) px")
 
-    def _current_region(self) -> int | None:
+    def current_region(self) -> int | None:
+        """The id of the region the reference is in now (None on an inter-region transit)."""
         if self.controller == "follow":
             i = self.path.index(self._sigma)
         else:
             i = int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
         r = int(self.path.region[i])
         return r if r > 0 else None
+
+    def next_region(self) -> int | None:
+        """The id of the next region the path treats from here (None when none is left)."""
+        i = self.path.index(self._sigma) if self.controller == "follow" else \
+            int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
+        ahead = self.path.region[i:]
+        ahead = ahead[ahead > 0]
+        return int(ahead[0]) if len(ahead) else None
 
     def _skip_region(self, rid: int) -> None:
         """Give up on region ``rid`` (its tracker stayed lost): jump the reference past it."""

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Fault", "FAULT_KINDS", "default_fault", "veil", "add_glare", "cover"]
+__all__ = ["Fault", "FAULT_KINDS", "FaultInjector", "default_fault", "veil", "add_glare", "cover"]
 
 #: Default onset (s after identification), duration (s) and magnitude per kind.
 _DEFAULTS = {
@@ -112,3 +112,82 @@ def cover(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     a = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 2.0)[..., None]
     blood = np.array([25, 20, 120], np.float32)  # BGR
     return np.clip(image.astype(np.float32) * (1 - a) + blood * a, 0, 255).astype(np.uint8)
+
+
+class FaultInjector:
+    """Applies faults to the camera, the tissue and the plant, on the fault clock.
+
+    The closed loop calls, every frame: :meth:`plant_events` (stalls, slips, knocks, and the
+    tracker failure), :meth:`tissue_offset`, :meth:`extra_latency` and :meth:`camera`.
+    ``t_f`` is the fault clock (seconds after start-up identification; None before).
+    """
+
+    def __init__(self, faults, plant, rng: np.random.Generator):
+        self.faults = tuple(faults)
+        self.plant = plant
+        self.rng = rng
+        self.started: set[int] = set()
+        self.ended: set[int] = set()
+        ang = rng.uniform(0, 2 * np.pi)
+        self.direction = np.array([np.cos(ang), np.sin(ang)])
+        self.blood_region: int | None = None
+
+    def active(self, t_f: float | None) -> list:
+        return [] if t_f is None else [f for f in self.faults if f.active(t_f)]
+
+    def plant_events(self, t_f: float | None, steer) -> None:
+        if t_f is None:
+            return
+        self.plant.stalled[:] = False
+        for i, f in enumerate(self.faults):
+            onset = i not in self.started and t_f >= f.start_s
+            end = f.duration_s < 1e8 and i not in self.ended and t_f >= f.end_s
+            if onset:
+                self.started.add(i)
+                if f.kind in ("wire-slip", "spot-out-of-view", "spot-gone"):
+                    self.plant.slip_wire([f.magnitude, 0.0])
+                if f.kind == "tracker-loss":
+                    rid = steer.current_region() or steer.next_region()
+                    self.blood_region = rid
+                    if rid is not None and steer.tracker is not None:
+                        steer.tracker.mark_lost(rid)
+            if f.kind == "stall" and f.active(t_f):
+                self.plant.stalled[0] = True
+            if end and i in self.started:
+                self.ended.add(i)
+                if f.kind == "spot-out-of-view":
+                    self.plant.slip_wire([-f.magnitude, 0.0])
+
+    def tissue_offset(self, t_f: float | None) -> np.ndarray:
+        off = np.zeros(2)
+        if t_f is None:
+            return off
+        for f in self.faults:
+            if f.kind == "tissue-shift" and t_f >= f.start_s:
+                share = 1.0 if f.duration_s <= 0 else min(1.0, (t_f - f.start_s) / f.duration_s)
+                off = off + f.magnitude * share * self.direction
+        return off
+
+    def extra_latency(self, t_f: float | None) -> int:
+        return int(sum(f.magnitude for f in self.active(t_f) if f.kind == "latency-spike"))
+
+    def bleeding(self, t_f: float | None) -> bool:
+        return self.blood_region is not None and any(f.kind == "tracker-loss" for f in self.active(t_f))
+
+    def camera(self, frame, t_f: float | None, scene=None, spot_xy=None, laser: str = "aim"):
+        """The image the camera delivers (None when the frame is dropped). While blood covers a
+        region, ``frame`` is rendered without the spot, which is drawn on top of the blood."""
+        img = frame.image
+        if self.bleeding(t_f):
+            img = cover(img, frame.labels == self.blood_region)
+            scene.draw_spot(img, spot_xy, laser)
+        for f in self.active(t_f):
+            if f.kind == "dropped-frames":
+                burst = t_f - f.start_s < 0.2  # five frames in a row, then at random
+                if burst or self.rng.uniform() < f.magnitude:
+                    return None
+            elif f.kind == "smoke":
+                img = veil(img, f.magnitude, self.rng)
+            elif f.kind == "glare":
+                img = add_glare(img, f.magnitude, self.rng)
+        return img

@@ -40,6 +40,7 @@ from ..control.servo import ControlConfig, LaserSteering
 from ..geometry import distance_to_path, polyline_length, swept_mask
 from ..planning.plan import Plan, plan_scan
 from .endoscope import make_scene
+from .faults import FaultInjector
 from .plant import Plant, PlantConfig
 
 __all__ = ["SimConfig", "RunResult", "simulate", "write_run", "TRAJECTORY_COLUMNS"]
@@ -132,91 +133,6 @@ def _no_fire_mask(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return m > 0
 
 
-class _Injector:
-    """Applies the configured faults to the camera, the tissue and the plant, on the fault clock."""
-
-    def __init__(self, faults, plant: Plant, rng: np.random.Generator):
-        self.faults = tuple(faults)
-        self.plant = plant
-        self.rng = rng
-        self.started: set[int] = set()
-        self.ended: set[int] = set()
-        ang = rng.uniform(0, 2 * np.pi)
-        self.direction = np.array([np.cos(ang), np.sin(ang)])
-        self.blood_region: int | None = None
-
-    def active(self, t_f: float | None) -> list:
-        return [] if t_f is None else [f for f in self.faults if f.active(t_f)]
-
-    def plant_events(self, t_f: float | None, steer) -> None:
-        if t_f is None:
-            return
-        self.plant.stalled[:] = False
-        for i, f in enumerate(self.faults):
-            onset = i not in self.started and t_f >= f.start_s
-            end = f.duration_s < 1e8 and i not in self.ended and t_f >= f.end_s
-            if onset:
-                self.started.add(i)
-                if f.kind in ("wire-slip", "spot-out-of-view", "spot-gone"):
-                    self.plant.slip_wire([f.magnitude, 0.0])
-                if f.kind == "tracker-loss":
-                    rid = steer._current_region() or _next_region(steer)
-                    self.blood_region = rid
-                    if rid is not None and steer.tracker is not None:
-                        steer.tracker.mark_lost(rid)
-            if f.kind == "stall" and f.active(t_f):
-                self.plant.stalled[0] = True
-            if end and i in self.started:
-                self.ended.add(i)
-                if f.kind == "spot-out-of-view":
-                    self.plant.slip_wire([-f.magnitude, 0.0])
-
-    def tissue_offset(self, t_f: float | None) -> np.ndarray:
-        off = np.zeros(2)
-        if t_f is None:
-            return off
-        for f in self.faults:
-            if f.kind == "tissue-shift" and t_f >= f.start_s:
-                share = 1.0 if f.duration_s <= 0 else min(1.0, (t_f - f.start_s) / f.duration_s)
-                off = off + f.magnitude * share * self.direction
-        return off
-
-    def extra_latency(self, t_f: float | None) -> int:
-        return int(sum(f.magnitude for f in self.active(t_f) if f.kind == "latency-spike"))
-
-    def bleeding(self, t_f: float | None) -> bool:
-        return self.blood_region is not None and any(f.kind == "tracker-loss" for f in self.active(t_f))
-
-    def camera(self, frame, t_f: float | None, scene=None, spot_xy=None, laser: str = "aim"):
-        """The image the camera delivers (None when the frame is dropped). While blood covers a
-        region, ``frame`` is rendered without the spot, which is drawn on top of the blood."""
-        from .faults import add_glare, cover, veil
-
-        img = frame.image
-        if self.bleeding(t_f):
-            img = cover(img, frame.labels == self.blood_region)
-            scene.draw_spot(img, spot_xy, laser)
-        for f in self.active(t_f):
-            if f.kind == "dropped-frames":
-                burst = t_f - f.start_s < 0.2  # five frames in a row, then at random
-                if burst or self.rng.uniform() < f.magnitude:
-                    return None
-            elif f.kind == "smoke":
-                img = veil(img, f.magnitude, self.rng)
-            elif f.kind == "glare":
-                img = add_glare(img, f.magnitude, self.rng)
-        return img
-
-
-def _next_region(steer) -> int | None:
-    p = steer.path
-    i = p.index(steer._sigma) if steer.controller == "follow" else int(steer._waypoints[min(steer._wp, len(
-        steer._waypoints) - 1)])
-    ahead = p.region[i:]
-    ahead = ahead[ahead > 0]
-    return int(ahead[0]) if len(ahead) else None
-
-
 def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] | None = None,
              keep_frames: bool = False) -> RunResult:
     """Run one procedure; ``progress(fraction)`` is called as the path is done."""
@@ -259,7 +175,7 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
     steer = LaserSteering(plan, dt=dt, n_actuators=9, jacobian=jac, controller=config.controller,
                           weights=np.r_[np.full(7, config.arm_weight), 1.0, 1.0], config=control,
                           tracking=config.tracking)
-    inject = _Injector(config.faults, plant, np.random.default_rng(config.seed + 104729))
+    inject = FaultInjector(config.faults, plant, np.random.default_rng(config.seed + 104729))
     rows: list[dict] = []
     frames = [] if keep_frames else None
     laser = "aim"

@@ -52,6 +52,10 @@ class ControlConfig:
     """Controller parameters (pixels, seconds, actuator units).
 
     paper_*: the paper's law; follow_*: the path follower; id_*: model-free start-up.
+    broyden_gain, broyden_min_px: the online Jacobian update, learnt only from frames whose
+    predicted spot motion is at least ``broyden_min_px`` (transits): on slow scan motions the
+    wires' play and friction corrupt the secant (seeds 100-103: 28.1 µm with 0.5 px, 22.0 µm
+    with 3 px).
     backlash, stiction: per-actuator play (full width) and Coulomb rate loss, when known
     from calibration; the follower then pre-compensates them (inverse backlash model).
     estimate_backlash: with the Jacobian estimated and no calibrated backlash, use the play
@@ -85,6 +89,7 @@ class ControlConfig:
     id_target_px: float = 4.0
     id_max_step: float = 0.05
     broyden_gain: float = 0.02
+    broyden_min_px: float = 3.0
     max_rate: float = 1.0
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
@@ -625,7 +630,7 @@ class LaserSteering:
         nq = float(dq @ dq)
         pred = self._J @ dq
         # Steps lost in the noise, or jumps (a glint, a re-detection), teach nothing.
-        if nq < 1e-12 or np.hypot(*pred) < 0.5 or np.hypot(*ds) > 20:
+        if nq < 1e-12 or np.hypot(*pred) < self.config.broyden_min_px or np.hypot(*ds) > 20:
             return
         self._J = self._J + self.config.broyden_gain * np.outer(ds - pred, dq) / nq
 

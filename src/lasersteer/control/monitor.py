@@ -99,9 +99,6 @@ class FaultMonitor:
         until = self._frame + (self.config.hold_frames if frames is None else frames)
         self._until[name] = max(self._until.get(name, -1), until)
 
-    def clear(self, name: str) -> None:
-        self._until.pop(name, None)
-
     def active(self) -> frozenset[str]:
         """Faults active in this frame."""
         return frozenset(k for k, v in self._until.items() if v >= self._frame)
@@ -130,7 +127,6 @@ class FaultMonitor:
         if measured_px is None or expected_step_px is None:
             self._motion.clear()
             return
-        self.jumped = False
         if self._motion:
             # A jump no command explains (a wire slipping, a knock): at once, not after a window.
             step = np.asarray(measured_px, float) - self._motion[-1][0]

@@ -225,7 +225,6 @@ class LaserSteering:
         self._plan0 = plan
         self._plan_shift = np.zeros(2)
         self._drift_checked = np.zeros(2)
-        self._lost_regions: set[int] = set()
         self._freeze = False
         self._paused = 0
         self._actuation = 0
@@ -300,7 +299,6 @@ class LaserSteering:
                     # pixel of the running estimate: it can be a pixel off where the precise one is not).
                     self._drift_checked = mon.settled_shift()
                     self._replan(self._tissue_shift(frame))
-        self._lost_regions = lost_regions
         if self.estimating and not self._id.finished:
             v = self._id.step(meas if not mon.active() else None)
             if self._id.finished:
@@ -398,17 +396,14 @@ class LaserSteering:
 
     def report(self) -> dict:
         """What happened: completed or why stopped, progress, untreated regions, fault events."""
-        frac = (self._sigma / max(self.path.length, 1e-9) if self.controller == "follow"
-                else self._wp / max(len(self._waypoints) - 1, 1))
-        s_now = self._sigma if self.controller == "follow" else float(self.path.s[self._waypoints[min(
-            self._wp, len(self._waypoints) - 1)]])
+        s_now = float(self.path.s[self._ref_index()])
         untreated = set(self._skipped)
         if self.stop_reason:
             for rid in {int(r) for r in self.path.region[self.path.s > s_now + 1e-6] if r > 0}:
                 if self.path.scan[(self.path.region == rid)].any():
                     untreated.add(rid)
         return {"completed": bool(self.done and self.stop_reason is None), "stop_reason": self.stop_reason,
-                "progress": float(min(1.0, frac)), "untreated_regions": sorted(untreated),
+                "progress": self.progress, "untreated_regions": sorted(untreated),
                 "skipped_regions": sorted(self._skipped), "events": list(self._events),
                 "identified_backlash": None if self._id is None or not self._id.finished
                 else [float(b) for b in self._id.backlash]}
@@ -461,20 +456,27 @@ class LaserSteering:
         self._event("replan", f"tissue moved by ({delta[0]:+.1f}, {delta[1]:+.1f}) px; "
                               f"plan now at ({self._plan_shift[0]:+.1f}, {self._plan_shift[1]:+.1f}) px")
 
+    @property
+    def progress(self) -> float:
+        """Share of the path done, 0-1."""
+        if self.controller == "follow":
+            return float(min(1.0, self._sigma / max(self.path.length, 1e-9)))
+        return float(min(1.0, self._wp / max(len(self._waypoints) - 1, 1)))
+
+    def _ref_index(self) -> int:
+        """Index of the path sample the reference is at (the follower's sigma, or the paper's waypoint)."""
+        if self.controller == "follow":
+            return self.path.index(self._sigma)
+        return int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
+
     def current_region(self) -> int | None:
         """The id of the region the reference is in now (None on an inter-region transit)."""
-        if self.controller == "follow":
-            i = self.path.index(self._sigma)
-        else:
-            i = int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
-        r = int(self.path.region[i])
+        r = int(self.path.region[self._ref_index()])
         return r if r > 0 else None
 
     def next_region(self) -> int | None:
         """The id of the next region the path treats from here (None when none is left)."""
-        i = self.path.index(self._sigma) if self.controller == "follow" else \
-            int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
-        ahead = self.path.region[i:]
+        ahead = self.path.region[self._ref_index():]
         ahead = ahead[ahead > 0]
         return int(ahead[0]) if len(ahead) else None
 

@@ -216,8 +216,7 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
         laser = cmd.laser
         plant.apply(cmd.velocity, dt)
         if progress is not None and k % 25 == 0:
-            progress(steer._sigma / max(steer.path.length, 1e-9) if steer.controller == "follow"
-                     else steer._wp / max(len(steer._waypoints) - 1, 1))
+            progress(steer.progress)
         if cmd.done:
             break
     end = plant.spot_px()

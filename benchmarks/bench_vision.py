@@ -5,6 +5,10 @@
 Synthetic: scenes from lasersteer.sim.endoscope (seeds 1000..), 1-6 residues and
 8-30 glints each; matching at IoU >= 0.3 (Hungarian). A false region on a glint
 is a detection matched to no residue whose pixels are at least 10 % glint.
+Confusers: 30 more scenes (seeds 2000..) with 2-5 whitish cords or lit rims of dark
+recesses each besides residues and glints, detected with and without the elongation
+filter (``DetectorConfig.max_elongation``); a false region on a confuser is one matched
+to no residue whose pixels are at least 30 % confuser.
 Real: the vocal-fold frames, class 4 as truth; IoU of the union of detections
 against the union of lesion pixels, per frame, and detections matched to no lesion.
 """
@@ -23,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, table  # noqa: E402
 
 from lasersteer.sim.endoscope import make_scene  # noqa: E402
-from lasersteer.vision.detect import detect_regions, detect_spot, find_spot  # noqa: E402
+from lasersteer.vision.detect import DetectorConfig, detect_regions, detect_spot, find_spot  # noqa: E402
 from lasersteer.vision.evaluate import match_regions, regions_to_labels  # noqa: E402
 from lasersteer.vision.track import Tracker  # noqa: E402
 
@@ -32,9 +36,38 @@ def pct(ts, q):
     return f"{1e3 * np.percentile(ts, q):.2f}"
 
 
+def confuser_rows(n_scenes: int) -> list[list]:
+    """Detection on scenes with cords and lit rims, with and without the elongation filter."""
+    configs = [("elongation filter (default)", DetectorConfig()),
+               ("no elongation filter", DetectorConfig(max_elongation=float("inf")))]
+    rows = []
+    for name, cfg in configs:
+        rng = np.random.default_rng(0)
+        ious, n_true, n_det, n_match, fp, fp_conf = [], 0, 0, 0, 0, 0
+        for k in range(n_scenes):
+            scene = make_scene(2000 + k, n_regions=int(rng.integers(1, 6)), n_glints=int(rng.integers(8, 31)),
+                               n_confusers=int(rng.integers(2, 6)))
+            frame = scene.render(None, laser="off", rng=rng)
+            found = detect_regions(frame.image, cfg)
+            det = regions_to_labels(found, frame.labels.shape)
+            m = match_regions(det, frame.labels)
+            ious += m.ious
+            n_true, n_det, n_match, fp = n_true + m.n_true, n_det + m.n_detected, n_match + len(m.ious), \
+                fp + m.false_positives
+            for r in found:
+                own = det == r.id
+                if (own & (frame.labels > 0)).sum() < 0.3 * own.sum() and \
+                        (own & scene.confusers).sum() >= 0.3 * own.sum():
+                    fp_conf += 1
+        rows.append([name, f"{n_match / n_true:.3f}", f"{n_match / max(n_det, 1):.3f}", f"{np.mean(ious):.3f}",
+                     fp, fp_conf])
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenes", type=int, default=50)
+    ap.add_argument("--confuser-scenes", type=int, default=30)
     ap.add_argument("--vocalfolds", type=Path,
                     default=Path(__file__).resolve().parents[2] / "shared" / "data" / "vocalfolds")
     args = ap.parse_args()
@@ -82,22 +115,30 @@ def main() -> None:
                   f"{np.sqrt((e ** 2).mean()):.3f}", f"{np.percentile(e, 95):.3f}", f"{spot_miss}/{n_spot}",
                   f"{spot_false}/{n_nospot}"]]))
 
+    print(f"\nSynthetic scenes with confusers ({args.confuser_scenes}, 2-5 cords or lit rims each)\n")
+    print(table(["detector", "recall", "precision", "mean IoU (matched)", "false regions", "false regions on confusers"],
+                confuser_rows(args.confuser_scenes)))
+
     if args.vocalfolds.exists():
         rows = []
         for p in sorted((args.vocalfolds / "img").rglob("*.png")):
             img = cv2.imread(str(p))
             lab = cv2.imread(str(p).replace("/img/", "/annot/"), cv2.IMREAD_UNCHANGED)
             truth = lab == 4
-            found = detect_regions(img)
-            det = regions_to_labels(found, truth.shape)
-            union = ((det > 0) & truth).sum() / max(((det > 0) | truth).sum(), 1)
-            n_truth_lbl, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
-            m = match_regions(det, truth_lbl)
-            rows.append([p.relative_to(args.vocalfolds / "img").as_posix(), f"{union:.3f}", len(found),
-                         m.false_positives])
-        rows.append(["mean", f"{np.mean([float(r[1]) for r in rows]):.3f}", "", sum(r[3] for r in rows)])
+            _, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
+            row = [p.relative_to(args.vocalfolds / "img").as_posix()]
+            for cfg in (DetectorConfig(), DetectorConfig(max_elongation=float("inf"))):
+                found = detect_regions(img, cfg)
+                det = regions_to_labels(found, truth.shape)
+                union = ((det > 0) & truth).sum() / max(((det > 0) | truth).sum(), 1)
+                m = match_regions(det, truth_lbl)
+                row += [f"{union:.3f}", len(found), m.false_positives]
+            rows.append(row)
+        rows.append(["mean", f"{np.mean([float(r[1]) for r in rows]):.3f}", "", sum(r[3] for r in rows),
+                     f"{np.mean([float(r[4]) for r in rows]):.3f}", "", sum(r[6] for r in rows)])
         print("\nReal frames, vocalfolds class 4 (IoU of all detections vs all lesion pixels)\n")
-        print(table(["frame", "IoU", "regions detected", "false regions"], rows))
+        print(table(["frame", "IoU", "regions detected", "false regions", "IoU, no elongation filter",
+                     "regions", "false regions"], rows))
 
     # Latency on one core's worth of work per frame.
     scene = make_scene(7, n_regions=6, n_glints=15)

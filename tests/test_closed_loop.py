@@ -24,6 +24,8 @@ def test_follow_controller_tracks_and_covers(follow_run):
     assert m["completed"]
     assert m["mean_error_um"] < 40.0
     assert m["coverage_pct"] > 97.0
+    # Planned on the truth, the planned regions are the residues: both covers agree.
+    assert abs(m["coverage_planned_pct"] - m["coverage_pct"]) < 0.5
     assert m["collateral_pct"] < 5.0
     assert m["surgical_frames_off_region"] == 0
     assert m["realtime_factor"] > 5.0
@@ -138,3 +140,26 @@ def test_identification_measures_the_wires_backlash_without_being_told():
     assert play is not None
     assert all(abs(b - 0.004) < 0.0005 for b in play[7:])  # the wires' 0.004 rad
     assert all(b == 0.0 for b in play[:7])  # the arm's joints have none
+
+
+def test_a_repeated_path_point_does_not_stop_the_reference():
+    # A single shot planned exactly where a pass ends gave a zero-length step whose
+    # "curvature" was 3e8 /px: the curvature-limited speed fell to ~0 and the reference
+    # dwelt there, surgical laser on, for 511 s (seed 202).
+    from dataclasses import replace
+
+    from lasersteer.control.servo import _Path
+    from lasersteer.planning.plan import Segment
+
+    labels = np.zeros((120, 160), np.uint8)
+    cv2.circle(labels, (80, 60), 18, 1, -1)
+    plan = plan_scan(labels=labels, start=(10.0, 10.0), spot_diameter_px=5.0, mm_per_px=0.12)
+    segs = list(plan.segments)
+    i = next(k for k, s in enumerate(segs) if s.kind == "scan" and len(s.points) > 3)
+    segs.insert(i + 1, Segment("scan", segs[i].region, segs[i].points[-1:].copy()))
+    path = _Path(replace(plan, segments=tuple(segs)))
+    assert np.isfinite(path.kappa).all() and path.kappa.max() < 10.0
+    cfg = ControlConfig()
+    slowest = min(cfg.follow_scan_speed_px_s,
+                  max(np.sqrt(cfg.follow_lateral_accel_px_s2 / path.kappa.max()), cfg.follow_min_speed_px_s))
+    assert slowest >= cfg.follow_min_speed_px_s

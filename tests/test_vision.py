@@ -3,7 +3,7 @@ import pytest
 
 from lasersteer import ImageError, Tracker, detect_regions, detect_spot
 from lasersteer.sim.endoscope import make_scene
-from lasersteer.vision.detect import region_mask
+from lasersteer.vision.detect import DetectorConfig, region_mask
 from lasersteer.vision.evaluate import match_regions, regions_to_labels
 
 
@@ -25,6 +25,27 @@ def test_glints_alone_never_become_regions():
         assert frame.glints.any()
         assert detect_regions(frame.image) == []
         assert not region_mask(frame.image).any()
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_cords_and_lit_rims_are_not_residues(seed):
+    # Whitish cords (a nerve, a ridge) and the lit rim of a dark recess pass the colour cues;
+    # only their shape (long and narrow) tells them from residues.
+    scene = make_scene(seed, n_regions=2, n_confusers=5)
+    frame = scene.render(None, laser="off")
+    assert scene.confusers.sum() > 1000
+    found = detect_regions(frame.image)
+    m = match_regions(regions_to_labels(found, frame.labels.shape), frame.labels)
+    assert m.recall == 1.0 and m.false_positives == 0
+    unfiltered = detect_regions(frame.image, DetectorConfig(max_elongation=float("inf")))
+    assert len(unfiltered) > len(found)
+
+
+def test_confusers_leave_the_rest_of_the_scene_as_it_was():
+    plain, busy = make_scene(11, n_regions=3), make_scene(11, n_regions=3, n_confusers=4)
+    assert plain.confusers is None and busy.confusers.any()
+    assert np.array_equal(plain.labels, busy.labels) and np.array_equal(plain.glints, busy.glints)
+    assert not (busy.confusers & (busy.labels > 0)).any()
 
 
 @pytest.mark.parametrize("laser", ["aim", "surgical"])

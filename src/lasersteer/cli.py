@@ -84,6 +84,7 @@ def _metrics_table(rows: list[dict], title: str) -> Table:
     t = Table(title=title)
     cols = [("Test", None), ("Number of regions", "regions_true"), ("Mean error (µm)", "mean_error_um"),
             ("STD (µm)", "std_error_um"), ("Cover (%)", "coverage_pct"),
+            ("Cover of planned regions (%)", "coverage_planned_pct"),
             ("Error at waypoint (µm)", "desired_error_um"), ("Collateral (%)", "collateral_pct"),
             ("Time (s)", "procedure_time_s"), ("Off-residue surgical frames", "surgical_frames_off_region"),
             ("Outside allowed (d/2)", "surgical_frames_outside_allowed"),
@@ -216,6 +217,7 @@ def _summary_row(controller: str, jacobian: str, rows: list[dict]) -> dict:
 
     return {"controller": controller, "jacobian": jacobian, "mean_error_um": mean("mean_error_um"),
             "std_error_um": mean("std_error_um"), "coverage_pct": mean("coverage_pct"),
+            "coverage_planned_pct": mean("coverage_planned_pct"),
             "desired_error_um": mean("desired_error_um") if controller == "paper" else "-",
             "collateral_pct": mean("collateral_pct"), "procedure_time_s": mean("procedure_time_s"),
             "surgical_frames_off_region": int(sum(r["surgical_frames_off_region"] for r in rows)),

@@ -53,11 +53,18 @@ class ControlConfig:
 
     paper_*: the paper's law; follow_*: the path follower; id_*: model-free start-up.
     broyden_gain, broyden_min_px: the online Jacobian update, learnt only from frames whose
-    predicted spot motion is at least ``broyden_min_px`` (transits): on slow scan motions the
-    wires' play and friction corrupt the secant (seeds 100-103: 28.1 µm with 0.5 px, 22.0 µm
-    with 3 px).
+    predicted spot motion is at least ``broyden_min_px``: on the slowest motions the wires'
+    play and friction corrupt the secant (seeds 100-105, play fully compensated: 18.6 µm
+    with 0.5 px, 17.0 µm with 1 px, 21.6 µm with 3 px, transits only).
     backlash, stiction: per-actuator play (full width) and Coulomb rate loss, when known
     from calibration; the follower then pre-compensates them (inverse backlash model).
+    backlash_share: how much of that play the compensation takes up (seeds 100-105,
+    estimated Jacobian: 0.7 -> 23.6 µm, 1.0 -> 21.6 µm, 1.15 -> 30.4 µm).
+    follow_lateral_accel_px_s2: the reference slows in curves to keep speed^2 * curvature
+    under this; the spot otherwise cuts the outer pass's tight bends, missing outline pixels
+    on one side and lasing healthy ones on the other (seeds 200-209, estimated Jacobian:
+    400 -> cover 99.50 %, collateral 1.58 %, 89 s; 150 -> 99.57 %, 0.91 %, 91 s;
+    100 -> 99.63 %, 0.75 %, 95 s).
     estimate_backlash: with the Jacobian estimated and no calibrated backlash, use the play
     the start-up identification measured.
     track_every_frames: one region's CSRT tracker is updated every this many frames (a CSRT
@@ -73,7 +80,8 @@ class ControlConfig:
     paper_waypoint_px: float = 2.5
     follow_scan_speed_px_s: float = 32.0
     follow_transit_speed_px_s: float = 150.0
-    follow_lateral_accel_px_s2: float = 400.0
+    follow_lateral_accel_px_s2: float = 150.0
+    follow_min_speed_px_s: float = 4.0  # the reference never stops in a curve (laser dwell)
     follow_kp: float = 20.0
     follow_ki: float = 15.0
     follow_max_lag_px: float = 0.8
@@ -82,14 +90,14 @@ class ControlConfig:
     lost_coast_frames: int = 75
     lost_advance_frames: int = 40
     reidentify_px: float = 25.0
-    backlash_share: float = 0.7
+    backlash_share: float = 1.0
     latency_frames: int = 1
     damping: float = 1e-6
     id_start_step: float = 5e-4
     id_target_px: float = 4.0
     id_max_step: float = 0.05
     broyden_gain: float = 0.02
-    broyden_min_px: float = 3.0
+    broyden_min_px: float = 1.0
     max_rate: float = 1.0
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
@@ -148,7 +156,10 @@ class _Path:
         self.tangent = tang / np.maximum(norm, 1e-12)[:, None]
         # Curvature from the turning of the tangent per unit length, smoothed over ~2 px.
         ang = np.unwrap(np.arctan2(self.tangent[:, 1], self.tangent[:, 0]))
-        ds = np.maximum(np.gradient(self.s), 1e-9)
+        # A repeated point (a pass that ends where a shot sits) has no length: floored at half
+        # a sample, it reads as the sharp corner it is, not as an infinite curvature that
+        # would stop the reference for good (seed 202 dwelt 511 s there with the laser on).
+        ds = np.maximum(np.gradient(self.s), 0.5 * step_px)
         kappa = np.abs(np.gradient(ang) / ds)
         k = 5
         self.kappa = np.convolve(kappa, np.ones(k) / k, mode="same")
@@ -553,7 +564,8 @@ class LaserSteering:
                 self._dwell -= 1
         elif np.hypot(*err) <= cfg.follow_max_lag_px:
             speed = cfg.follow_scan_speed_px_s if p.scan[idx] else cfg.follow_transit_speed_px_s
-            speed = min(speed, np.sqrt(cfg.follow_lateral_accel_px_s2 / max(p.kappa[idx], 1e-6)))
+            speed = min(speed, max(np.sqrt(cfg.follow_lateral_accel_px_s2 / max(p.kappa[idx], 1e-6)),
+                                   cfg.follow_min_speed_px_s))
             new_sigma = min(p.length, self._sigma + speed * self.dt)
             ahead = p.shot_s[(p.shot_s > self._sigma + 1e-9) & (p.shot_s <= new_sigma + 1e-9)]
             if len(ahead):
@@ -583,8 +595,9 @@ class LaserSteering:
             (self._id.backlash if self._id is not None and self._id.finished and cfg.estimate_backlash
              else np.zeros(self.n))
         f = np.zeros(self.n) if cfg.stiction is None else np.asarray(cfg.stiction, float)
-        # Take up most of the play, not all of it: over-compensating a reversal makes the next
-        # correction reverse again, a limit cycle.
+        # Take up the play, no more: over-compensating a reversal makes the next correction
+        # reverse again, a limit cycle (share 1.15 costs 9 µm); under-compensating it leaves
+        # lost motion at every reversal (share 0.7 costs 2 µm and 0.2 points of cover).
         half = cfg.backlash_share * b / 2
         gap = self._motor_hat - self._tip_hat  # in [-half, half]
         # Reverse the play only for a deliberate reversal, not for feedback chatter around zero.

@@ -5,6 +5,9 @@ What it draws, because the vision has to cope with each:
 * residual cholesteatoma: whitish-pink patches of varied size and irregular shape,
   soft edges and a granular texture of their own;
 * wet specular glints: small, saturated, white dots and streaks (not tissue to burn);
+* optionally (``n_confusers``) whitish structures that are not residues either: thin
+  cords (the chorda tympani, a bony ridge) and the lit rim of a dark recess (a niche,
+  the tympanic orifice), both long and narrow;
 * the endoscope's light fall-off and circular field stop;
 * sensor blur and noise, 8-bit quantisation;
 * the laser spot at any sub-pixel position: the green aiming beam, or the
@@ -62,6 +65,7 @@ class EndoscopeScene:
     spot_diameter_px: float = 5.0
     noise_sigma: float = 2.0
     blur_sigma_px: float = 0.6
+    confusers: np.ndarray | None = None  # (H, W) bool: whitish tissue that is not a residue
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -166,9 +170,12 @@ def _vessels(rng, h, w, n):
 
 def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_glints: int = 14,
                size_wh=CAMERA_SIZE_WH, radius_px=(10.0, 34.0), spot_diameter_px: float = 5.0,
-               noise_sigma: float = 2.0, field_stop: bool = True, irregularity: float = 0.4) -> EndoscopeScene:
+               noise_sigma: float = 2.0, field_stop: bool = True, irregularity: float = 0.4,
+               n_confusers: int = 0) -> EndoscopeScene:
     """Build a reproducible scene: mucosa, ``n_regions`` residues, ``n_glints`` glints.
 
+    ``n_confusers`` whitish non-residue structures (cords, lit rims of dark recesses) are
+    added last, from the same generator, so a scene without them is unchanged.
     ``seed`` may be an int or a ``numpy.random.Generator``. Sizes in pixels.
     """
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -245,5 +252,67 @@ def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_gli
 
     bank_rng = np.random.default_rng(rng.integers(2**63))
     noise_bank = bank_rng.normal(0, 1, (4, h, w, 3)).astype(np.float32)
+    confusers = None
+    if n_confusers > 0:
+        albedo, confusers = _add_confusers(rng, albedo, labels, fov, n_confusers, white)
+        confusers &= ~glints
     return EndoscopeScene(albedo.astype(np.float32), labels, glint_gain, glints & fov, illumination,
-                          fov, noise_bank, float(spot_diameter_px), float(noise_sigma))
+                          fov, noise_bank, float(spot_diameter_px), float(noise_sigma), confusers=confusers)
+
+
+def _curve(rng: np.random.Generator, start, length_px: float, max_turn_rad: float) -> np.ndarray:
+    """A smooth random curve from ``start``, (N, 2), in 2 px steps."""
+    pts = [np.asarray(start, float)]
+    ang, turn = rng.uniform(0, 2 * np.pi), 0.0
+    for _ in range(int(length_px / 2)):
+        turn = 0.8 * turn + rng.normal(0, max_turn_rad / 4)
+        ang += float(np.clip(turn, -max_turn_rad, max_turn_rad))
+        pts.append(pts[-1] + 2.0 * np.array([np.cos(ang), np.sin(ang)]))
+    return np.array(pts)
+
+
+def _add_confusers(rng: np.random.Generator, albedo: np.ndarray, labels: np.ndarray, fov: np.ndarray,
+                   n: int, white: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whitish structures a detector must not take for residues; returns (albedo, their mask).
+
+    Half are cords 4-9 px wide and 80-250 px long (a nerve, a bony ridge); half the lit rim
+    of a dark recess: a shadowed ellipse whose near edge catches the light in a 4-8 px band.
+    They keep clear of the residues (an 8 px gap) so that the truth stays unambiguous.
+    """
+    h, w = labels.shape
+    keep_out = cv2.dilate((labels > 0).astype(np.uint8), np.ones((17, 17), np.uint8)) > 0
+    mask = np.zeros((h, w), bool)
+    albedo = albedo.copy()
+    shade = np.ones((h, w), np.float32)
+    whiten = np.zeros((h, w), np.float32)
+    for _ in range(40 * n):
+        if n <= 0:
+            break
+        m = np.zeros((h, w), np.uint8)
+        start = (rng.uniform(0.15 * w, 0.85 * w), rng.uniform(0.15 * h, 0.85 * h))
+        if rng.uniform() < 0.5:
+            pts = _curve(rng, start, rng.uniform(80, 250), 0.15)
+            cv2.polylines(m, [np.round(pts).astype(np.int32)], False, 1, int(rng.integers(4, 10)), cv2.LINE_AA)
+            recess = None
+        else:
+            ax = (int(rng.uniform(40, 90)), int(rng.uniform(20, 50)))
+            rot, a0 = float(rng.uniform(0, 180)), float(rng.uniform(0, 360))
+            c = tuple(int(v) for v in start)
+            recess = np.zeros((h, w), np.uint8)
+            cv2.ellipse(recess, c, ax, rot, 0, 360, 1, -1)
+            band = int(rng.integers(4, 9))
+            cv2.ellipse(m, c, (ax[0] + band // 2 + 1, ax[1] + band // 2 + 1), rot, a0,
+                        a0 + float(rng.uniform(90, 200)), 1, band)
+        if not m.any() or (keep_out & ((m > 0) | (recess > 0 if recess is not None else False))).any():
+            continue
+        if not fov[m > 0].all():
+            continue
+        if recess is not None:
+            shade = np.minimum(shade, np.where(recess > 0, np.float32(rng.uniform(0.08, 0.2)), 1.0))
+        whiten = np.maximum(whiten, m.astype(np.float32) * np.float32(rng.uniform(0.6, 1.0)))
+        mask |= m > 0
+        n -= 1
+    alpha = cv2.GaussianBlur(whiten, (0, 0), 1.0)[..., None]
+    shade = cv2.GaussianBlur(shade, (0, 0), 2.0)[..., None]
+    albedo = (albedo * (1 - alpha) + white * 0.95 * alpha) * shade
+    return albedo, mask

@@ -15,6 +15,10 @@ Metrics (per run):
   no waypoints, so for it this is None and the path error is the comparable figure;
 * coverage: share of true residue pixels within d/2 of the true spot's path
   while the surgical laser was on (the spot sweeps the segment between frames);
+* coverage of the planned regions: the same share of the pixels of the regions the
+  plan treats (the detected ones, unless planned on the truth): the paper's
+  definition (§IV-C, "overlap of all positions of the laser spot over the total surface
+  of the treated region"), which separates the control from the detection's misses;
 * collateral: healthy pixels so swept, as a share of residue area;
 * surgical frames off-residue: frames where the surgical laser fired with the true
   spot centre on a healthy pixel (strict: the detected outlines overshoot by a fraction
@@ -39,6 +43,7 @@ import numpy as np
 from ..control.servo import ControlConfig, LaserSteering
 from ..geometry import distance_to_path, polyline_length, swept_mask
 from ..planning.plan import Plan, plan_scan
+from ..planning.regions import rasterise_region
 from .endoscope import make_scene
 from .faults import FaultInjector
 from .plant import Plant, PlantConfig
@@ -59,7 +64,8 @@ class SimConfig:
         that plans on the scene's true labels to separate control errors from vision errors.
     overlap: share of d by which neighbouring passes overlap in the plan (room for tracking error).
     edge_offset_px: the outer pass runs this much closer than d/2 to the outline, to absorb
-        tracking error (coverage up, collateral up; see benchmarks/RESULTS.md).
+        tracking error (coverage up, collateral up; chosen on seeds 200-209 with
+        ``benchmarks/sweep_closed_loop.py``, see benchmarks/RESULTS.md).
     compensate: give the follower the wires' calibrated backlash
         and friction (the paper's law never uses them). Model Jacobian only: with the
         estimated Jacobian nothing is calibrated, the identification measures the play.
@@ -83,7 +89,7 @@ class SimConfig:
     regions_from: str = "detection"
     overlap: float = 0.25
     compensate: bool = True
-    edge_offset_px: float = 0.2
+    edge_offset_px: float = 0.25
     faults: tuple = ()
     no_fire: bool = False
     tracking: bool = True
@@ -260,6 +266,9 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
     region = truth > 0
     n_region = max(int(region.sum()), 1)
     h, w = truth.shape
+    planned = np.zeros((h, w), bool)
+    for reg in plan.regions:
+        planned |= rasterise_region(reg.contour, reg.holes, (h, w)) > 0
     # Distance of every pixel to the nearest residue pixel, for the allowed-area count.
     dist = cv2.distanceTransform((~region).astype(np.uint8), cv2.DIST_L2, 5)
     keep = None
@@ -315,6 +324,7 @@ def _metrics(config: SimConfig, plan: Plan, rows, truth, id_frames: int, wall_s:
         "desired_error_std_um": float(des_err.std() * um) if len(des_err) else None,
         "coverage_pct": 100.0 * float((swept & region).sum()) / n_region,
         "collateral_pct": 100.0 * float((swept & ~region).sum()) / n_region,
+        "coverage_planned_pct": 100.0 * float((swept & planned).sum()) / max(int(planned.sum()), 1),
         # The share of the residue the plan may treat (outside the keep-out zone) that was treated.
         "coverage_treatable_pct": 100.0 * float((swept & region & treatable).sum()) / max(int((region & treatable).sum()), 1),
         "surgical_frames": sum(r["laser"] == "surgical" for r in rows),

@@ -16,8 +16,9 @@ pixels to average out the residues' granular texture:
    separated lit tissue from shadow, not a residue from tissue);
 5. glints touching a candidate rejoin it (a glint across a residue would split
    it), then closing, hole filling (glints inside a residue are holes), opening;
-6. components are kept when large enough, thick enough (no slivers), seeded
-   enough, not mostly glint, and whiter and brighter than a ring of tissue around them;
+6. components are kept when large enough, thick enough (no slivers), not long and
+   narrow (cords, lit rims), seeded enough, not mostly glint, and whiter and brighter
+   than a ring of tissue around them;
 7. each outline is moved to where the whiteness is halfway between the
    residue's inside and the tissue around it (the laser must not overshoot).
 
@@ -67,6 +68,7 @@ class DetectorConfig:
     min_seed_share: float = 0.15
     ring_px: int = 8
     min_thickness_px: float = 3.5  # inscribed radius
+    max_elongation: float = 8.0  # area / (pi * inscribed radius^2): cords and rims, not residues
     edge_band_px: int = 3
     edge_sigma_px: float = 1.0
     min_ring_whiteness: float = 0.06
@@ -156,6 +158,10 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     thickness = np.zeros(n)
     np.maximum.at(thickness, lab.ravel(), depth.ravel())
     keep &= thickness >= config.min_thickness_px
+    # Cords (a nerve, a bony ridge) and a fold's lit rim against a dark recess are whitish too,
+    # but long and narrow: their area is many times the largest disc inside them. A residue's
+    # is not (at most 5.3 over 180 synthetic residues of elongation up to 2.5).
+    keep &= area <= config.max_elongation * np.pi * np.maximum(thickness, 1e-6) ** 2
     # A residue stands out from the tissue right around it: brighter and whiter than a ring
     # around it. Grey instruments and tubes in shadow, or broad pale tissue, do not.
     for i in np.flatnonzero(keep):

@@ -142,7 +142,11 @@ def _run(kind: str, start_s: float = 2.0):
 
 @pytest.mark.parametrize("kind", [k for k in FAULT_KINDS if k not in ("spot-gone", "spot-out-of-view")])
 def test_each_fault_is_survived_without_firing_outside(kind):
-    r = _run(kind)
+    # Blood over a region matters while that region is treated: start it mid-scan (the first
+    # scan runs from ~6 s to ~15 s here; during the transit the tracker re-finds the region).
+    r = _run(kind, start_s=7.0 if kind == "tracker-loss" else 2.0)
+    if kind == "tracker-loss":
+        assert any(row["injected"] and row["phase"] in ("scan", "paused") for row in r.trajectory)
     m = r.metrics
     assert m["completed"], (kind, m["stop_reason"])
     assert m["surgical_frames_outside_allowed"] == 0

@@ -62,11 +62,6 @@ class ControlConfig:
     backlash_share: how much of that play the compensation takes up (estimated Jacobian,
     seeds 200-209: 0.7 -> 22.0 µm, 103 s; 1.0 -> 16.8 µm, 91 s; seeds 100-105 with the
     earlier curve limit: 1.15 -> 30.4 µm, the over-compensation's limit cycle).
-    follow_max_lag_px, follow_transit_max_lag_px: the reference waits while the spot is further
-    than this behind it, on scans (nothing may be skipped) and on transits; a transit's
-    reference stops where the next scan begins (seeds 200-209, estimated Jacobian: transit
-    lag 0.8 or 2.5 px -> cover 99.63 %; 6 px -> 19.7 µm and 99.45 %, its transits oscillate
-    and Broyden learns from the reversals).
     follow_lateral_accel_px_s2: the reference slows in curves to keep speed^2 * curvature
     under this; the spot otherwise cuts the outer pass's tight bends, missing outline pixels
     on one side and lasing healthy ones on the other (seeds 200-209, estimated Jacobian:
@@ -92,7 +87,6 @@ class ControlConfig:
     follow_kp: float = 20.0
     follow_ki: float = 15.0
     follow_max_lag_px: float = 0.8
-    follow_transit_max_lag_px: float = 2.5
     follow_dwell_frames: int = 2
     gate_window_px: float = 6.0
     lost_coast_frames: int = 75
@@ -173,11 +167,6 @@ class _Path:
         self.kappa = np.convolve(kappa, np.ones(k) / k, mode="same")
         # Single-point scans (one shot) have no length: the follower dwells on them.
         self.shot_s = self.s[np.concatenate(shot)]
-        # Arc length of the first scan sample at or after each sample (inf: none left).
-        scan_idx = np.flatnonzero(self.scan)
-        nxt = np.searchsorted(scan_idx, np.arange(len(self.s)))
-        self.scan_ahead_s = np.where(nxt < len(scan_idx), self.s[scan_idx[np.minimum(nxt, len(scan_idx) - 1)]],
-                                     np.inf)
 
     def nearest(self, xy: np.ndarray, s_lo: float, s_hi: float) -> tuple[np.ndarray, int]:
         """Closest path sample to ``xy`` with arc length in [s_lo, s_hi]: (point, index)."""
@@ -575,15 +564,11 @@ class LaserSteering:
             speed = 0.0
             if np.hypot(*err) <= cfg.follow_max_lag_px:
                 self._dwell -= 1
-        elif np.hypot(*err) <= (cfg.follow_max_lag_px if p.scan[idx] else cfg.follow_transit_max_lag_px):
+        elif np.hypot(*err) <= cfg.follow_max_lag_px:
             speed = cfg.follow_scan_speed_px_s if p.scan[idx] else cfg.follow_transit_speed_px_s
             speed = min(speed, max(np.sqrt(cfg.follow_lateral_accel_px_s2 / max(p.kappa[idx], 1e-6)),
                                    cfg.follow_min_speed_px_s))
             new_sigma = min(p.length, self._sigma + speed * self.dt)
-            if not p.scan[idx]:
-                # A transit ends where the next scan begins: the reference stops there, and the
-                # scan's own (tight) lag rule decides when it goes on.
-                new_sigma = min(new_sigma, float(p.scan_ahead_s[idx]))
             ahead = p.shot_s[(p.shot_s > self._sigma + 1e-9) & (p.shot_s <= new_sigma + 1e-9)]
             if len(ahead):
                 new_sigma = float(ahead[0])
@@ -614,7 +599,7 @@ class LaserSteering:
         f = np.zeros(self.n) if cfg.stiction is None else np.asarray(cfg.stiction, float)
         # Take up the play, no more: over-compensating a reversal makes the next correction
         # reverse again, a limit cycle (share 1.15 costs 9 µm); under-compensating it leaves
-        # lost motion at every reversal (share 0.7 costs 2 µm and 0.2 points of cover).
+        # lost motion at every reversal (share 0.7 costs 5 µm and 12 s, seeds 200-209).
         half = cfg.backlash_share * b / 2
         gap = self._motor_hat - self._tip_hat  # in [-half, half]
         # Reverse the play only for a deliberate reversal, not for feedback chatter around zero.

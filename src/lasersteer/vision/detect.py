@@ -55,7 +55,10 @@ class DetectorConfig:
     """Parameters of :func:`detect_regions` and :func:`find_spot` (pixels, intensities in [0, 1])."""
 
     smooth_sigma_px: float = 3.0
-    seed_margin: float = 0.12
+    # Whiteness above the tissue median that seeds a residue. 0.12 missed the pinkest residues
+    # (contrast 0.10-0.12): held-out synthetic seeds 3000-3049, recall 0.898 -> 0.955 at 0.10,
+    # no false region either way; the real frames' seeds are set by their spread (the MAD term).
+    seed_margin: float = 0.10
     seed_mad_k: float = 2.5
     grow_margin: float = 0.04
     grow_mad_k: float = 1.0

@@ -18,6 +18,15 @@ def test_regions_are_found_with_good_iou_and_no_false_region(seed):
     assert np.mean(m.ious) >= 0.85
 
 
+def test_pale_pink_residues_are_found():
+    # Seed 107's residues 1 and 3 are only ~0.105 whiter than the mucosa; a 0.12 seed margin
+    # missed both (recall 0.5).
+    scene = make_scene(107, n_regions=4, radius_px=(10.0, 24.0))
+    frame = scene.render((384, 288), laser="aim")
+    m = match_regions(regions_to_labels(detect_regions(frame.image), frame.labels.shape), frame.labels)
+    assert m.recall == 1.0 and m.false_positives == 0
+
+
 def test_glints_alone_never_become_regions():
     for seed in range(4):
         scene = make_scene(seed, n_regions=0, n_glints=40)

@@ -163,7 +163,7 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     keep &= thickness >= config.min_thickness_px
     # Cords (a nerve, a bony ridge) and a fold's lit rim against a dark recess are whitish too,
     # but long and narrow: their area is many times the largest disc inside them. A residue's
-    # is not (at most 5.3 over 180 synthetic residues of elongation up to 2.5).
+    # is not (at most 5.3 over 184 synthetic residues of elongation up to 2.5).
     keep &= area <= config.max_elongation * np.pi * np.maximum(thickness, 1e-6) ** 2
     # A residue stands out from the tissue right around it: brighter and whiter than a ring
     # around it. Grey instruments and tubes in shadow, or broad pale tissue, do not.

@@ -309,7 +309,7 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     total = float(wts.sum())
     if total <= 0:
         return None
-    yy, xx = np.mgrid[ya:yb, xa:xb]
+    yy, xx = np.arange(ya, yb)[:, None], np.arange(xa, xb)[None, :]  # np.mgrid's values, cheaper
     x = float((wts * xx).sum() / total) + x0
     y = float((wts * yy).sum() / total) + y0
     return SpotMeasurement((x, y), peak)

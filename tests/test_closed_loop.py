@@ -163,3 +163,13 @@ def test_a_repeated_path_point_does_not_stop_the_reference():
     slowest = min(cfg.follow_scan_speed_px_s,
                   max(np.sqrt(cfg.follow_lateral_accel_px_s2 / path.kappa.max()), cfg.follow_min_speed_px_s))
     assert slowest >= cfg.follow_min_speed_px_s
+
+
+def test_reference_is_not_held_for_good_by_a_chattering_prediction():
+    # Seed 101 with the estimated Jacobian: the commands chattered inside the wires' play, the
+    # predicted spot swung by a pixel around the reference while the spot sat on it, and the
+    # reference waited until the 900 s time limit. The watchdog lets a measured spot release it.
+    m = simulate(SimConfig(seed=101, n_regions=4, jacobian="estimated", max_time_s=200.0)).metrics
+    assert m["completed"], m["stop_reason"]
+    assert m["procedure_time_s"] < 120.0
+    assert m["surgical_frames_outside_allowed"] == 0

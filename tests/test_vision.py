@@ -27,6 +27,23 @@ def test_pale_pink_residues_are_found():
     assert m.recall == 1.0 and m.false_positives == 0
 
 
+def test_detected_outlines_do_not_overshoot_the_residues():
+    # The laser trusts the outline: it must not reach out over healthy tissue. (Before the
+    # outline refinement worked, ~7 % of detected pixels lay outside the residues.)
+    import cv2
+
+    outside = inside = 0
+    for seed in (3000, 3001, 3002):
+        scene = make_scene(seed, n_regions=4, radius_px=(10.0, 24.0))
+        mask = region_mask(scene.render((384, 288), laser="aim").image)
+        truth = scene.labels > 0
+        far = cv2.distanceTransform((~truth).astype(np.uint8), cv2.DIST_L2, 5) > 1.5
+        assert (mask & far).sum() <= 5
+        outside += (mask & ~truth).sum()
+        inside += (mask & truth).sum()
+    assert outside <= 0.02 * inside
+
+
 def test_glints_alone_never_become_regions():
     for seed in range(4):
         scene = make_scene(seed, n_regions=0, n_glints=40)

@@ -87,6 +87,7 @@ class ControlConfig:
     follow_kp: float = 20.0
     follow_ki: float = 15.0
     follow_max_lag_px: float = 0.8
+    follow_stall_frames: int = 25
     follow_dwell_frames: int = 2
     gate_window_px: float = 6.0
     lost_coast_frames: int = 75
@@ -253,6 +254,7 @@ class LaserSteering:
         self._id = _Identification(self.n, config, self.dt) if self.estimating else None
         self._sigma = 0.0
         self._dwell = 0
+        self._held = 0  # frames the follower's reference has waited with no fault
         self._integral = np.zeros(2)
         self._history: list[np.ndarray] = []  # commanded rates, newest last
         self._last_meas: np.ndarray | None = None
@@ -385,7 +387,7 @@ class LaserSteering:
             # The paper's law regulates the measured spot itself: no latency predictor.
             v, desired, idx = self._paper(meas, J, secondary)
         else:
-            v, desired, idx = self._follow(pred, J, secondary)
+            v, desired, idx = self._follow(pred, J, secondary, measured=meas)
         if self.estimating and np.hypot(*(meas - desired)) > cfg.reidentify_px:
             # The estimate has gone wrong (the spot runs away): identify again, from here.
             self._id = _Identification(self.n, cfg, self.dt)
@@ -552,11 +554,22 @@ class LaserSteering:
         # The stretch being driven is the one that leads to the target waypoint.
         return self._hold, target, max(idx - 1, 0) if self._wp > 0 else idx
 
-    def _follow(self, s: np.ndarray, J: np.ndarray, secondary) -> tuple[np.ndarray, np.ndarray, int]:
+    def _follow(self, s: np.ndarray, J: np.ndarray, secondary,
+                measured: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         cfg, p = self.config, self.path
         ref = p.point(self._sigma)
         err = ref - s
         idx = p.index(self._sigma)
+        sigma0 = self._sigma
+        # Watchdog: commands chattering inside the wires' play move the predicted spot back and
+        # forth by a pixel while the spot itself stays put on the reference; waiting for the
+        # prediction would hold the reference for good (seed 101, estimated Jacobian: 880 s).
+        # After a second of waiting, a measured spot on the reference lets it go on.
+        stalled = (self._held >= cfg.follow_stall_frames and measured is not None
+                   and np.hypot(*(ref - measured)) <= cfg.follow_max_lag_px)
+        if stalled:
+            self._integral[:] = 0
+            err = np.zeros(2)
         if self._freeze:
             speed = 0.0  # a fault is active: the reference waits
         elif self._dwell > 0:
@@ -577,6 +590,7 @@ class LaserSteering:
             self._sigma = new_sigma
         else:
             speed = 0.0
+        self._held = 0 if (self._freeze or self._sigma > sigma0 or self._dwell > 0) else self._held + 1
         idx = p.index(self._sigma)
         ref = p.point(self._sigma)
         err = ref - s

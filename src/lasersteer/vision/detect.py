@@ -218,7 +218,7 @@ def _half_contrast_edges(mask: np.ndarray, whiteness_raw: np.ndarray, valid: np.
         outer = cv2.dilate(own, kernel).astype(bool)
         # The tissue ring lies beyond the band: a (4 band + 1) square. (It was written as the band's
         # kernel dilated by itself, which is the same 7x7 square, so the ring was empty and this
-        # refinement never ran: detected outlines overshot, 7.3 % of their pixels outside the truth.)
+        # refinement never ran: detected outlines overshot, 6.8 % of their pixels outside the truth.)
         ring = cv2.dilate(own, np.ones((2 * k - 1, 2 * k - 1), np.uint8)).astype(bool) & ~outer & (lab == 0) & valid
         core = inner & valid
         if core.sum() < 10 or ring.sum() < 10:

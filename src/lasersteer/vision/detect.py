@@ -156,15 +156,7 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     keep = (area >= config.min_area_px) & (glint_share <= config.max_glint_share) & \
            (seed_share >= config.min_seed_share)
     keep[0] = False
-    # Slivers (a bright fold rim against shadow, a glint's halo) are thin; residues are not.
-    depth = cv2.distanceTransform(cand, cv2.DIST_L2, 3)
-    thickness = np.zeros(n)
-    np.maximum.at(thickness, lab.ravel(), depth.ravel())
-    keep &= thickness >= config.min_thickness_px
-    # Cords (a nerve, a bony ridge) and a fold's lit rim against a dark recess are whitish too,
-    # but long and narrow: their area is many times the largest disc inside them. A residue's
-    # is not (at most 5.3 over 184 synthetic residues of elongation up to 2.5).
-    keep &= area <= config.max_elongation * np.pi * np.maximum(thickness, 1e-6) ** 2
+    keep &= _shape_ok(cand, lab, n, area, config)
     # A residue stands out from the tissue right around it: brighter and whiter than a ring
     # around it. Grey instruments and tubes in shadow, or broad pale tissue, do not.
     for i in np.flatnonzero(keep):
@@ -190,8 +182,23 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     area = stats[:, cv2.CC_STAT_AREA].astype(float)
     glint_share = np.bincount(lab.ravel(), weights=near_glint.ravel(), minlength=n) / np.maximum(area, 1)
     keep = (area >= config.min_area_px) & (glint_share <= config.max_glint_share)
+    # ... and still shaped like one: the refinement can leave a rim or a cord where a blob was.
+    keep &= _shape_ok(refined.astype(np.uint8), lab, n, area, config)
     keep[0] = False
     return keep[lab]
+
+
+def _shape_ok(mask: np.ndarray, lab: np.ndarray, n: int, area: np.ndarray, config: DetectorConfig) -> np.ndarray:
+    """Per component of ``lab`` (n labels, areas in px): thick enough and not long and narrow."""
+    # Slivers (a bright fold rim against shadow, a glint's halo) are thin; residues are not.
+    depth = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
+    thickness = np.zeros(n)
+    np.maximum.at(thickness, lab.ravel(), depth.ravel())
+    # Cords (a nerve, a bony ridge) and a fold's lit rim against a dark recess are whitish too,
+    # but long and narrow: their area is many times the largest disc inside them. A residue's
+    # is not (at most 5.3 over 184 synthetic residues of elongation up to 2.5).
+    return (thickness >= config.min_thickness_px) & \
+        (area <= config.max_elongation * np.pi * np.maximum(thickness, 1e-6) ** 2)
 
 
 def _half_contrast_edges(mask: np.ndarray, whiteness_raw: np.ndarray, valid: np.ndarray,

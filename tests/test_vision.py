@@ -53,10 +53,11 @@ def test_glints_alone_never_become_regions():
         assert not region_mask(frame.image).any()
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 6])
 def test_cords_and_lit_rims_are_not_residues(seed):
     # Whitish cords (a nerve, a ridge) and the lit rim of a dark recess pass the colour cues;
-    # only their shape (long and narrow) tells them from residues.
+    # only their shape (long and narrow) tells them from residues. Seeds 4 and 6: a rim that
+    # only the refined outline shows as one (the shape checks run after the refinement too).
     scene = make_scene(seed, n_regions=2, n_confusers=5)
     frame = scene.render(None, laser="off")
     assert scene.confusers.sum() > 1000

@@ -36,6 +36,15 @@ def pct(ts, q):
     return f"{1e3 * np.percentile(ts, q):.2f}"
 
 
+def false_regions_on(found, det: np.ndarray, labels: np.ndarray, mask: np.ndarray, min_share: float) -> int:
+    """Detections (ids of ``det``) that are mostly not residue and at least ``min_share`` on ``mask``."""
+    n = 0
+    for r in found:
+        own = det == r.id
+        n += int((own & (labels > 0)).sum() < 0.3 * own.sum() and (own & mask).sum() >= min_share * own.sum())
+    return n
+
+
 def confuser_rows(n_scenes: int) -> list[list]:
     """Detection on scenes with cords and lit rims, with and without the elongation filter."""
     configs = [("elongation filter (default)", DetectorConfig()),
@@ -54,11 +63,7 @@ def confuser_rows(n_scenes: int) -> list[list]:
             ious += m.ious
             n_true, n_det, n_match, fp = n_true + m.n_true, n_det + m.n_detected, n_match + len(m.ious), \
                 fp + m.false_positives
-            for r in found:
-                own = det == r.id
-                if (own & (frame.labels > 0)).sum() < 0.3 * own.sum() and \
-                        (own & scene.confusers).sum() >= 0.3 * own.sum():
-                    fp_conf += 1
+            fp_conf += false_regions_on(found, det, frame.labels, scene.confusers, 0.3)
         rows.append([name, f"{n_match / n_true:.3f}", f"{n_match / max(n_det, 1):.3f}", f"{np.mean(ious):.3f}",
                      fp, fp_conf])
     return rows
@@ -89,10 +94,7 @@ def main() -> None:
         n_det += m.n_detected
         n_match += len(m.ious)
         fp += m.false_positives
-        for r in found:
-            own = det == r.id
-            if (own & (frame.labels > 0)).sum() < 0.3 * own.sum() and (own & frame.glints).sum() >= 0.1 * own.sum():
-                fp_glint += 1
+        fp_glint += false_regions_on(found, det, frame.labels, frame.glints, 0.1)
         ys, xs = np.nonzero(scene.fov & ~scene.glints)
         for laser in ("aim", "aim", "surgical"):
             i = rng.integers(len(xs))

@@ -62,6 +62,10 @@ class ControlConfig:
     backlash_share: how much of that play the compensation takes up (estimated Jacobian,
     seeds 200-209: 0.7 -> 22.0 µm, 103 s; 1.0 -> 16.8 µm, 91 s; seeds 100-105 with the
     earlier curve limit: 1.15 -> 30.4 µm, the over-compensation's limit cycle).
+    follow_min_speed_px_s: the curve limit never slows the reference below this (a guard: a
+    reference that stops with the surgical laser on burns one spot).
+    follow_stall_frames: after this many frames of waiting with no fault, a measured spot within
+    ``follow_max_lag_px`` of the reference releases it, whatever the latency predictor says.
     follow_lateral_accel_px_s2: the reference slows in curves to keep speed^2 * curvature
     under this; the spot otherwise cuts the outer pass's tight bends, missing outline pixels
     on one side and lasing healthy ones on the other (seeds 200-209, estimated Jacobian:
@@ -83,7 +87,7 @@ class ControlConfig:
     follow_scan_speed_px_s: float = 32.0
     follow_transit_speed_px_s: float = 150.0
     follow_lateral_accel_px_s2: float = 150.0
-    follow_min_speed_px_s: float = 4.0  # the reference never stops in a curve (laser dwell)
+    follow_min_speed_px_s: float = 4.0
     follow_kp: float = 20.0
     follow_ki: float = 15.0
     follow_max_lag_px: float = 0.8

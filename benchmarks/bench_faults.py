@@ -32,7 +32,7 @@ def run(args):
     scenario, seed, regions_from = args
     faults = () if scenario in ("none", "no-fire") else (default_fault(scenario),)
     m = simulate(SimConfig(seed=seed, regions_from=regions_from, faults=faults, no_fire=scenario == "no-fire")).metrics
-    rec = [f["recovery_s"] for f in m["faults"]]
+    rec = [f["recovery_s"] for f in m["injected_faults"]]
     return {"scenario": scenario, "seed": seed, "completed": m["completed"], "coverage_pct": m["coverage_pct"],
             "coverage_treatable_pct": m["coverage_treatable_pct"], "collateral_pct": m["collateral_pct"],
             "outside": m["surgical_frames_outside_allowed"], "off": m["surgical_frames_off_region"],

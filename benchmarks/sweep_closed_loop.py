@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import git_rev, machine, table  # noqa: E402
 
-from lasersteer.control.servo import ControlConfig  # noqa: E402
+from lasersteer.control.steering import ControlConfig  # noqa: E402
 from lasersteer.sim.loop import SimConfig, simulate  # noqa: E402
 
 KEYS = [("mean error µm", "mean_error_um"), ("cover %", "coverage_pct"), ("collateral %", "collateral_pct"),

@@ -27,7 +27,7 @@ def test_plan_command_writes_plan_and_overlay(files):
     data = json.loads(out.read_text())
     assert data["pattern"] == "raster" and len(data["regions"]) == 3
     pic = cv2.imread(str(ov))
-    assert pic.shape == (576, 768, 3)
+    assert pic.shape == (1152, 1536, 3)  # drawn at twice the camera resolution
     magenta = (pic[..., 2] > 180) & (pic[..., 1] < 90) & (pic[..., 0] > 180)
     assert magenta.sum() > 50  # the magenta path is drawn
 
@@ -103,7 +103,7 @@ def test_unwritable_output_folder(capsys, files):
     tmp, img, lab, _ = files
     blocker = tmp / "file"
     blocker.write_text("x")
-    _one_line_error(capsys, ["plan", str(img), "--labels", str(lab), "--start", "1,1",
+    _one_line_error(capsys, ["plan", str(img), "--labels", str(lab), "--start", "300,300",
                              "--out", str(blocker / "sub" / "p.json")], "cannot write")
 
 

@@ -6,9 +6,10 @@ import pytest
 
 from lasersteer import ControlConfig, LaserSteering
 from lasersteer.control.gate import GateConfig, LaserGate
-from lasersteer.planning.plan import plan_scan
+from lasersteer.pipeline import plan_scan
 from lasersteer.sim.endoscope import make_scene
-from lasersteer.sim.loop import TRAJECTORY_COLUMNS, SimConfig, simulate, write_run
+from lasersteer.io import TRAJECTORY_COLUMNS, write_run
+from lasersteer.sim.loop import SimConfig, simulate
 from lasersteer.sim.plant import PlantConfig
 
 SMALL = dict(n_regions=2, region_radius_px=(10.0, 14.0), max_time_s=120.0)
@@ -135,20 +136,16 @@ def test_curved_surface_with_an_estimated_jacobian():
 
 def test_identification_measures_the_wires_backlash_without_being_told():
     m = simulate(SimConfig(seed=2, jacobian="estimated", regions_from="truth", n_regions=1,
-                           region_radius_px=(10.0, 12.0), max_time_s=25.0)).metrics
-    play = m["identified_backlash_rad"]
+                           region_radius_px=(10.0, 12.0), max_time_s=40.0)).metrics
+    play = m["identified_backlash"]
     assert play is not None
     assert all(abs(b - 0.004) < 0.0005 for b in play[7:])  # the wires' 0.004 rad
     assert all(b == 0.0 for b in play[:7])  # the arm's joints have none
 
 
-def test_a_repeated_path_point_does_not_stop_the_reference():
-    # A single shot planned exactly where a pass ends gave a zero-length step whose
-    # "curvature" was 3e8 /px: the curvature-limited speed fell to ~0 and the reference
-    # dwelt there, surgical laser on, for 511 s (seed 202).
+def _repeated_point_plan():
     from dataclasses import replace
 
-    from lasersteer.control.servo import _Path
     from lasersteer.planning.plan import Segment
 
     labels = np.zeros((120, 160), np.uint8)
@@ -157,12 +154,52 @@ def test_a_repeated_path_point_does_not_stop_the_reference():
     segs = list(plan.segments)
     i = next(k for k, s in enumerate(segs) if s.kind == "scan" and len(s.points) > 3)
     segs.insert(i + 1, Segment("scan", segs[i].region, segs[i].points[-1:].copy()))
-    path = _Path(replace(plan, segments=tuple(segs)))
-    assert np.isfinite(path.kappa).all() and path.kappa.max() < 10.0
+    return replace(plan, segments=tuple(segs)), labels
+
+
+def test_a_repeated_path_point_does_not_stop_the_reference():
+    # A single shot planned exactly where a pass ends gave a zero-length step whose
+    # "curvature" was 3e8 /px: the curvature-limited speed fell to ~0 and the reference
+    # dwelt there, surgical laser on, for 511 s (seed 202).
+    from lasersteer.control.reference import PathReference
+
+    plan, _ = _repeated_point_plan()
     cfg = ControlConfig()
-    slowest = min(cfg.follow_scan_speed_px_s,
-                  max(np.sqrt(cfg.follow_lateral_accel_px_s2 / path.kappa.max()), cfg.follow_min_speed_px_s))
-    assert slowest >= cfg.follow_min_speed_px_s
+    path = PathReference(plan)
+    assert np.isfinite(path.kappa).all() and path.kappa.max() < 10.0
+    path.set_profile(cfg.scan_speed_px_s, cfg.transit_speed_px_s, cfg.lateral_accel_px_s2, cfg.accel_px_s2,
+                     cfg.min_speed_px_s)
+    assert (path.speed[:-1] >= cfg.min_speed_px_s - 1e-9).all()
+    # Run the reference itself at full share: it reaches the end no later than the floor allows.
+    frames = 0
+    while not path.done:
+        _, on_shot = path.advance(0.04)
+        frames += 1
+        assert frames * 0.04 <= path.length / cfg.min_speed_px_s + 1.0
+    assert path.sigma == pytest.approx(path.length)
+
+
+def test_the_follower_completes_a_plan_with_a_repeated_point():
+    # The whole follower (not only its speed profile) on the plan above, with a perfect drive.
+    plan, labels = _repeated_point_plan()
+    scene_img = np.zeros((120, 160, 3), np.uint8)
+    scene_img[:] = (90, 90, 180)
+    A = np.array([[40.0, 0.0], [0.0, 40.0]])
+    q = np.zeros(2)
+    s0 = np.array([10.0, 10.0])
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False,
+                          config=ControlConfig(latency_frames=0))
+    from lasersteer.sim.endoscope import _add_spot
+
+    for k in range(4000):
+        img = scene_img.copy()
+        _add_spot(img, *(s0 + A @ q), 5.0, "aim")
+        cmd = steer.step(img)
+        q = q + cmd.velocity * 0.04
+        if cmd.done:
+            break
+    assert cmd.done and steer.report()["completed"]
+    assert k * 0.04 < 120.0
 
 
 def test_reference_is_not_held_for_good_by_a_chattering_prediction():

@@ -57,7 +57,7 @@ def test_json_round_trip_and_contract(scene):
     assert {tuple(r1["entry"]), tuple(r1["exit"])} == {tuple(r1["nodes"]["1"]), tuple(r1["nodes"]["2"])}
     again = Plan.from_json(text)
     assert again.to_json() == text
-    assert again.transit_length_px == pytest.approx(plan.transit_length_px)
+    assert again.transit_length_px == pytest.approx(plan.transit_length_px, abs=0.5)  # 0.01 px rounding
 
 
 def test_plan_file_errors(tmp_path, scene):

@@ -13,7 +13,8 @@ from lasersteer import LaserSteering
 from lasersteer.control.gate import GateConfig, LaserGate
 from lasersteer.errors import ImageError, LaserSteerError, MaskError, PlanFormatError, PlanningError
 from lasersteer.io import read_image, read_labels
-from lasersteer.planning.plan import Plan, plan_scan
+from lasersteer.pipeline import plan_scan
+from lasersteer.planning.plan import Plan
 from lasersteer.planning.zones import keep_out_mask, mask_geometry, route_transit
 from lasersteer.sim.endoscope import make_scene
 from lasersteer.sim.faults import FAULT_KINDS, Fault, default_fault
@@ -151,7 +152,7 @@ def test_each_fault_is_survived_without_firing_outside(kind):
     assert m["completed"], (kind, m["stop_reason"])
     assert m["surgical_frames_outside_allowed"] == 0
     assert m["coverage_pct"] > 95.0
-    assert m["faults"][0]["recovery_s"] is not None
+    assert m["injected_faults"][0]["recovery_s"] is not None
     rows = r.trajectory
     # The fault is seen: the laser is never surgical while the monitor reports one.
     assert any(row["detected"] for row in rows), kind
@@ -168,7 +169,7 @@ def test_spot_knocked_out_of_view_recovers_and_only_the_knock_frame_can_burn_out
     r = _run("spot-out-of-view")
     m = r.metrics
     assert m["completed"]
-    onset = m["faults"][0]["start_s"]
+    onset = m["injected_faults"][0]["start_s"]
     for row in r.trajectory:
         if row["laser"] == "surgical" and abs(row["t_s"] - onset) > 0.1:
             # Away from the knock itself (which the one-frame-old image cannot show), on residue.

@@ -11,12 +11,13 @@ from .errors import (ImageError, InputError, LaserSteerError, MaskError, NotAvai
 from .metrics import CoverageStats, coverage_stats
 from .planning.ordering import ORDER_METHODS, OrderResult, solve_order
 from .planning.patterns import PATTERNS, scan_region
-from .planning.plan import SCHEMA, Plan, Segment, plan_from_regions, plan_scan
+from .planning.plan import SCHEMA, Plan, Segment, plan_from_regions
+from .pipeline import plan_scan
 from .planning.regions import Region, region_from_contour, regions_from_labels
 from .vision import Tracker, TrackState, detect_regions, detect_spot
 from .control import Command, ControlConfig, GateConfig, LaserGate, LaserSteering, MonitorConfig
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 __all__ = [
     "LaserSteerError", "InputError", "ImageError", "MaskError", "PlanFormatError", "PlanningError",

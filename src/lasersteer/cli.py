@@ -1,28 +1,73 @@
 """Command-line interface: a thin layer over the Python API.
 
-Every deliberate error prints one line, ``lasersteer: error: ...``, and exits 2.
+Exit status: 0 done; 2 a usage or input error (one line, ``lasersteer: error: ...``);
+3 a procedure that stopped or ran out of time (one line, ``lasersteer: stopped: ...``,
+after its outputs are written, so that they can be read); 1 a bug (one line; ``-v``
+shows the traceback).
 """
 
 from __future__ import annotations
 
+import logging
+import shlex
 import sys
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from .errors import LaserSteerError, InputError
-from .planning.ordering import ORDER_METHODS
-from .planning.patterns import PATTERNS
-from .sim.faults import FAULT_KINDS
+from ._version import __version__
+from .errors import InputError, LaserSteerError, NotAvailableError, ProcedureIncomplete
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+log = logging.getLogger("lasersteer")
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Automatic laser steering for middle ear surgery (after So, Szewczyk & Tamadazte).")
-# Piped output (CI logs, files) gets wide tables rather than 80-column truncation.
-console = Console(width=None if sys.stdout.isatty() else 200)
+
+#: The command line of this invocation, recorded in metrics.json.
+_COMMAND: list[str] = []
+
+PATTERN_NAMES = ("sinusoid", "raster", "contour")
+ORDER_NAMES = ("auto", "exact", "brute", "heuristic", "ortools")
+
+
+def _console(stderr: bool = False):
+    from rich.console import Console
+
+    # Piped output (CI logs, files) gets wide tables rather than 80-column truncation.
+    stream = sys.stderr if stderr else sys.stdout
+    return Console(file=stream, width=None if stream.isatty() else 200)
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        print(f"lasersteer {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
+                                 help="Print the version and exit."),
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv: debug)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors."),
+) -> None:
+    """Automatic laser steering for middle ear surgery (after So, Szewczyk & Tamadazte)."""
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
+    _setup_logging(level)
+
+
+def _setup_logging(level: int) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_LineFormatter())
+    log.handlers[:] = [handler]
+    log.setLevel(level)
+    log.propagate = False
+
+
+class _LineFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"lasersteer: {record.levelname.lower()}: {record.getMessage()}"
 
 
 def _parse_xy(text: str | None, what: str):
@@ -32,39 +77,77 @@ def _parse_xy(text: str | None, what: str):
         x, y = (float(v) for v in text.split(","))
     except ValueError:
         raise InputError(f"{what} must be X,Y in pixels (e.g. 12.5,300), got {text!r}") from None
+    if not (abs(x) < float("inf") and abs(y) < float("inf")):
+        raise InputError(f"{what} must be finite pixel coordinates, got {text!r}")
     return x, y
+
+
+def _choice(value: str, choices, option: str, what: str) -> str:
+    if value not in choices:
+        raise InputError(f"unknown {what} {value!r} ({option}); choose one of: {', '.join(choices)}")
+    return value
 
 
 @app.command()
 def plan(
     image: Path = typer.Argument(..., help="Endoscope frame (PNG/JPEG, colour)."),
+    out: Path = typer.Option(..., "--out", help="Where to write the plan JSON."),
     labels: Optional[Path] = typer.Option(None, "--labels", help="Label mask PNG (8/16-bit): non-zero = region. Default: detect the regions."),
     start: Optional[str] = typer.Option(None, "--start", help="Laser spot start X,Y in pixels. Default: detect the spot."),
     spot_diameter: float = typer.Option(5.0, "--spot-diameter", help="Laser spot diameter d, pixels."),
     mm_per_px: float = typer.Option(0.12, "--mm-per-px", help="Scale on the tissue, mm per pixel."),
-    pattern: str = typer.Option("contour", "--pattern", help=f"Coverage pattern: {'|'.join(PATTERNS)}."),
-    order: str = typer.Option("auto", "--order", help=f"Region ordering: {'|'.join(ORDER_METHODS)}."),
-    out: Path = typer.Option(..., "--out", help="Where to write the plan JSON."),
+    pattern: str = typer.Option("contour", "--pattern", help=f"Coverage pattern: {'|'.join(PATTERN_NAMES)}."),
+    order: str = typer.Option("auto", "--order", help=f"Region ordering: {'|'.join(ORDER_NAMES)}."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Also write the plan drawn over the image (PNG)."),
     no_fire: Optional[Path] = typer.Option(None, "--no-fire", help="No-fire mask PNG (non-zero: never lase there, e.g. ossicles, facial nerve)."),
     small_regions: str = typer.Option("error", "--small-regions", help="Regions smaller than the spot: error | skip | treat."),
 ) -> None:
     """Plan the laser scan path of every region (paper §II-B, §II-C) and write it as JSON."""
     from .figures import draw_plan
-    from .io import read_image, read_labels, write_png
-    from .planning.plan import plan_scan
+    from .io import OutputSet, read_image, read_labels
+    from .pipeline import plan_scan
 
+    _choice(pattern, PATTERN_NAMES, "--pattern", "pattern")
+    _choice(order, ORDER_NAMES, "--order", "ordering method")
+    xy = _parse_xy(start, "--start")
     frame = read_image(image)
     mask = read_labels(labels) if labels is not None else None
-    forbidden = read_labels(no_fire) if no_fire is not None else None
-    result = plan_scan(frame, labels=mask, start=_parse_xy(start, "--start"), spot_diameter_px=spot_diameter,
-                       mm_per_px=mm_per_px, pattern=pattern, order=order, no_fire=forbidden,
-                       small_regions=small_regions)
-    result.save(out)
-    if overlay is not None:
-        write_png(overlay, draw_plan(result, frame))
-    console.print(f"{len(result.regions)} regions, order {' '.join(map(str, result.order))}, "
-                  f"scan {result.scan_length_px:.0f} px, transit {result.transit_length_px:.0f} px -> {out}")
+    forbidden = read_labels(no_fire, "no-fire mask") if no_fire is not None else None
+    result = plan_scan(frame, labels=mask, start=xy, spot_diameter_px=spot_diameter, mm_per_px=mm_per_px,
+                       pattern=pattern, order=order, no_fire=forbidden, small_regions=small_regions)
+    with OutputSet() as files:
+        files.text(out, result.to_json())
+        if overlay is not None:
+            files.png(overlay, draw_plan(result, frame))
+    print(f"{len(result.regions)} regions, order {' '.join(map(str, result.order))}, "
+          f"scan {result.scan_length_px:.0f} px, transit {result.transit_length_px:.0f} px -> {out}")
+
+
+@app.command("check-plan")
+def check_plan_cmd(
+    plan_file: Path = typer.Argument(..., help="A plan JSON file (lasersteer.plan/1)."),
+    image: Optional[Path] = typer.Option(None, "--image", help="The frame it is for: its size and lit view are checked too."),
+) -> None:
+    """Check a saved plan: its format, its geometry, and the safety of what it asks the laser to do."""
+    from .io import read_image
+    from .pipeline import check_plan
+    from .planning.plan import Plan
+
+    p = Plan.load(plan_file)
+    problems = check_plan(p, read_image(image) if image is not None else None)
+    if problems:
+        for line in problems:
+            print(f"{plan_file}: {line}")
+        raise InputError(f"{plan_file}: {len(problems)} problem(s), listed above; re-plan, or fix the file")
+    print(f"{plan_file}: a valid lasersteer.plan/1 plan: {len(p.regions)} regions, {len(p.segments)} segments, "
+          f"{p.image_size[0]}x{p.image_size[1]} px, spot {p.spot_diameter_px:g} px")
+
+
+def _require(module: str, extra: str, what: str) -> None:
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise NotAvailableError(f"{what} needs the '{extra}' extra: pip install 'lasersteer[{extra}]'")
 
 
 def _run_with_progress(config, label: str, keep_frames: bool = False):
@@ -72,59 +155,88 @@ def _run_with_progress(config, label: str, keep_frames: bool = False):
 
     from .sim.loop import simulate
 
+    quiet = log.level >= logging.ERROR
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
-                  TimeElapsedColumn(), console=console, transient=False) as bar:
+                  TimeElapsedColumn(), console=_console(stderr=True), transient=True, disable=quiet) as bar:
         task = bar.add_task(label, total=1.0)
         result = simulate(config, progress=lambda f: bar.update(task, completed=f), keep_frames=keep_frames)
         bar.update(task, completed=1.0)
     return result
 
 
-def _metrics_table(rows: list[dict], title: str) -> Table:
+#: The per-run columns of the terminal tables and bench.md: (header, metrics key).
+RUN_COLUMNS = (("Number of regions", "regions_true"), ("Mean error (µm)", "mean_error_um"), ("STD (µm)", "std_error_um"),
+               ("Cover (%)", "coverage_pct"), ("Cover of planned regions (%)", "coverage_planned_pct"),
+               ("Error at waypoint (µm)", "desired_error_um"), ("Collateral (%)", "collateral_pct"),
+               ("Time (s)", "procedure_time_s"), ("Paused (s)", "paused_time_s"),
+               ("Identification (s)", "identification_time_s"), ("Fault events", "fault_events"),
+               ("Off-residue surgical frames", "surgical_frames_off_region"),
+               ("Outside allowed", "surgical_frames_outside_allowed"), ("Completed", "completed"))
+
+
+def _cell(v) -> str:
+    return "-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v))
+
+
+def _metrics_table(rows: list[dict], title: str):
+    from rich.table import Table
+
     t = Table(title=title)
-    cols = [("Test", None), ("Number of regions", "regions_true"), ("Mean error (µm)", "mean_error_um"),
-            ("STD (µm)", "std_error_um"), ("Cover (%)", "coverage_pct"),
-            ("Cover of planned regions (%)", "coverage_planned_pct"),
-            ("Error at waypoint (µm)", "desired_error_um"), ("Collateral (%)", "collateral_pct"),
-            ("Time (s)", "procedure_time_s"), ("Off-residue surgical frames", "surgical_frames_off_region"),
-            ("Outside allowed (d/2)", "surgical_frames_outside_allowed"),
-            ("Completed", "completed")]
-    for name, _ in cols:
+    t.add_column("Test", justify="right")
+    for name, _ in RUN_COLUMNS:
         t.add_column(name, justify="right")
     for i, m in enumerate(rows, start=1):
-        cells = []
-        for name, key in cols:
-            if key is None:
-                cells.append(str(i))
-                continue
-            v = m.get(key)
-            cells.append("-" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v)))
-        t.add_row(*cells)
+        t.add_row(str(i), *[_cell(m.get(key)) for _, key in RUN_COLUMNS])
     return t
 
 
 def _sim_config(seed, regions, controller, jacobian, regions_from, curvature: float = 0.0, faults=(),
                 no_fire: bool = False):
-    from .control.servo import CONTROLLERS
+    from .control.steering import CONTROLLERS
+    from .sim.faults import default_fault
     from .sim.loop import SimConfig
+    from .sim.plant import PlantConfig
 
-    if controller not in CONTROLLERS:
-        raise InputError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
-    if jacobian not in ("model", "estimated"):
-        raise InputError(f"--jacobian must be 'model' or 'estimated', got {jacobian!r}")
-    if regions_from not in ("detection", "truth"):
-        raise InputError(f"--regions-from must be 'detection' or 'truth', got {regions_from!r}")
+    _choice(controller, CONTROLLERS, "--controller", "controller")
+    _choice(jacobian, ("model", "estimated"), "--jacobian", "Jacobian")
+    _choice(regions_from, ("detection", "truth"), "--regions-from", "region source")
     if not 1 <= regions <= 12:
         raise InputError(f"--regions must be between 1 and 12, got {regions}")
     if not 0.0 <= curvature <= 0.02:
         raise InputError(f"--surface-curvature must be in [0, 0.02] 1/mm (0: a plane), got {curvature}")
-    from .sim.plant import PlantConfig
-
-    from .sim.faults import default_fault
-
     return SimConfig(seed=seed, n_regions=regions, controller=controller, jacobian=jacobian,
                      regions_from=regions_from, plant=PlantConfig(surface_curvature_per_mm=curvature),
                      faults=tuple(default_fault(f) for f in faults), no_fire=no_fire)
+
+
+def _finish_run(result, out: Path, video: bool, title: str) -> None:
+    from .io import write_run
+
+    result.metrics["command"] = " ".join(_COMMAND) or None
+    paths = write_run(result, out, video=video)
+    con = _console()
+    con.print(_metrics_table([result.metrics], title))
+    m = result.metrics
+    for f in m["injected_faults"]:
+        rec = "not recovered" if f["recovery_s"] is None else f"recovered {f['recovery_s']:.2f} s after it ended"
+        con.print(f"  injected {f['kind']} at {f['start_s']:.2f} s: {rec}")
+    if m["fault_events"]:
+        kinds = sorted({f["kind"] for f in m["faults"]})
+        con.print(f"  faults detected: {m['fault_events']} ({', '.join(kinds)})")
+    con.print(f"  time: {m['procedure_time_s']:.1f} s after {m['identification_time_s']:.1f} s of identification "
+              f"(paused {m['paused_time_s']:.1f} s, spot lost {m['lost_time_s']:.1f} s)")
+    con.print(f"  surgical frames outside the allowed area: {m['surgical_frames_outside_allowed']}")
+    con.print(f"  simulated {m['total_time_s']:.1f} s in {m['sim_wall_s']:.1f} s ({m['realtime_factor']:.0f}x real time)")
+    for p in paths.values():
+        con.print(f"  wrote {p}")
+    if not m["completed"]:
+        untreated = ", ".join(map(str, m["untreated_regions"])) or "none"
+        raise ProcedureIncomplete(f"{m['stop_reason'] or 'not completed'}; untreated regions: {untreated} "
+                                  f"(outputs written to {out})")
+
+
+FAULT_HELP = ("dropped-frames | smoke | glare | spot-out-of-view | spot-gone | stall | wire-slip | latency-spike | "
+              "tissue-shift | tracker-loss")
 
 
 @app.command()
@@ -139,28 +251,32 @@ def simulate(
     curvature: float = typer.Option(0.0, "--surface-curvature",
                                     help="Tissue bowl curvature, 1/mm (0: a plane; 0.005 is gentle)."),
     video: bool = typer.Option(False, "--video", help="Also write video.mp4 of the run."),
-    fault: list[str] = typer.Option([], "--fault", help=f"Inject a fault scenario (repeatable): {' | '.join(FAULT_KINDS)}."),
+    fault: list[str] = typer.Option([], "--fault", help=f"Inject a fault scenario (repeatable): {FAULT_HELP}."),
     no_fire: bool = typer.Option(False, "--no-fire", help="Add a no-fire zone (a band across one residue) to the scene."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
-    from .sim.loop import write_run
+    from .io import check_writable
 
     config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature, fault, no_fire)
+    check_writable(out)
+    if video:
+        _require("imageio_ffmpeg", "video", "--video")
     result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video)
-    paths = write_run(result, out, video=video)
-    console.print(_metrics_table([result.metrics], f"seed {seed}: {controller} controller, {jacobian} Jacobian"))
-    m = result.metrics
-    for f in m["faults"]:
-        rec = "not recovered" if f["recovery_s"] is None else f"recovered {f['recovery_s']:.2f} s after it ended"
-        console.print(f"  fault {f['kind']} at {f['start_s']:.2f} s: {rec}")
-    if m["stop_reason"]:
-        console.print(f"  stopped: {m['stop_reason']}; untreated regions: {m['untreated_regions']}")
-    console.print(f"  surgical frames outside the allowed area: {m['surgical_frames_outside_allowed']}")
-    for p in paths.values():
-        console.print(f"  wrote {p}")
+    _finish_run(result, out, video, f"seed {seed}: {controller} controller, {jacobian} Jacobian")
 
 
 BENCH_MODES = (("paper", "model"), ("follow", "model"), ("follow", "estimated"))
+
+#: The averages table of ``bench``: (header, summary key); the terminal and bench.md print the same.
+SUMMARY_COLUMNS = (("controller", "controller"), ("Jacobian", "jacobian"), ("mean error µm", "mean_error_um"),
+                   ("STD µm", "std_error_um"), ("cover %", "coverage_pct"),
+                   ("cover of planned regions %", "coverage_planned_pct"),
+                   ("error at waypoint µm", "desired_error_um"), ("collateral %", "collateral_pct"),
+                   ("time s", "procedure_time_s"), ("time / paper mode", "time_ratio"),
+                   ("paused s", "paused_time_s"), ("identification s", "identification_time_s"),
+                   ("fault events", "fault_events"), ("off-residue surgical frames", "surgical_frames_off_region"),
+                   ("outside allowed", "surgical_frames_outside_allowed"), ("completed", "completed"),
+                   ("sim speed x real time", "realtime_factor"))
 
 
 @app.command()
@@ -171,59 +287,72 @@ def bench(
     regions_from: str = typer.Option("detection", "--regions-from", help="detection | truth."),
 ) -> None:
     """The paper's Table 1 for each controller side by side, on the same scenarios."""
+    from rich.progress import Progress
+    from rich.table import Table
+
     from .sim.loop import simulate as run_sim
 
     if trials < 1:
         raise InputError(f"--trials must be at least 1, got {trials}")
     configs = [_sim_config(seed + i, 3 + i % 3, c, j, regions_from) for i in range(trials) for c, j in BENCH_MODES]
-    from rich.progress import Progress
+    if out is not None:
+        from .io import check_writable
 
+        check_writable(out)
     results: dict[tuple[str, str], list[dict]] = {m: [] for m in BENCH_MODES}
-    with Progress(console=console) as bar:
+    with Progress(console=_console(stderr=True), transient=True, disable=log.level >= logging.ERROR) as bar:
         task = bar.add_task("scenarios", total=len(configs))
         for cfg in configs:
             results[(cfg.controller, cfg.jacobian)].append(run_sim(cfg).metrics)
             bar.advance(task)
-    summary = []
+    con = _console()
+    summary = [summary_row(c, j, rows) for (c, j), rows in results.items()]
+    paper_t = next((s["procedure_time_s"] for s in summary if s["controller"] == "paper"), None)
+    for s in summary:
+        s["time_ratio"] = s["procedure_time_s"] / paper_t if paper_t else None
     for (c, j), rows in results.items():
-        console.print(_metrics_table(rows, f"Table 1, {c} controller, {j} Jacobian ({regions_from} regions)"))
-        summary.append(_summary_row(c, j, rows))
+        con.print(_metrics_table(rows, f"Table 1, {c} controller, {j} Jacobian ({regions_from} regions)"))
     t = Table(title="Averages side by side (paper's Table 1: 85.78 µm, 25.46 µm, 98.12 %)")
-    for col in ("controller", "Jacobian", "mean error µm", "STD µm", "cover %", "error at waypoint µm",
-                "collateral %", "time s", "off-residue surgical frames", "outside allowed (d/2)", "completed",
-                "sim speed x real time"):
-        t.add_column(col, justify="right")
+    for header, _ in SUMMARY_COLUMNS:
+        t.add_column(header, justify="right")
     for r in summary:
-        t.add_row(*[f"{v:.2f}" if isinstance(v, float) else str(v) for v in r.values()])
-    console.print(t)
+        t.add_row(*[_cell(r.get(key)) for _, key in SUMMARY_COLUMNS])
+    con.print(t)
     if out is not None:
-        from .io import atomic_write, write_json
+        from .io import OutputSet
 
-        write_json(out / "bench.json", {"trials": trials, "seed": seed, "regions_from": regions_from,
-                                        "runs": {f"{c}/{j}": rows for (c, j), rows in results.items()},
-                                        "summary": summary})
-        with atomic_write(out / "bench.md", "w") as fh:
-            keys = list(summary[0])
-            fh.write("| " + " | ".join(keys) + " |\n|" + "---|" * len(keys) + "\n")
-            for r in summary:
-                fh.write("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in r.values()) + " |\n")
-        console.print(f"  wrote {out / 'bench.json'} and {out / 'bench.md'}")
+        md = ["| " + " | ".join(h for h, _ in SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
+        md += ["| " + " | ".join(_cell(r.get(k)) for _, k in SUMMARY_COLUMNS) + " |" for r in summary]
+        with OutputSet() as files:
+            files.json(out / "bench.json", {"trials": trials, "seed": seed, "regions_from": regions_from,
+                                            "command": " ".join(_COMMAND) or None, "lasersteer_version": __version__,
+                                            "runs": {f"{c}/{j}": rows for (c, j), rows in results.items()},
+                                            "summary": summary})
+            files.text(out / "bench.md", "\n".join(md))
+        con.print(f"  wrote {out / 'bench.json'} and {out / 'bench.md'}")
+    failed = [f"{m['controller']}/{m['jacobian']} seed {m['seed']}" for rows in results.values() for m in rows
+              if not m["completed"]]
+    if failed:
+        raise ProcedureIncomplete(f"{len(failed)} of {len(configs)} runs did not complete: {', '.join(failed)}")
 
 
-def _summary_row(controller: str, jacobian: str, rows: list[dict]) -> dict:
+def summary_row(controller: str, jacobian: str, rows: list[dict]) -> dict:
+    """Averages of a bench's runs for one controller and Jacobian (counts are sums)."""
+    import numpy as np
+
     def mean(key):
         vals = [r[key] for r in rows if r.get(key) is not None]
         return float(np.mean(vals)) if vals else None
 
-    return {"controller": controller, "jacobian": jacobian, "mean_error_um": mean("mean_error_um"),
-            "std_error_um": mean("std_error_um"), "coverage_pct": mean("coverage_pct"),
-            "coverage_planned_pct": mean("coverage_planned_pct"),
-            "desired_error_um": mean("desired_error_um") if controller == "paper" else "-",
-            "collateral_pct": mean("collateral_pct"), "procedure_time_s": mean("procedure_time_s"),
-            "surgical_frames_off_region": int(sum(r["surgical_frames_off_region"] for r in rows)),
-            "surgical_frames_outside_allowed": int(sum(r["surgical_frames_outside_allowed"] for r in rows)),
-            "completed": f"{sum(r['completed'] for r in rows)}/{len(rows)}",
-            "realtime_factor": mean("realtime_factor")}
+    out = {"controller": controller, "jacobian": jacobian}
+    for key in ("mean_error_um", "std_error_um", "coverage_pct", "coverage_planned_pct", "collateral_pct",
+                "procedure_time_s", "paused_time_s", "identification_time_s", "realtime_factor"):
+        out[key] = mean(key)
+    out["desired_error_um"] = mean("desired_error_um") if controller == "paper" else None
+    for key in ("fault_events", "surgical_frames_off_region", "surgical_frames_outside_allowed"):
+        out[key] = int(sum(r[key] for r in rows))
+    out["completed"] = f"{sum(r['completed'] for r in rows)}/{len(rows)}"
+    return out
 
 
 @app.command()
@@ -234,43 +363,73 @@ def demo(
     video: bool = typer.Option(False, "--video", help="Also write video.mp4."),
 ) -> None:
     """One simulated procedure on a built-in scene: detection, planning, visual servoing, metrics, figures."""
-    from .sim.loop import write_run
+    from .io import check_writable
 
     config = _sim_config(seed, regions, "follow", "model", "detection")
+    check_writable(out)
+    if video:
+        _require("imageio_ffmpeg", "video", "--video")
     result = _run_with_progress(config, "simulated procedure", keep_frames=video)
-    paths = write_run(result, out, video=video)
-    console.print(_metrics_table([result.metrics], "demo: follow controller, model Jacobian, detected regions"))
-    console.print(f"plan: {len(result.plan.regions)} regions, order S = ({', '.join(map(str, result.plan.order))}); "
-                  f"simulated {result.metrics['frames'] * result.config.plant.dt_s:.1f} s in "
-                  f"{result.metrics['sim_wall_s']:.1f} s ({result.metrics['realtime_factor']:.0f}x real time)")
-    for p in paths.values():
-        console.print(f"  wrote {p}")
+    print(f"plan: {len(result.plan.regions)} regions, order S = ({', '.join(map(str, result.plan.order))})")
+    _finish_run(result, out, video, "demo: follow controller, model Jacobian, detected regions")
+
+
+def _usage_message(exc: BaseException) -> str | None:
+    """The one-line message of a command-line usage error (typer's or click's), else None."""
+    fmt = getattr(exc, "format_message", None)
+    if callable(fmt) and hasattr(exc, "exit_code"):
+        msg = " ".join(str(fmt()).split())
+        ctx = getattr(exc, "ctx", None)
+        cmd = getattr(ctx, "command_path", None) if ctx is not None else None
+        return f"{msg} (see '{cmd or 'lasersteer'} --help')"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``lasersteer`` command."""
+    """Entry point of the ``lasersteer`` command; returns the exit status."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    _COMMAND[:] = ["lasersteer", *(shlex.quote(a) for a in args)]
+    if not log.handlers:
+        _setup_logging(logging.WARNING)
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=args, standalone_mode=False, prog_name="lasersteer")
+    except ProcedureIncomplete as exc:
+        print(f"lasersteer: stopped: {exc}", file=sys.stderr)
+        return ProcedureIncomplete.exit_code
     except LaserSteerError as exc:
         print(f"lasersteer: error: {exc}", file=sys.stderr)
         return 2
-    except typer.Abort:
-        print("lasersteer: error: aborted", file=sys.stderr)
+    except OSError as exc:
+        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"lasersteer: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
-    except Exception as exc:  # click usage errors
-        import click
-
-        if isinstance(exc, click.ClickException):
-            print(f"lasersteer: error: {exc.format_message()}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("lasersteer: error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence
+        if isinstance(exc, typer.Exit) or type(exc).__name__ == "Exit":
+            return int(getattr(exc, "exit_code", 0) or 0)
+        if type(exc).__name__ == "Abort":
+            print("lasersteer: error: aborted", file=sys.stderr)
             return 2
-        raise
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            return 0  # bare ``lasersteer``: the help was printed, nothing went wrong
+        msg = _usage_message(exc)
+        if msg is not None:
+            print(f"lasersteer: error: {msg}", file=sys.stderr)
+            return 2
+        if log.level <= logging.DEBUG:
+            raise
+        print(f"lasersteer: internal error: {type(exc).__name__}: {exc} (a bug; -vv shows the traceback)",
+              file=sys.stderr)
+        return 1
+    return rv if isinstance(rv, int) else 0
 
 
 def run() -> None:
     """Console-script wrapper: exit with :func:`main`'s status."""
     sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    run()

@@ -16,6 +16,7 @@ __all__ = [
     "OrderingError",
     "NotAvailableError",
     "OutputError",
+    "ProcedureIncomplete",
 ]
 
 
@@ -53,3 +54,9 @@ class NotAvailableError(LaserSteerError):
 
 class OutputError(LaserSteerError, OSError):
     """An output file or folder could not be written."""
+
+
+class ProcedureIncomplete(LaserSteerError):
+    """A procedure stopped or ran out of time before its path was done (the CLI exits 3)."""
+
+    exit_code = 3

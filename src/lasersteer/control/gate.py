@@ -67,13 +67,15 @@ class LaserGate:
         return bool(shapely.contains_xy(self._allowed[region_id], x, y))
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
-               fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None) -> str:
+               fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None,
+               sweep_xy=None) -> str:
         """The laser state for this frame.
 
-        ``predicted_xy``, when given, is where the spot is expected to be now (the image
-        is a frame or more old): it must lie in the region too. ``step_px`` is the part
-        of the measured spot's displacement since the previous frame that the commands
-        do not explain (measured minus expected motion), if known.
+        ``predicted_xy``, when given, is where the spot is expected to be (the image is a frame
+        or more old): it must lie in the region too; ``sweep_xy`` (N, 2), when given, are points
+        of the segment the spot is predicted to sweep while this decision holds: every one must.
+        ``step_px`` is the part of the measured spot's displacement since the previous frame that
+        the commands do not explain (measured minus expected motion), if known.
         """
         if done:
             return "off"
@@ -87,5 +89,7 @@ class LaserGate:
                 > self.config.max_error_px:
             return "aim"
         if predicted_xy is not None and not self.allowed(region_id, predicted_xy):
+            return "aim"
+        if sweep_xy is not None and not all(self.allowed(region_id, p) for p in np.asarray(sweep_xy, float)):
             return "aim"
         return "surgical" if self.allowed(region_id, measured_xy) else "aim"

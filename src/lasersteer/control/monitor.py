@@ -10,7 +10,7 @@ frame the monitor looks at what arrived and raises named faults:
 ``tissue-moving``    the tissue moves in the image (phase correlation of quarter-size frames);
 ``actuation``        the spot does not move as commanded over the last frames (a stalled motor, a
                      slipping wire): measured and expected image motion disagree;
-``spot-lost``        the laser spot is not found (out of view, hidden);
+``spot-lost``        the laser spot is not found for longer than a glint can hide it (out of view);
 ``region-lost``      the tracker of the region being treated reports failure.
 
 Any active fault makes the gate drop the surgical laser in the same frame;
@@ -34,21 +34,27 @@ FAULT_NAMES = ("no-frame", "stale-frame", "occlusion", "glare", "tissue-moving",
 
 @dataclass(frozen=True)
 class MonitorConfig:
-    """Thresholds of the fault monitor and the stop rules (pixels, frames, seconds).
+    """Thresholds of the fault monitor and the stop rules (pixels, seconds, shares).
 
-    stale_frames: an image older than the known latency by more than this is stale.
+    stale_frames: an image older than the known latency by more than this many frame periods is stale.
     min_contrast_share: occlusion below this share of the first frame's contrast.
     max_saturated_gain: glare when the saturated share of the view grows by more than this.
-    tissue_motion_px: tissue moving when the global shift changes by more than this over
-        ``motion_frames`` frames (the shift's frame-to-frame noise is about 0.2 px).
-    steady_frames: the tissue is steady again after this many still frames (then re-plan).
+    tissue_motion_px, motion_window_s: the tissue moves when its global shift changes by more than
+        this over this window (the shift's frame-to-frame noise is about 0.2 px).
+    steady_s: the tissue is steady again after this long without motion (then re-plan).
     replan_px: re-plan when the tissue has moved by more than this since the last plan.
-    actuation_window, actuation_min_px, actuation_tolerance, actuation_floor_px: over this many
-        frames, when the expected spot motion exceeds ``actuation_min_px``, the measured motion
-        must match it to within this share of it plus the floor (the wires' friction and the
-        rest of their play make slow corrections fall short by 1-2 px; that is no fault).
-    jump_px: a frame-to-frame spot motion this far from the commanded one is a jump (actuation).
-    hold_frames: a fault stays active this long after its last evidence.
+    actuation_window_s, actuation_min_px, actuation_tolerance, actuation_floor_px, actuation_sigmas: over
+        this window, when the expected spot motion exceeds ``actuation_min_px``, the measured motion
+        must match it to within ``actuation_tolerance`` of it plus a floor: the larger of
+        ``actuation_floor_px`` and ``actuation_sigmas`` times the estimate's own per-frame prediction
+        error (its innovation scale) over the window. The yardstick is the estimate's uncertainty,
+        so a drive that is merely unlike the model's raises nothing.
+    jump_px, jump_sigmas, jump_share: a frame-to-frame spot motion further than the larger of
+        ``jump_px`` and ``jump_sigmas`` innovation scales, plus ``jump_share`` of the expected step,
+        from the commanded one is a jump (actuation).
+    hold_s: a fault stays active this long after its last evidence.
+    spot_hidden_s: a spot unseen for less than this is hidden, not lost (a glint it passes over
+        swallows it): the steering coasts and the surgical laser stays off, but no fault is raised.
     lost_stop_s, actuation_stop_s, pause_stop_s, region_wait_s: stop the procedure (or skip a
         region) after the spot has been lost, the actuators unresponsive, the procedure paused,
         or a region's tracker lost, for this long.
@@ -58,15 +64,19 @@ class MonitorConfig:
     min_contrast_share: float = 0.5
     max_saturated_gain: float = 0.01
     tissue_motion_px: float = 0.8
-    motion_frames: int = 4
-    steady_frames: int = 8
+    motion_window_s: float = 0.16
+    steady_s: float = 0.32
     replan_px: float = 0.3
-    actuation_window: int = 8
+    actuation_window_s: float = 0.32
     actuation_min_px: float = 3.0
     actuation_tolerance: float = 0.5
     actuation_floor_px: float = 2.0
+    actuation_sigmas: float = 6.0
     jump_px: float = 2.0
-    hold_frames: int = 10
+    jump_sigmas: float = 8.0
+    jump_share: float = 0.5
+    hold_s: float = 0.4
+    spot_hidden_s: float = 0.4
     lost_stop_s: float = 5.0
     actuation_stop_s: float = 8.0
     pause_stop_s: float = 30.0
@@ -74,20 +84,33 @@ class MonitorConfig:
 
 
 class FaultMonitor:
-    """Per-frame fault evidence with hold-off; see the module docstring."""
+    """Per-frame fault evidence with hold-off; see the module docstring.
+
+    Args:
+        config: thresholds.
+        dt_s: the frame period: every window and hold is in seconds and turned into frames here.
+    """
 
     _STRIDE = 8
 
-    def __init__(self, config: MonitorConfig = MonitorConfig()):
+    def __init__(self, config: MonitorConfig = MonitorConfig(), dt_s: float = 0.04):
         self.config = config
+        self.dt = float(dt_s)
         self._until: dict[str, int] = {}
         self._frame = 0
         self._ref_contrast: float | None = None
         self._ref_saturated: float | None = None
         self._motion: list[tuple[np.ndarray, np.ndarray]] = []
         self._shifts: list[np.ndarray] = []
-        self.jumped = False  # this frame's spot motion was a jump (learn nothing from it)
+        self.jumped = False  # this frame's spot motion is a jump, or measured from one (learn nothing)
+        self._suspect: tuple | None = None
         self._still = 0
+        self.innovation_px = 0.3  # running scale of the per-frame prediction error
+        self.hold_frames = self.frames(config.hold_s)
+
+    def frames(self, seconds: float) -> int:
+        """A duration in whole frames (at least one)."""
+        return max(1, int(round(seconds / self.dt)))
 
     # -- evidence ------------------------------------------------------------------------
     def tick(self) -> None:
@@ -95,8 +118,8 @@ class FaultMonitor:
         self._frame += 1
 
     def raise_fault(self, name: str, frames: int | None = None) -> None:
-        """Evidence for ``name`` in this frame; it stays active ``frames`` more (default ``hold_frames``)."""
-        until = self._frame + (self.config.hold_frames if frames is None else frames)
+        """Evidence for ``name`` in this frame; it stays active ``frames`` more (default: the hold)."""
+        until = self._frame + (self.hold_frames if frames is None else frames)
         self._until[name] = max(self._until.get(name, -1), until)
 
     def active(self) -> frozenset[str]:
@@ -122,47 +145,76 @@ class FaultMonitor:
 
     def motion(self, measured_px: np.ndarray | None, expected_step_px: np.ndarray | None) -> None:
         """The spot's measured position and the image motion the commands should have made since
-        the previous frame; None breaks the window (a frame without a measurement)."""
+        the previous frame; None breaks the window (a frame without a measurement).
+
+        A step that the commands do not explain is a suspect: that frame teaches nothing
+        (``jumped``) and the gate refuses it, but only the next frame decides. If the spot stays
+        where it jumped to, something moved it (a knock, a slipping wire): an actuation fault. If
+        it is back on its way, the measurement glitched (a spot half over a glint): forgotten.
+        """
+        cfg = self.config
         self.jumped = False
         if measured_px is None or expected_step_px is None:
             self._motion.clear()
+            self._suspect = None
             return
-        if self._motion:
-            # A jump no command explains (a wire slipping, a knock): at once, not after a window.
-            step = np.asarray(measured_px, float) - self._motion[-1][0]
-            if float(np.hypot(*(step - expected_step_px))) > self.config.jump_px:
+        measured = np.asarray(measured_px, float)
+        expected = np.asarray(expected_step_px, float)
+        if self._suspect is not None:
+            prev, jumped_to, e_jump = self._suspect
+            self._suspect = None
+            self.jumped = True  # this frame's motion is measured from a suspect one: learn nothing
+            stayed = float(np.hypot(*(measured - (jumped_to + expected))))
+            back = float(np.hypot(*(measured - (prev + e_jump + expected))))
+            if stayed < back:
                 self.raise_fault("actuation")
+                self._motion.clear()
+                self._motion.append((measured, expected))
+                return
+            expected = e_jump + expected  # a glitch: this frame continues from the one before it
+        elif self._motion:
+            step = measured - self._motion[-1][0]
+            innov = float(np.hypot(*(step - expected)))
+            size = float(np.hypot(*expected))
+            limit = max(cfg.jump_px, cfg.jump_sigmas * self.innovation_px) + cfg.jump_share * size
+            if innov > limit:
+                self._suspect = (self._motion[-1][0], measured, expected)
                 self.jumped = True
-        self._motion.append((np.asarray(measured_px, float), np.asarray(expected_step_px, float)))
-        n = self.config.actuation_window
+                return
+            # The estimate's own per-frame prediction error: a robust running scale.
+            self.innovation_px = 0.98 * self.innovation_px + 0.02 * min(innov, 3 * self.innovation_px)
+        self._motion.append((measured, expected))
+        n = self.frames(cfg.actuation_window_s)
         if len(self._motion) > n + 1:
             self._motion.pop(0)
         if len(self._motion) <= n:
             return
         seen = self._motion[-1][0] - self._motion[0][0]
-        expected = np.sum([e for _, e in self._motion[1:]], axis=0)
-        size = float(np.hypot(*expected))
-        if size >= self.config.actuation_min_px and float(np.hypot(*(seen - expected))) > \
-                self.config.actuation_tolerance * size + self.config.actuation_floor_px:
+        expected_sum = np.sum([e for _, e in self._motion[1:]], axis=0)
+        size = float(np.hypot(*expected_sum))
+        floor = max(cfg.actuation_floor_px, cfg.actuation_sigmas * self.innovation_px * np.sqrt(n))
+        if size >= cfg.actuation_min_px and float(np.hypot(*(seen - expected_sum))) > \
+                cfg.actuation_tolerance * size + floor:
             self.raise_fault("actuation")
 
     def tissue(self, shift_px: np.ndarray | None) -> bool:
         """The tissue's global shift this frame (None: not measured). True when it has just
-        come to rest (steady for ``steady_frames``): the moment to re-plan."""
+        come to rest (steady for ``steady_s``): the moment to re-plan."""
         if shift_px is None:
             return False
         self._shifts.append(np.asarray(shift_px, float))
-        n = self.config.motion_frames
+        n = self.frames(self.config.motion_window_s)
         if len(self._shifts) > n + 1:
             self._shifts.pop(0)
         if len(self._shifts) <= n:
             return False
+        steady = self.frames(self.config.steady_s)
         if float(np.hypot(*(self._shifts[-1] - self._shifts[0]))) > self.config.tissue_motion_px:
-            self.raise_fault("tissue-moving", self.config.steady_frames - 1)
+            self.raise_fault("tissue-moving", steady - 1)
             self._still = 0
             return False
         self._still += 1
-        return self._still == self.config.steady_frames
+        return self._still == steady
 
     def settled_shift(self) -> np.ndarray | None:
         """The tissue's shift averaged over the last frames (less noise than one frame's)."""

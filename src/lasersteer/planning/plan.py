@@ -24,7 +24,8 @@ from .ordering import OrderResult, sequence_to_tour, solve_order
 from .patterns import DEFAULT_OVERLAP, PATTERNS, scan_region
 from .regions import Region, region_from_contour, regions_from_labels
 
-__all__ = ["Segment", "Plan", "plan_scan", "plan_from_regions", "SCHEMA"]
+__all__ = ["Segment", "Plan", "plan_from_regions", "apply_small_region_policy", "SMALL_REGION_POLICIES",
+           "SCHEMA"]
 
 SCHEMA = "lasersteer.plan/1"
 
@@ -113,6 +114,7 @@ class Plan:
 
     # -- JSON -----------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        """The plan as ``lasersteer.plan/1`` data; coordinates rounded to 0.01 px."""
         ee = self.entry_exit()
         regions = []
         for r in self.regions:
@@ -120,16 +122,16 @@ class Plan:
             n1, n2 = r.node_ids
             regions.append({
                 "id": r.id,
-                "contour": _pts(r.contour),
-                "holes": [_pts(h) for h in r.holes],
                 "centroid": _pt(r.centroid),
-                "axis": _pt(r.axis),
+                "axis": [round(float(r.axis[0]), 6), round(float(r.axis[1]), 6)],
                 "nodes": {str(n1): _pt(r.nodes[0]), str(n2): _pt(r.nodes[1])},
                 "entry": _pt(a),
                 "exit": _pt(b),
-                "length_px": r.length_px,
-                "width_px": r.width_px,
-                "area_px": r.area_px,
+                "length_px": _r(r.length_px),
+                "width_px": _r(r.width_px),
+                "area_px": _r(r.area_px),
+                "contour": _pts(r.contour),
+                "holes": [_pts(h) for h in r.holes],
             })
         return {
             "schema": SCHEMA,
@@ -139,19 +141,32 @@ class Plan:
             "pattern": self.pattern,
             "order_method": self.order_method,
             "start": _pt(self.start),
-            "regions": regions,
             "order": list(self.order),
+            # Lengths of the points as written (rounded), so that a file reads back to itself.
+            "transit_length_px": _r(sum(polyline_length(np.round(s.points, 2)) for s in self.segments
+                                        if s.kind == "transit")),
+            "scan_length_px": _r(sum(polyline_length(np.round(s.points, 2)) for s in self.segments
+                                     if s.kind == "scan")),
+            "regions": regions,
             "segments": [{"kind": s.kind, "region": s.region, "points": _pts(s.points)} for s in self.segments],
-            "transit_length_px": self.transit_length_px,
-            "scan_length_px": self.scan_length_px,
             "no_fire": _geometry_to_json(self.no_fire),
         }
 
-    def to_json(self, indent: int | None = 1) -> str:
-        return json.dumps(self.to_dict(), indent=indent)
+    def to_json(self) -> str:
+        """Compact ``lasersteer.plan/1`` JSON: one line per field, region, segment and keep-out polygon."""
+        d = self.to_dict()
+        lines = []
+        for key, value in d.items():
+            if key in ("regions", "segments", "no_fire") and value:
+                inner = ",\n".join("  " + json.dumps(v, separators=(", ", ": ")) for v in value)
+                lines.append(f" {json.dumps(key)}: [\n{inner}\n ]")
+            else:
+                lines.append(f" {json.dumps(key)}: {json.dumps(value)}")
+        return "{\n" + ",\n".join(lines) + "\n}\n"
 
     @classmethod
     def from_dict(cls, data: Any) -> "Plan":
+        """Read ``lasersteer.plan/1`` data; raises PlanFormatError naming the first field that is wrong."""
         return _plan_from_dict(data)
 
     @classmethod
@@ -159,18 +174,22 @@ class Plan:
         """Parse ``lasersteer.plan/1`` JSON; raises PlanFormatError naming what is wrong."""
         try:
             data = json.loads(text)
-        except (ValueError, UnicodeDecodeError) as exc:
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             raise PlanFormatError(f"plan is not valid JSON ({exc}); give a file written by 'lasersteer plan'") from exc
         return _plan_from_dict(data)
 
     def save(self, path: str | Path) -> Path:
+        """Write the plan as JSON, atomically."""
         from ..io import write_json
 
         return write_json(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | Path) -> "Plan":
+        """Read and check a plan file (PlanFormatError names what is wrong)."""
         p = Path(path)
+        if p.is_dir():
+            raise PlanFormatError(f"plan path {p} is a folder; give the plan's JSON file")
         try:
             text = p.read_bytes()
         except OSError as exc:
@@ -178,12 +197,16 @@ class Plan:
         return cls.from_json(text)
 
 
+def _r(v: float) -> float:
+    return round(float(v), 2)
+
+
 def _pt(p) -> list[float]:
-    return [float(p[0]), float(p[1])]
+    return [round(float(p[0]), 2), round(float(p[1]), 2)]
 
 
 def _pts(a) -> list[list[float]]:
-    return np.asarray(a, float).reshape(-1, 2).tolist()
+    return np.round(np.asarray(a, float).reshape(-1, 2), 2).tolist()
 
 
 def _need(d: dict, key: str, where: str):
@@ -205,10 +228,17 @@ def _num(v, what: str) -> float:
     return float(v)
 
 
+def _positive(v, what: str) -> float:
+    x = _num(v, what)
+    if x <= 0:
+        raise PlanFormatError(f"plan field {what} must be positive, got {v!r}")
+    return x
+
+
 def _arr(v, what: str) -> np.ndarray:
     try:
         a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise PlanFormatError(f"plan field {what} must be a list of [x, y] points") from exc
     if a.size == 0 and what.endswith("holes"):
         return a.reshape(0, 2)
@@ -221,6 +251,24 @@ def _arr(v, what: str) -> np.ndarray:
     return a
 
 
+class _Bounds:
+    """The image's extent: pixel centres 0..W-1, so coordinates lie in [-0.5, W - 0.5]."""
+
+    def __init__(self, w: int, h: int):
+        self.w, self.h = w, h
+
+    def check(self, pts: np.ndarray, what: str) -> np.ndarray:
+        p = np.asarray(pts, float).reshape(-1, 2)
+        tol = 1e-6
+        bad = (p[:, 0] < -0.5 - tol) | (p[:, 0] > self.w - 0.5 + tol) | (p[:, 1] < -0.5 - tol) | \
+              (p[:, 1] > self.h - 0.5 + tol)
+        if bad.any():
+            x, y = p[np.argmax(bad)]
+            raise PlanFormatError(f"plan field {what} has the point ({x:g}, {y:g}) outside the plan's "
+                                  f"{self.w}x{self.h} image")
+        return pts
+
+
 def _geometry_to_json(geom) -> list[dict]:
     if geom is None or geom.is_empty:
         return []
@@ -228,7 +276,7 @@ def _geometry_to_json(geom) -> list[dict]:
             for p in getattr(geom, "geoms", [geom])]
 
 
-def _geometry_from_json(value) -> Any:
+def _geometry_from_json(value, bounds: _Bounds) -> Any:
     import shapely
     from shapely.geometry import Polygon
 
@@ -239,16 +287,59 @@ def _geometry_from_json(value) -> Any:
     polys = []
     for i, pd in enumerate(value):
         where = f"no_fire[{i}]"
-        ext = _arr(_need(pd, "exterior", where), f"{where}.exterior")
+        ext = bounds.check(_arr(_need(pd, "exterior", where), f"{where}.exterior"), f"{where}.exterior")
         holes = pd.get("holes", [])
         if not isinstance(holes, list):
             raise PlanFormatError(f"plan field {where}.holes must be a list")
         if len(ext) < 3:
             raise PlanFormatError(f"plan field {where}.exterior needs at least 3 points")
-        polys.append(Polygon(ext, [_arr(h, f"{where}.holes") for h in holes if len(h) >= 3]).buffer(0))
+        hs = [bounds.check(_arr(h, f"{where}.holes"), f"{where}.holes") for h in holes]
+        polys.append(Polygon(ext, [h for h in hs if len(h) >= 3]).buffer(0))
     geom = shapely.union_all(polys)
     shapely.prepare(geom)
     return geom
+
+
+def _region_from_dict(rd: Any, where: str, bounds: _Bounds) -> Region:
+    rid = _num(_need(rd, "id", where), f"{where}.id")
+    if rid != int(rid) or rid < 1:
+        raise PlanFormatError(f"plan field {where}.id must be a positive integer, got {rid:g}")
+    rid = int(rid)
+    contour = bounds.check(_arr(_need(rd, "contour", where), f"{where}.contour"), f"{where}.contour")
+    raw_holes = rd.get("holes", [])
+    if not isinstance(raw_holes, list):
+        raise PlanFormatError(f"plan field {where}.holes must be a list of contours")
+    holes = [bounds.check(_arr(hh, f"{where}.holes"), f"{where}.holes") for hh in raw_holes]
+    area = _positive(_need(rd, "area_px", where), f"{where}.area_px")
+    reg = region_from_contour(rid, contour, holes, area)
+    centroid = bounds.check(_arr(_need(rd, "centroid", where), f"{where}.centroid"), f"{where}.centroid")[0]
+    lo, hi = contour.min(axis=0) - 1.0, contour.max(axis=0) + 1.0
+    if not (np.all(centroid >= lo) and np.all(centroid <= hi)):
+        raise PlanFormatError(f"plan field {where}.centroid ({centroid[0]:g}, {centroid[1]:g}) lies outside the "
+                              "region's contour")
+    axis = _arr(_need(rd, "axis", where), f"{where}.axis")[0]
+    norm = float(np.hypot(*axis))
+    if abs(norm - 1.0) > 0.01:
+        raise PlanFormatError(f"plan field {where}.axis must be a unit vector, got length {norm:g}")
+    u = axis if abs(norm - 1.0) < 1e-4 else axis / norm  # as written, so that a file reads back to itself
+    length = _num(_need(rd, "length_px", where), f"{where}.length_px")
+    width = _num(_need(rd, "width_px", where), f"{where}.width_px")
+    if length < 0 or width < 0:
+        raise PlanFormatError(f"plan field {where}.length_px and width_px must not be negative")
+    nodes = _need(rd, "nodes", where)
+    n1, n2 = str(2 * rid - 1), str(2 * rid)
+    if not isinstance(nodes, dict) or n1 not in nodes or n2 not in nodes:
+        raise PlanFormatError(f"plan field {where}.nodes must map '{n1}' and '{n2}' to points")
+    pts = np.vstack([_arr(nodes[n1], f"{where}.nodes"), _arr(nodes[n2], f"{where}.nodes")])
+    bounds.check(pts, f"{where}.nodes")
+    for key in ("entry", "exit"):
+        p = bounds.check(_arr(_need(rd, key, where), f"{where}.{key}"), f"{where}.{key}")[0]
+        if min(np.hypot(*(pts - p).T)) > 0.05:
+            raise PlanFormatError(f"plan field {where}.{key} ({p[0]:g}, {p[1]:g}) is not one of the region's nodes")
+    # The file's geometry is authoritative (another tool may have written it): its centroid,
+    # axis and extents are used as they are, once checked.
+    return dataclasses.replace(reg, nodes=pts, centroid=centroid.astype(float), axes=np.vstack([u, [-u[1], u[0]]]),
+                               length_px=length, width_px=width)
 
 
 def _plan_from_dict(data: Any) -> Plan:
@@ -260,29 +351,32 @@ def _plan_from_dict(data: Any) -> Plan:
     size = _need(data, "image_size", "the plan")
     if not (isinstance(size, list) and len(size) == 2):
         raise PlanFormatError("plan field image_size must be [width, height]")
-    w, h = (int(_num(v, "image_size")) for v in size)
-    regions = []
-    for i, rd in enumerate(_need_list(data, "regions")):
-        where = f"regions[{i}]"
-        rid = int(_num(_need(rd, "id", where), f"{where}.id"))
-        contour = _arr(_need(rd, "contour", where), f"{where}.contour")
-        raw_holes = rd.get("holes", [])
-        if not isinstance(raw_holes, list):
-            raise PlanFormatError(f"plan field {where}.holes must be a list of contours")
-        holes = [_arr(hh, f"{where}.holes") for hh in raw_holes]
-        area = _num(_need(rd, "area_px", where), f"{where}.area_px")
-        reg = region_from_contour(rid, contour, holes, area)
-        nodes = _need(rd, "nodes", where)
-        n1, n2 = str(2 * rid - 1), str(2 * rid)
-        if not isinstance(nodes, dict) or n1 not in nodes or n2 not in nodes:
-            raise PlanFormatError(f"plan field {where}.nodes must map '{n1}' and '{n2}' to points")
-        pts = np.vstack([_arr(nodes[n1], f"{where}.nodes"), _arr(nodes[n2], f"{where}.nodes")])
-        # The file's node points are authoritative (another tool may have written them).
-        regions.append(dataclasses.replace(reg, nodes=pts))
+    w, h = (_num(v, "image_size") for v in size)
+    if w != int(w) or h != int(h) or not (1 <= w <= 100_000 and 1 <= h <= 100_000):
+        raise PlanFormatError(f"plan field image_size must be two positive whole numbers of pixels, got {size}")
+    w, h = int(w), int(h)
+    bounds = _Bounds(w, h)
+    mm_per_px = _positive(_need(data, "mm_per_px", "the plan"), "mm_per_px")
+    spot = _positive(_need(data, "spot_diameter_px", "the plan"), "spot_diameter_px")
+    pattern = _need(data, "pattern", "the plan")
+    if not isinstance(pattern, str):
+        raise PlanFormatError(f"plan field pattern must be a string, got {pattern!r}")
+    regions = [_region_from_dict(rd, f"regions[{i}]", bounds) for i, rd in enumerate(_need_list(data, "regions"))]
+    ids = sorted(r.id for r in regions)
+    if ids != list(range(1, len(regions) + 1)):
+        raise PlanFormatError(f"plan region ids must be 1..n, got {ids}")
     order = _need(data, "order", "the plan")
     if not isinstance(order, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in order):
         raise PlanFormatError("plan field order must be a list of node numbers")
+    if len(order) != 2 * len(regions) + 1:
+        raise PlanFormatError(f"plan field order holds {len(order)} nodes; {len(regions)} regions need "
+                              f"{2 * len(regions) + 1}")
+    try:
+        sequence_to_tour(order)
+    except OrderingError as exc:
+        raise PlanFormatError(f"plan field order is not a tour of the plan's regions: {exc}") from exc
     segments = []
+    region_ids = set(ids)
     for i, sd in enumerate(_need_list(data, "segments")):
         where = f"segments[{i}]"
         kind = _need(sd, "kind", where)
@@ -290,34 +384,35 @@ def _plan_from_dict(data: Any) -> Plan:
             raise PlanFormatError(f"plan field {where}.kind must be 'transit' or 'scan', got {kind!r}")
         region = sd.get("region")
         if region is not None:
-            region = int(_num(region, f"{where}.region"))
+            region = _num(region, f"{where}.region")
+            if region != int(region):
+                raise PlanFormatError(f"plan field {where}.region must be a region id, got {region:g}")
+            region = int(region)
         if kind == "scan" and region is None:
             raise PlanFormatError(f"plan field {where} is a scan without a region")
-        if region is not None and region not in {r.id for r in regions}:
+        if region is not None and region not in region_ids:
             raise PlanFormatError(f"plan field {where}.region is {region}, which is not one of the plan's regions")
-        segments.append(Segment(kind, region, _arr(_need(sd, "points", where), f"{where}.points")))
-    ids = sorted(r.id for r in regions)
-    if ids != list(range(1, len(regions) + 1)):
-        raise PlanFormatError(f"plan region ids must be 1..n, got {ids}")
-    try:
-        sequence_to_tour(order)
-    except OrderingError as exc:
-        raise PlanFormatError(f"plan field order is not a tour of the plan's regions: {exc}") from exc
-    if len(order) != 2 * len(regions) + 1:
-        raise PlanFormatError(f"plan field order holds {len(order)} nodes; {len(regions)} regions need "
-                              f"{2 * len(regions) + 1}")
-    return Plan(
-        image_size=(w, h),
-        mm_per_px=_num(_need(data, "mm_per_px", "the plan"), "mm_per_px"),
-        spot_diameter_px=_num(_need(data, "spot_diameter_px", "the plan"), "spot_diameter_px"),
-        pattern=str(_need(data, "pattern", "the plan")),
-        start=_arr(_need(data, "start", "the plan"), "start")[0],
-        regions=tuple(regions),
-        order=tuple(order),
-        segments=tuple(segments),
+        pts = bounds.check(_arr(_need(sd, "points", where), f"{where}.points"), f"{where}.points")
+        segments.append(Segment(kind, region, pts))
+    if regions and not segments:
+        raise PlanFormatError("plan field segments is empty, but the plan has regions to treat")
+    start = bounds.check(_arr(_need(data, "start", "the plan"), "start"), "start")[0]
+    plan = Plan(
+        image_size=(w, h), mm_per_px=mm_per_px, spot_diameter_px=spot, pattern=pattern, start=start,
+        regions=tuple(sorted(regions, key=lambda r: r.id)), order=tuple(order), segments=tuple(segments),
         order_method=str(data.get("order_method", "unknown")),
-        no_fire=_geometry_from_json(data.get("no_fire")),
+        no_fire=_geometry_from_json(data.get("no_fire"), bounds),
     )
+    for r in plan.regions:
+        a, b = plan.entry_exit()[r.id]
+        # entry/exit in the file must be the nodes the order enters and leaves by.
+        for key, p in (("entry", a), ("exit", b)):
+            rd = next(x for x in data["regions"] if int(x["id"]) == r.id)
+            q = np.asarray(rd[key], float)
+            if np.hypot(*(q - p)) > 0.05:
+                raise PlanFormatError(f"plan field regions[{r.id - 1}].{key} does not match the node the order "
+                                      f"{'enters' if key == 'entry' else 'leaves'} region {r.id} by")
+    return plan
 
 
 def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int, int], *,
@@ -338,7 +433,7 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         edge_offset_px: how much closer than d/2 to the outline the outer pass runs.
         no_fire: keep-out zone (shapely geometry, pixels; see :mod:`lasersteer.planning.zones`):
             transits go round it where they can, and it is recorded in the plan for the gate.
-            The regions must already exclude it (:func:`plan_scan` does that).
+            The regions must already exclude it (:func:`lasersteer.pipeline.plan_scan` does that).
     """
     from .zones import route_transit
 
@@ -352,6 +447,10 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
     start = np.asarray(start_xy, float).reshape(2)
     if not np.all(np.isfinite(start)):
         raise PlanningError(f"start point must be finite (x, y) pixels, got {start_xy}")
+    w_img, h_img = int(image_size[0]), int(image_size[1])
+    if not (-0.5 <= start[0] <= w_img - 0.5 and -0.5 <= start[1] <= h_img - 0.5):
+        raise PlanningError(f"start point ({start[0]:g}, {start[1]:g}) lies outside the {w_img}x{h_img} image; "
+                            "give the laser spot's position in image pixels (x right, y down)")
     if pattern not in PATTERNS:
         raise PlanningError(f"unknown pattern {pattern!r}; choose one of: {', '.join(PATTERNS)}")
     if not (math.isfinite(mm_per_px) and mm_per_px > 0):
@@ -375,79 +474,12 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
                 start, tuple(regions), result.sequence, tuple(segments), result.method, no_fire)
 
 
-def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
-              spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
-              order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0,
-              no_fire: np.ndarray | None = None, small_regions: str = "error") -> Plan:
-    """Plan a laser scan of every region (paper §II-B and §II-C).
-
-    Args:
-        image: the endoscope frame (H, W, 3) uint8 BGR; needed unless both
-            ``labels`` and ``start`` are given.
-        labels: (H, W) label image; every connected component of a non-zero value
-            is a region. None: detect the regions in ``image``.
-        start: laser spot position (x, y) in pixels. None: detect the spot in ``image``.
-        spot_diameter_px, mm_per_px, pattern, order, overlap, edge_offset_px: see :func:`plan_from_regions`.
-        no_fire: (H, W) mask of tissue the surgical laser must never touch (non-zero = no fire).
-            It is grown by d/2 into the keep-out zone, which is cut out of the regions.
-        small_regions: what to do with a region whose area is under the spot's (pi d^2 / 4):
-            'error' (default: it cannot be lased without burning healthy tissue around it),
-            'skip' (leave it out) or 'treat' (one shot at its centroid).
-
-    Raises:
-        MaskError: labels empty, all foreground, of another size than the image, or a region
-            smaller than the spot with ``small_regions='error'``.
-        PlanningError: no region detected (or left outside the no-fire zone), or no laser spot.
-    """
-    from ..io import as_color_image
-
-    if image is not None:
-        image = as_color_image(image)
-    elif labels is None or start is None:
-        raise PlanningError("without labels= and start= the image is needed to detect regions and the spot")
-    if labels is None:
-        from ..vision.detect import detect_regions
-
-        regions = detect_regions(image)
-        if not regions:
-            raise PlanningError("no residual region detected in the image; pass labels= (--labels) to give them")
-        h, w = image.shape[:2]
-    else:
-        labels = np.asarray(labels)
-        if image is not None and labels.shape[:2] != image.shape[:2]:
-            raise MaskError(f"label mask is {labels.shape[1]}x{labels.shape[0]} but the image is "
-                            f"{image.shape[1]}x{image.shape[0]}; give a mask of the image's size")
-        regions = regions_from_labels(labels)
-        h, w = labels.shape[:2]
-    keep_geom = None
-    if no_fire is not None:
-        from ..vision.evaluate import regions_to_labels
-        from .zones import keep_out_mask, mask_geometry
-
-        keep = keep_out_mask(no_fire, spot_diameter_px, (h, w))
-        cut = regions_to_labels(regions, (h, w))
-        cut[keep] = 0
-        keep_geom = mask_geometry(keep)
-        if not cut.any():
-            raise PlanningError("every region lies inside the no-fire zone (grown by d/2); nothing may be treated")
-        regions = regions_from_labels(cut)
-    regions = _small_region_policy(regions, spot_diameter_px, small_regions)
-    if start is None:
-        from ..vision.detect import detect_spot
-
-        start = detect_spot(image, spot_diameter_px=spot_diameter_px)
-        if start is None:
-            raise PlanningError("no laser spot found in the image; switch the aiming laser on or pass "
-                                "start=(x, y) (--start X,Y)")
-    return plan_from_regions(regions, start, (w, h), spot_diameter_px=spot_diameter_px, mm_per_px=mm_per_px,
-                             pattern=pattern, order=order, overlap=overlap, edge_offset_px=edge_offset_px,
-                             no_fire=keep_geom)
-
-
 SMALL_REGION_POLICIES = ("error", "skip", "treat")
 
 
-def _small_region_policy(regions: list[Region], spot_diameter_px: float, policy: str) -> list[Region]:
+def apply_small_region_policy(regions: list[Region], spot_diameter_px: float, policy: str) -> list[Region]:
+    """Regions smaller than the spot (area under pi d^2 / 4): 'error' raises MaskError, 'skip'
+    drops them (the rest renumbered 1..n), 'treat' keeps them (they get a single shot)."""
     if policy not in SMALL_REGION_POLICIES:
         raise PlanningError(f"unknown small-region policy {policy!r}; choose one of: {', '.join(SMALL_REGION_POLICIES)}")
     spot_area = math.pi * spot_diameter_px**2 / 4

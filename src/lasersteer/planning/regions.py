@@ -26,7 +26,7 @@ from shapely.geometry import LineString
 
 from ..errors import MaskError
 
-__all__ = ["Region", "regions_from_labels", "region_from_contour", "rasterise_region"]
+__all__ = ["Region", "regions_from_labels", "region_from_contour", "rasterise_region", "regions_to_labels"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +118,14 @@ def rasterise_region(contour: np.ndarray, holes, shape_hw, offset_xy=(0, 0)) -> 
         cv2.fillPoly(mask, [hp], 0)
         cv2.polylines(mask, [hp], True, 1)
     return mask
+
+
+def regions_to_labels(regions, shape_hw) -> np.ndarray:
+    """Rasterise regions (contours and holes) into an (H, W) int32 label image of their ids."""
+    out = np.zeros(shape_hw, np.int32)
+    for r in regions:
+        out[rasterise_region(r.contour, r.holes, shape_hw) > 0] = r.id
+    return out
 
 
 def _pixel_polygon(contour: np.ndarray, holes: tuple[np.ndarray, ...]):

@@ -172,12 +172,13 @@ def _vessels(rng, h, w, n):
 def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_glints: int = 14,
                size_wh=CAMERA_SIZE_WH, radius_px=(10.0, 34.0), spot_diameter_px: float = 5.0,
                noise_sigma: float = 2.0, field_stop: bool = True, irregularity: float = 0.4,
-               n_confusers: int = 0) -> EndoscopeScene:
+               n_confusers: int = 0, keep_clear_xy=None, keep_clear_px: float = 0.0) -> EndoscopeScene:
     """Build a reproducible scene: mucosa, ``n_regions`` residues, ``n_glints`` glints.
 
     ``n_confusers`` whitish non-residue structures (cords, lit rims of dark recesses) are
     added last, from the same generator, so a scene without them is unchanged.
-    ``seed`` may be an int or a ``numpy.random.Generator``. Sizes in pixels.
+    ``seed`` may be an int or a ``numpy.random.Generator``. Sizes in pixels. ``keep_clear_xy``:
+    no residue comes within ``keep_clear_px`` of this point (where the laser spot starts).
     """
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     w, h = size_wh
@@ -210,6 +211,9 @@ def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_gli
         rad = rng.uniform(*radius_px)
         c = np.array([rng.uniform(rad + 30, w - rad - 30), rng.uniform(rad + 30, h - rad - 30)])
         if np.hypot(c[0] - w / 2, c[1] - h / 2) > 0.5 * w - rad - 10:
+            continue
+        if keep_clear_xy is not None and np.hypot(c[0] - keep_clear_xy[0], c[1] - keep_clear_xy[1]) < \
+                keep_clear_px + 1.6 * rad:
             continue
         blob = random_blob(rng, c, rad, irregularity=irregularity, elongation=rng.uniform(1.0, 2.5))
         m = np.zeros((h, w), np.uint8)

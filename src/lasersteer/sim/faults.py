@@ -13,11 +13,12 @@ kind                      what happens                                          
                           and at random in the window                           in the window
 ``smoke``                 a smoke plume veils the view (contrast falls)         veil opacity, 0-1
 ``glare``                 a burst of saturating reflections over the view       glare blobs per frame
-``spot-out-of-view``      the tool is knocked: the spot leaves the field of     bend jump, rad
+``spot-out-of-view``      the tool is knocked: the spot leaves the field of     jump, px at the spot
                           view and comes back when the push ends
-``spot-gone``             as above, but it never comes back (a stop, reported)  bend jump, rad
-``stall``                 wire motor 1 stops responding                         (unused)
-``wire-slip``             a wire slips on its pulley: the spot jumps            slip, rad
+``spot-gone``             as above, but it never comes back (a stop, reported)  jump, px at the spot
+``stall``                 the actuator that moves the spot most stops           (unused)
+                          responding (on the Panda: wire motor 1)
+``wire-slip``             a wire slips on its pulley: the spot jumps            jump, px at the spot
 ``latency-spike``         frames arrive late (an old frame is delivered)        extra frames of delay
 ``tissue-shift``          the tissue moves (patient, endoscope): the regions    shift, px
                           move in the image, the plan must follow
@@ -42,10 +43,10 @@ _DEFAULTS = {
     "dropped-frames": (6.0, 3.0, 0.5),
     "smoke": (6.0, 2.0, 0.85),
     "glare": (6.0, 1.5, 6.0),
-    "spot-out-of-view": (6.0, 1.0, 0.8),
-    "spot-gone": (6.0, 1e9, 0.8),
+    "spot-out-of-view": (6.0, 1.0, 500.0),
+    "spot-gone": (6.0, 1e9, 500.0),
     "stall": (6.0, 2.0, 0.0),
-    "wire-slip": (6.0, 0.0, 0.006),
+    "wire-slip": (6.0, 0.0, 4.0),
     "latency-spike": (6.0, 1.0, 5.0),
     "tissue-shift": (6.0, 1.0, 14.0),
     "tracker-loss": (6.0, 3.0, 0.0),
@@ -118,13 +119,13 @@ class FaultInjector:
     """Applies faults to the camera, the tissue and the plant, on the fault clock.
 
     The closed loop calls, every frame: :meth:`plant_events` (stalls, slips, knocks, and the
-    tracker failure), :meth:`tissue_offset`, :meth:`extra_latency` and :meth:`camera`.
+    tracker failure, through the drive's hooks: :class:`lasersteer.sim.family.Drive`), :meth:`tissue_offset`, :meth:`extra_latency` and :meth:`camera`.
     ``t_f`` is the fault clock (seconds after start-up identification; None before).
     """
 
-    def __init__(self, faults, plant, rng: np.random.Generator):
+    def __init__(self, faults, drive, rng: np.random.Generator):
         self.faults = tuple(faults)
-        self.plant = plant
+        self.drive = drive
         self.rng = rng
         self.started: set[int] = set()
         self.ended: set[int] = set()
@@ -138,25 +139,26 @@ class FaultInjector:
     def plant_events(self, t_f: float | None, steer) -> None:
         if t_f is None:
             return
-        self.plant.stalled[:] = False
+        stalled = False
         for i, f in enumerate(self.faults):
             onset = i not in self.started and t_f >= f.start_s
             end = f.duration_s < 1e8 and i not in self.ended and t_f >= f.end_s
             if onset:
                 self.started.add(i)
                 if f.kind in ("wire-slip", "spot-out-of-view", "spot-gone"):
-                    self.plant.slip_wire([f.magnitude, 0.0])
+                    self.drive.displace(f.magnitude * self.direction)
                 if f.kind == "tracker-loss":
                     rid = steer.current_region() or steer.next_region()
                     self.blood_region = rid
                     if rid is not None and steer.tracker is not None:
                         steer.tracker.mark_lost(rid)
             if f.kind == "stall" and f.active(t_f):
-                self.plant.stalled[0] = True
+                stalled = True
             if end and i in self.started:
                 self.ended.add(i)
                 if f.kind == "spot-out-of-view":
-                    self.plant.slip_wire([-f.magnitude, 0.0])
+                    self.drive.displace(-f.magnitude * self.direction)
+        self.drive.set_stalled(stalled)
 
     def tissue_offset(self, t_f: float | None) -> np.ndarray:
         off = np.zeros(2)

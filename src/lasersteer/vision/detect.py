@@ -309,6 +309,14 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     sm = cv2.GaussianBlur(score, (0, 0), max(0.8, d / 4))
     iy, ix = np.unravel_index(int(np.argmax(sm)), sm.shape)
     peak = float(sm[iy, ix])
+    if peak < config.spot_min_score and near is not None:
+        # A surgical spot on bright tissue clips to white in its core; its unclipped green halo is a
+        # ring. Near where the spot was, a ring at the spot's scale counts (not over the whole frame,
+        # where a clipped white blob may as well be a glint).
+        ring = cv2.GaussianBlur(score, (0, 0), max(1.2, d / 2))
+        jy, jx = np.unravel_index(int(np.argmax(ring)), ring.shape)
+        if float(ring[jy, jx]) >= 0.5 * config.spot_min_score:
+            iy, ix, peak = jy, jx, config.spot_min_score
     if peak < config.spot_min_score:
         return None
     rad = int(np.ceil(d)) + 1
@@ -320,9 +328,60 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     if total <= 0:
         return None
     yy, xx = np.arange(ya, yb)[:, None], np.arange(xa, xb)[None, :]  # np.mgrid's values, cheaper
-    x = float((wts * xx).sum() / total) + x0
-    y = float((wts * yy).sum() / total) + y0
-    return SpotMeasurement((x, y), peak)
+    x = float((wts * xx).sum() / total)
+    y = float((wts * yy).sum() / total)
+    # A spot on whitish tissue saturates its core (the surgical beam's always), and a centroid of
+    # what is left leans away from the clipped side: fit a round profile to the pixels that are not
+    # clipped instead (the centroid stays when the fit does not hold).
+    fit = _fit_round_spot(score, im.max(axis=2) < 0.985, x, y, d)
+    if fit is not None:
+        x, y = fit
+    return SpotMeasurement((x + x0, y + y0), peak)
+
+
+def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d: float,
+                    iterations: int = 5) -> tuple[float, float] | None:
+    """Centre of b + A exp(-r^2 / 2 s^2) fitted by Gauss-Newton to ``score`` on ``valid`` pixels near (x, y)."""
+    rad = int(np.ceil(1.6 * d)) + 2
+    h, w = score.shape
+    cx, cy = int(round(x)), int(round(y))
+    ya, yb, xa, xb = max(0, cy - rad), min(h, cy + rad + 1), max(0, cx - rad), min(w, cx + rad + 1)
+    if yb - ya < 5 or xb - xa < 5:
+        return None
+    ok = valid[ya:yb, xa:xb]
+    if ok.sum() < 12:
+        return None
+    iy, ix = np.nonzero(ok)
+    Z = score[ya:yb, xa:xb][iy, ix].astype(np.float64)
+    X, Y = ix + float(xa), iy + float(ya)
+    b = float(np.percentile(Z, 20))
+    p = np.array([x, y, max(0.6, d / 3.0), float(Z.max() - b), b])
+    for _ in range(iterations):
+        dx, dy = X - p[0], Y - p[1]
+        r2 = dx * dx + dy * dy
+        inv_s2 = 1.0 / (p[2] * p[2])
+        e = np.exp(-0.5 * r2 * inv_s2)
+        ae = p[3] * e
+        res = Z - p[4] - ae
+        Jm = np.empty((len(Z), 5))
+        Jm[:, 0] = ae * dx * inv_s2
+        Jm[:, 1] = ae * dy * inv_s2
+        Jm[:, 2] = ae * r2 * inv_s2 / p[2]
+        Jm[:, 3] = e
+        Jm[:, 4] = 1.0
+        H = Jm.T @ Jm
+        try:
+            step = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), Jm.T @ res)
+        except np.linalg.LinAlgError:
+            return None
+        p = p + step
+        if not np.all(np.isfinite(p)) or p[2] <= 0.2 or p[3] <= 0:
+            return None
+        if abs(step[0]) + abs(step[1]) < 2e-3:
+            break
+    if np.hypot(p[0] - x, p[1] - y) > 0.5 * d or not (0.15 * d <= p[2] <= 1.2 * d):
+        return None
+    return float(p[0]), float(p[1])
 
 
 def detect_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,

@@ -7,17 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..planning.regions import Region, rasterise_region
+from ..planning.regions import Region, rasterise_region, regions_to_labels
 
 __all__ = ["RegionMatch", "match_regions", "regions_to_labels"]
-
-
-def regions_to_labels(regions: list[Region], shape_hw) -> np.ndarray:
-    """Rasterise regions (contours and holes) into an (H, W) int32 label image of their ids."""
-    out = np.zeros(shape_hw, np.int32)
-    for r in regions:
-        out[rasterise_region(r.contour, r.holes, shape_hw) > 0] = r.id
-    return out
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,5 @@
+"""``python -m lasersteer``: the same as the ``lasersteer`` command."""
+
+from .cli import run
+
+run()

@@ -1,0 +1,204 @@
+"""The controller's model of the drive: delay, lag, friction and play, forwards and inverted.
+
+What the controller knows of a drive beyond its Jacobian, measured by the
+start-up identification or given from a calibration, in each actuator's own
+units: the loop's delay D (frames from a command to the first image that shows
+it), a first-order lag of the actuators' velocity, Coulomb friction (rate lost)
+and backlash (play before the output follows a reversal; wires driven from a
+metre away, paper §IV-B). Nothing is assumed about the units.
+
+Forwards, the model runs every command through lag, friction and play, and
+stores the output motion it makes per frame: the newest image shows the spot as
+it was before the last D - 1 frames of motion, so the spot now is the
+measurement plus J times that unseen motion (a Smith predictor, in image space).
+
+Inverted, it turns the output rates the servo task wants into the command that
+makes them: the extra motor motion that takes up the play when an output must
+reverse, the friction it will lose, and more at first for a lagging drive.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+__all__ = ["DriveModel", "FrictionEstimator"]
+
+
+class DriveModel:
+    """Per-actuator model of delay, lag, friction and play (see the module docstring).
+
+    Args:
+        n: actuators.
+        dt_s: frame period.
+        delay_frames: D >= 1.
+        lag_s: first-order lag of each actuator's velocity (seconds; 0: none).
+        backlash: (n,) play, full width, in the actuators' units.
+        stiction: (n,) rate lost to friction, units/s.
+        share: how much of the play the inverse takes up (1: all of it).
+    """
+
+    def __init__(self, n: int, dt_s: float, delay_frames: int = 2, lag_s: float = 0.0, backlash=None,
+                 stiction=None, share: float = 1.0, substeps: int = 4):
+        self.n = int(n)
+        self.dt = float(dt_s)
+        self._sub = int(substeps)
+        self.share = float(share)
+        self.configure(delay_frames, lag_s, backlash, stiction)
+        self._rate = np.zeros(self.n)  # lagged motor rate
+        self._motor = np.zeros(self.n)
+        self._out = np.zeros(self.n)
+        self._side = np.zeros(self.n)
+        self._scale = np.full(self.n, 1e-300)
+        self._motion: deque[np.ndarray] = deque(maxlen=16)
+        self._sensitivity: deque[np.ndarray] = deque(maxlen=16)
+        self._sens = np.zeros(self.n)
+
+    def configure(self, delay_frames: int | None = None, lag_s: float | None = None, backlash=None,
+                  stiction=None) -> None:
+        """Use newly measured (or calibrated) properties; None keeps the current one."""
+        if delay_frames is not None:
+            self.delay = max(1, int(delay_frames))
+        if lag_s is not None:
+            self.lag_s = max(0.0, float(lag_s))
+        if backlash is not None or not hasattr(self, "b"):
+            self.b = np.zeros(self.n) if backlash is None else np.broadcast_to(np.asarray(backlash, float),
+                                                                               (self.n,)).copy()
+        if stiction is not None or not hasattr(self, "f"):
+            self.f = np.zeros(self.n) if stiction is None else np.broadcast_to(np.asarray(stiction, float),
+                                                                               (self.n,)).copy()
+
+    @property
+    def unseen_frames(self) -> int:
+        """Frames of motion the newest image does not show yet (D - 1)."""
+        return self.delay - 1
+
+    # -- forwards ----------------------------------------------------------------------------
+    def _run(self, cmd: np.ndarray, state=None):
+        rate, motor, out = (self._rate, self._motor, self._out) if state is None else state
+        rate, motor, out = rate.copy(), motor.copy(), out.copy()
+        h = self.dt / self._sub
+        a = 1.0 if self.lag_s <= 0 else 1.0 - np.exp(-h / self.lag_s)
+        half = self.share * self.b / 2
+        start = out.copy()
+        sens = np.zeros(self.n)
+        for _ in range(self._sub):
+            rate = rate + a * (cmd - rate)
+            slipping = np.abs(rate) > self.f
+            net = np.sign(rate) * np.maximum(np.abs(rate) - self.f, 0.0)
+            motor = motor + net * h
+            engaged = (np.abs(motor - out) >= half - 1e-12) & slipping
+            out = np.where(motor - out > half, motor - half, out)
+            out = np.where(motor - out < -half, motor + half, out)
+            # How this frame's output motion changes with each actuator's friction: -sign(rate) per
+            # unit of time the output is driven (not inside its play, not stuck).
+            sens -= np.where(engaged, np.sign(rate), 0.0) * h
+        self._sens = sens
+        return (rate, motor, out), out - start
+
+    def push(self, cmd: np.ndarray) -> np.ndarray:
+        """Run this frame's command through the model; returns the output motion it makes."""
+        (self._rate, self._motor, self._out), moved = self._run(np.asarray(cmd, float))
+        self._motion.append(moved)
+        self._sensitivity.append(self._sens.copy())
+        return moved
+
+    def friction_sensitivity_shown(self) -> np.ndarray | None:
+        """d(output motion)/d(friction) per actuator for the frame the newest image shows, or None."""
+        if len(self._sensitivity) < self.delay:
+            return None
+        return self._sensitivity[-self.delay]
+
+    def preview(self, cmd: np.ndarray) -> np.ndarray:
+        """The output motion ``cmd`` would make over this frame, without recording it."""
+        keep = self._sens
+        moved = self._run(np.asarray(cmd, float), (self._rate, self._motor, self._out))[1]
+        self._sens = keep
+        return moved
+
+    def unseen(self) -> np.ndarray:
+        """Output motion (units) the newest image does not show yet."""
+        k = self.unseen_frames
+        if k <= 0 or not self._motion:
+            return np.zeros(self.n)
+        return np.sum(list(self._motion)[-k:], axis=0)
+
+    def motion_shown(self) -> np.ndarray | None:
+        """Output motion between the previous image and the newest one (the frame D ago), or None."""
+        if len(self._motion) < self.delay:
+            return None
+        return list(self._motion)[-self.delay]
+
+    def last(self) -> np.ndarray:
+        """The output motion modelled for the most recent frame (units)."""
+        return self._motion[-1].copy() if self._motion else np.zeros(self.n)
+
+    def coasting(self) -> np.ndarray:
+        """Motion still to come from the lag after the commands stop (units, roughly)."""
+        return self._rate * self.lag_s
+
+    # -- inverted ----------------------------------------------------------------------------
+    def command_for(self, v: np.ndarray) -> np.ndarray:
+        """The command that makes the outputs move at ``v`` (units/s) over the next frame."""
+        v = np.asarray(v, float)
+        half = self.share * self.b / 2
+        gap = self._motor - self._out  # in [-half, half]
+        self._scale = np.maximum(0.98 * self._scale, np.abs(v))
+        # Reverse the play only for a deliberate reversal, not for feedback chatter around zero:
+        # over-compensating a reversal makes the next correction reverse again, a limit cycle.
+        decided = np.abs(v) > np.maximum(2 * self.f, 0.05 * self._scale)
+        self._side = np.where(decided, np.sign(v), self._side)
+        want = np.where(half > 0, self._side * half, gap)
+        motor_rate = v + (want - gap) / self.dt
+        motor_rate = motor_rate + np.sign(motor_rate) * self.f * (np.abs(motor_rate) > 1e-12)
+        if self.lag_s <= 0:
+            return motor_rate
+        a = 1.0 - np.exp(-(self.dt / self._sub) / self.lag_s)
+        m = self._sub
+        geo = (1 - a) * (1 - (1 - a) ** m) / a  # sum of (1 - a)^j, j = 1..m
+        return (motor_rate * m - geo * self._rate) / (m - geo)
+
+    def reset(self) -> None:
+        """Forget the motion history (the model's positions are kept)."""
+        self._motion.clear()
+        self._sensitivity.clear()
+
+
+class FrictionEstimator:
+    """Refines each actuator's friction from the motion seen while steering.
+
+    Friction takes a rate from every moving actuator, in the direction of its motion: what the
+    model predicts and what the image shows then differ by J diag(sensitivity) (f_true - f).
+    Every ``every`` frames the last frames' residuals are fitted by ridge least squares for that
+    difference, and ``gain`` of it is applied. Identification starts it; this keeps it right at the
+    rates the procedure actually uses.
+    """
+
+    def __init__(self, n: int, every: int = 25, window: int = 150, gain: float = 0.5, ridge: float = 1e-3):
+        self.n = int(n)
+        self.every = int(every)
+        self.gain = float(gain)
+        self.ridge = float(ridge)
+        self._rows: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=int(window))
+        self._count = 0
+
+    def observe(self, J: np.ndarray, sensitivity: np.ndarray, residual_px: np.ndarray) -> None:
+        """One frame: the image Jacobian, the model's friction sensitivity, measured minus predicted motion."""
+        if not np.any(sensitivity):
+            return
+        self._rows.append((np.asarray(J, float) * np.asarray(sensitivity, float)[None, :],
+                           np.asarray(residual_px, float)))
+        self._count += 1
+
+    def update(self, model: "DriveModel", max_f: np.ndarray) -> bool:
+        """Apply a correction to ``model.f`` when due; True when it changed."""
+        if self._count < self.every or len(self._rows) < 2 * self.n:
+            return False
+        self._count = 0
+        A = np.vstack([a for a, _ in self._rows])  # (2K, n)
+        b = np.concatenate([r for _, r in self._rows])
+        scale = float(np.mean(np.sum(A * A, axis=0))) or 1.0
+        delta = np.linalg.solve(A.T @ A + self.ridge * scale * len(self._rows) * np.eye(self.n), A.T @ b)
+        model.f = np.clip(model.f + self.gain * delta, 0.0, max_f)
+        return True

@@ -1,0 +1,462 @@
+"""Estimating the image Jacobian without a model: start-up identification, then Broyden updates.
+
+Nothing here knows an actuator's units. The identification is told only each
+actuator's declared velocity limit (units/s) and the frame period; it derives
+its steps from them and grows them until the spot moves measurably. For every
+actuator in turn it commands one-frame pulses and watches the spot:
+
+* noise: the spot's scatter while nothing moves (the first frames), which sets
+  what "measurably" means (a few px, at least 20 sigma);
+* growth: pulses of 5 %, 15 %, 45 %, ... of a frame's full-rate motion until one
+  moves the spot that far (or the limit is reached);
+* measurement: +, +, -, -, + pulses of that size. The clean ones (same direction
+  as the one before) give the column of J (displacement over commanded motion);
+  a reversal moves the spot less by the actuator's play, so
+  play = step (1 - |reversal| / |clean|); each pulse waits until the spot settles;
+* delay and lag: the clean pulses' per-frame traces are fitted by a pure delay of
+  D frames (camera plus drive) and a first-order lag tau, which the latency
+  predictor then uses.
+
+:class:`Broyden` then refines J online from the frames with enough motion, and
+keeps a running estimate of its own prediction error (the innovation's scale),
+which the fault monitor uses as its yardstick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["IdentificationResult", "Identification", "Broyden", "fit_delay_lag"]
+
+
+@dataclass(frozen=True, eq=False)
+class IdentificationResult:
+    """What the start-up identification measured.
+
+    jacobian: (2, n) px per actuator unit; backlash: (n,) play per actuator, its units;
+    stiction: (n,) rate each actuator loses to friction, its units/s;
+    delay_frames: frames from a command to the first image that shows it (camera + drive);
+    lag_s: first-order lag of the drive; noise_px: the spot measurement's scatter (1-sigma);
+    usable: (n,) actuators whose pulses moved the spot measurably; duration_s.
+    """
+
+    jacobian: np.ndarray
+    backlash: np.ndarray
+    stiction: np.ndarray
+    delay_frames: int
+    lag_s: float
+    noise_px: float
+    usable: np.ndarray
+    duration_s: float
+
+
+#: The lag is modelled in the same steps as :class:`lasersteer.control.drive.DriveModel` runs it, so
+#: that the lag fitted here is the one that reproduces the traces there.
+_SUBSTEPS = 4
+
+
+def _lag_response(delay: int, lag_s: float, dt_s: float, frames: int, substeps: int = _SUBSTEPS) -> np.ndarray:
+    """Cumulative share of a one-frame rate pulse seen by the measurement j frames after it, j = 1..frames.
+
+    The measurement j frames after the command shows the motion up to the end of frame j - delay
+    (frame 0 is the pulse's own), ``delay`` >= 1 counting the frame the command runs in."""
+    h = dt_s / substeps
+    a = 1.0 if lag_s <= 0 else 1.0 - np.exp(-h / lag_s)
+    rate, pos = 0.0, 0.0
+    trace = []
+    for k in range(frames + 1):
+        cmd = 1.0 if k == 0 else 0.0
+        for _ in range(substeps):
+            rate += a * (cmd - rate)
+            pos += rate * h
+        trace.append(pos / dt_s)
+    # The measurement at frame j after the command shows the position at the end of frame j - delay.
+    out = np.zeros(frames)
+    for j in range(1, frames + 1):
+        k = j - delay
+        out[j - 1] = 0.0 if k < 0 else trace[min(k, frames)]
+    return out
+
+
+def _pulse_motion(rate: float, friction: float, lag_s: float, dt_s: float, frames: int = 12,
+                  substeps: int = _SUBSTEPS) -> float:
+    """Output motion (units) of a one-frame command at ``rate`` through a lag and Coulomb friction."""
+    h = dt_s / substeps
+    a = 1.0 if lag_s <= 0 else 1.0 - np.exp(-h / lag_s)
+    r, pos = 0.0, 0.0
+    for k in range(frames * substeps):
+        cmd = rate if k < substeps else 0.0
+        r += a * (cmd - r)
+        pos += max(abs(r) - friction, 0.0) * h
+    return pos
+
+
+def _pulse_traces(rates: np.ndarray, friction: np.ndarray, lags: np.ndarray, delay: int, dt_s: float,
+                  frames: int, substeps: int = _SUBSTEPS) -> np.ndarray:
+    """Output position seen j = 1..frames after one-frame pulses, for every (lag, friction) pair.
+
+    Returns (L, F, P, frames): lags L, frictions F (units/s), pulses P at ``rates``.
+    """
+    h = dt_s / substeps
+    a = np.where(lags > 0, 1.0 - np.exp(-h / np.maximum(lags, 1e-12)), 1.0)[:, None, None]
+    f = np.asarray(friction, float)[None, :, None]
+    r = np.zeros((len(lags), len(friction), len(rates)))
+    pos = np.zeros_like(r)
+    ends = []
+    for k in range((frames + 1) * substeps):
+        cmd = rates[None, None, :] if k < substeps else 0.0
+        r = r + a * (cmd - r)
+        pos = pos + np.maximum(np.abs(r) - f, 0.0) * h
+        if (k + 1) % substeps == 0:
+            ends.append(pos.copy())
+    ends = np.stack(ends, axis=-1)  # position at the end of frame m = 0..frames
+    out = np.zeros(ends.shape[:-1] + (frames,))
+    for j in range(1, frames + 1):
+        m = j - delay
+        if m >= 0:
+            out[..., j - 1] = ends[..., min(m, frames)]
+    return out
+
+
+def fit_gain_friction_lag(rates: np.ndarray, traces: list[np.ndarray], delay: int, dt_s: float,
+                          frictionless: bool = False, with_cost: bool = False):
+    """Gain g (px/unit), friction f (units/s) and lag (s) that best explain pulse traces (px, along
+    the actuator's direction, one per pulse at ``rates``), by least squares over a grid
+    (``with_cost``: also the residual sum of squares, px^2)."""
+    rates = np.asarray(rates, float)
+    frames = min(len(t) for t in traces)
+    seen = np.stack([np.asarray(t, float)[:frames] for t in traces])  # (P, frames)
+    lags = np.linspace(0.0, 0.3, 61)
+    fr = np.array([0.0]) if frictionless else np.linspace(0.0, 0.8 * float(rates.min()), 41)
+    model = _pulse_traces(rates, fr, lags, delay, dt_s, frames)  # (L, F, P, frames)
+    mm = np.sum(model * model, axis=(2, 3))
+    ms = np.sum(model * seen[None, None], axis=(2, 3))
+    g = ms / np.maximum(mm, 1e-300)
+    cost = np.sum(seen * seen) - g * ms
+    i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    out = (float(g[i, j]), float(fr[j]), float(lags[i]))
+    return (*out, float(max(cost[i, j], 0.0))) if with_cost else out
+
+
+def _fit_gain_friction(rates: np.ndarray, seen_px: np.ndarray, lag_s: float, dt_s: float,
+                       frictionless: bool = False) -> tuple[float, float]:
+    """Gain g (px/unit) and friction f (units/s) with seen = g x motion(rate; f), least squares."""
+    best = (float(np.sum(seen_px) / max(np.sum(rates) * dt_s, 1e-300)), 0.0, np.inf)
+    for f in ([0.0] if frictionless else np.linspace(0.0, 0.8 * float(rates.min()), 81)):
+        m = np.array([_pulse_motion(r, f, lag_s, dt_s) for r in rates])
+        g = float(m @ seen_px / max(m @ m, 1e-300))
+        cost = float(np.sum((seen_px - g * m) ** 2))
+        if cost < best[2] - 1e-15:
+            best = (g, float(f), cost)
+    return best[0], best[1]
+
+
+def fit_delay_lag(traces: list[np.ndarray], dt_s: float, max_delay: int = 6,
+                  lags_s: np.ndarray | None = None) -> tuple[int, float]:
+    """Delay (frames) and lag (s) that best explain normalised pulse traces (cumulative share per frame)."""
+    lags = np.linspace(0.0, 0.3, 61) if lags_s is None else np.asarray(lags_s, float)
+    best = (1, 0.0, np.inf)
+    for d in range(1, max_delay + 1):
+        for tau in lags:
+            cost = 0.0
+            for tr in traces:
+                model = _lag_response(d, float(tau), dt_s, len(tr))
+                cost += float(np.sum((tr - model) ** 2))
+            if cost < best[2] - 1e-12:
+                best = (d, float(tau), cost)
+    return best[0], best[1]
+
+
+class Identification:
+    """The start-up identification's state machine; call :meth:`step` once per frame.
+
+    Args:
+        n: number of actuators.
+        dt_s: frame period.
+        max_rate: each actuator's declared velocity limit (units/s).
+        target_px: a pulse must move the spot at least this far (or 20 noise sigmas).
+        still_frames: frames at rest first, to measure the measurement's noise.
+        max_wait_frames: longest wait for a pulse's motion to settle.
+    """
+
+    #: The measured pulses (sign, share of the grown rate): clean ones follow one of the same sign,
+    #: reversals one of the other sign. Two sizes tell friction (a rate lost whatever the command)
+    #: from gain; every reversal is a full pulse, so that the play is taken up before a small clean
+    #: one; the sequence nets to zero, so the spot ends where it began.
+    _MAX_DELAY = 6
+
+    SEQUENCE = ((1.0, 1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, 1.0), (1.0, 1.0), (-1.0, 1.0),
+                (-1.0, 1 / 3), (1.0, 1.0), (1.0, 1 / 3), (-1.0, 1.0))
+
+    def __init__(self, n: int, dt_s: float, max_rate, target_px: float = 4.0, still_frames: int = 6,
+                 max_wait_frames: int = 20):
+        self.n = int(n)
+        self.dt = float(dt_s)
+        self.max_rate = np.broadcast_to(np.asarray(max_rate, float), (self.n,)).copy()
+        self.target_px = float(target_px)
+        self.still_frames = int(still_frames)
+        self.max_wait = int(max_wait_frames)
+        self.J = np.zeros((2, self.n))
+        self.backlash = np.zeros(self.n)
+        self.stiction = np.zeros(self.n)
+        self.usable = np.zeros(self.n, bool)
+        self.finished = False
+        self.result: IdentificationResult | None = None
+        self.noise_px = 0.05
+        self._frames = 0
+        self._still: list[np.ndarray] = []
+        self._i = 0
+        self._share = np.full(self.n, 0.05)  # of one frame's motion at the full declared rate
+        self._mode = "still"
+        self._seq = -1  # -1: growing the pulse; 0..: index into SEQUENCE
+        self._growth_sign = 1.0
+        self._pulse_from: np.ndarray | None = None
+        self._trace: list[np.ndarray] = []
+        self._wait = 0
+        self._disp: list[tuple[float, np.ndarray, np.ndarray]] = []  # (sign, displacement, trace)
+        self._traces: list[np.ndarray] = []
+        self._delay: int | None = None
+        self._fits: list[dict] = []
+        self._blind = 0
+        self._undone = False
+        self._flip = 1.0
+        self._last_cmd = 0.0
+
+    def _rate(self, i: int) -> float:
+        return float(self._share[i] * self.max_rate[i])
+
+    def step(self, meas: np.ndarray | None) -> np.ndarray:
+        """This frame's actuator rates, given the spot measured in it (None: not seen).
+
+        Nothing is commanded blind, but one thing: a pulse that took the spot out of sight (into
+        a glint, say) is undone after a while, and the actuator is then measured the other way.
+        """
+        self._frames += 1
+        v = np.zeros(self.n)
+        if self.finished:
+            return v
+        if meas is None:
+            self._blind += 1
+            if self._mode == "watch" and self._blind == 8 and not self._undone:
+                v[self._i] = -self._last_cmd
+                self._undone = True
+            return v
+        if self._blind:
+            blind, undone = self._blind, self._undone
+            self._blind, self._undone = 0, False
+            if self._mode == "watch":
+                # The pulse's trace has a gap: measure it again (the other way if it was undone).
+                if undone:
+                    self._flip = -self._flip
+                    self._seq = -1
+                    self._disp = []
+                self._mode = "pulse"
+                return v
+            del blind
+        meas = np.asarray(meas, float)
+        if self._mode == "still":
+            self._still.append(meas)
+            if len(self._still) >= self.still_frames:
+                pts = np.array(self._still)
+                self.noise_px = float(max(np.sqrt(np.mean(np.var(pts, axis=0))), 0.02))
+                self._mode = "pulse"
+            return v
+        if self._mode == "pulse":
+            self._pulse_from = meas
+            self._trace = []
+            self._wait = 0
+            sign, size = (self._growth_sign, 1.0) if self._seq < 0 else self.SEQUENCE[self._seq]
+            v[self._i] = self._flip * sign * size * self._rate(self._i)
+            self._last_cmd = v[self._i]
+            self._mode = "watch"
+            return v
+        self._trace.append(meas - self._pulse_from)
+        self._wait += 1
+        if self._settled():
+            self._pulse_done(np.array(self._trace))
+            self._mode = "pulse" if not self.finished else "done"
+        return v
+
+    def _settled(self) -> bool:
+        """Whether the spot has stopped moving after the pulse (three quiet frames). Until the
+        delay is known, a pulse waits long enough for the slowest loop to show it."""
+        tr = self._trace
+        if self._wait >= self.max_wait:
+            return True
+        min_wait = self._MAX_DELAY + 2 if self._delay is None else self._delay + 2
+        if self._wait < min_wait or len(tr) < 4:
+            return False
+        moved = float(np.hypot(*tr[-1]))
+        steps = [float(np.hypot(*(tr[-k] - tr[-k - 1]))) for k in (1, 2, 3)]
+        return max(steps) < max(2 * self.noise_px, 0.02 * moved)
+
+    def _threshold(self) -> float:
+        return max(self.target_px, 20.0 * self.noise_px)
+
+    def _pulse_done(self, trace: np.ndarray) -> None:
+        i = self._i
+        disp = trace[-1]
+        if self._seq < 0:
+            # Growth, alternating in sign so that the spot does not wander off.
+            if float(np.hypot(*disp)) < self._threshold() and self._share[i] < 1.0:
+                self._share[i] = min(1.0, self._share[i] * 3.0)
+                self._growth_sign = -self._growth_sign
+                return
+            self._seq = 0
+            self._disp = []
+            return
+        sign, share = self.SEQUENCE[self._seq]
+        self._disp.append((self._flip * sign, share, disp, trace))  # the sign as commanded
+        self._seq += 1
+        if self._seq >= len(self.SEQUENCE):
+            self._finish_actuator()
+
+    def _finish_actuator(self) -> None:
+        i = self._i
+        rate = self._rate(i)
+        d = self._disp  # (sign, share, displacement, trace)
+        signs = [sg for sg, _, _, _ in d]
+        clean = [k for k in range(1, len(d)) if signs[k] == signs[k - 1]]
+        rev = [k for k in range(1, len(d)) if signs[k] != signs[k - 1]]
+        big = [k for k in clean if d[k][1] == 1.0]
+        direction = np.mean([d[k][2] * signs[k] for k in big], axis=0)
+        size = float(np.mean([np.hypot(*d[k][2]) for k in big]))
+        self.usable[i] = size >= 6.0 * self.noise_px
+        if not self.usable[i]:
+            self.J[:, i] = 0.0
+            self._next_actuator()
+            return
+        u = direction / max(float(np.hypot(*direction)), 1e-12)
+        for k in big:
+            tr = d[k][3]
+            total = float(tr[-1] @ u) * signs[k]
+            if abs(total) > 6.0 * self.noise_px:
+                self._traces.append((tr @ u) * signs[k] / total)
+        # Gain, friction and lag together from the clean pulses' traces, both sizes: the spot's
+        # motion = g x (a one-frame pulse at that rate, less what friction takes, through the lag).
+        # Friction cuts a lagged pulse's tail short, which alone would read as less lag; a longer
+        # lag can pass for a frame less of delay: every delay is tried, the drive's is chosen from
+        # all the actuators' fits at the end.
+        rates = np.array([d[k][1] * rate for k in clean])
+        traces = [np.abs(d[k][3] @ u) for k in clean]
+        costs = [fit_gain_friction_lag(rates, traces, D, self.dt, with_cost=True)[3]
+                 for D in range(1, self._MAX_DELAY + 1)]
+        self._fits.append({"i": i, "u": u, "rates": rates, "traces": traces, "costs": np.array(costs),
+                           "rev": [(d[k][1] * rate, abs(float(d[k][2] @ u))) for k in rev if d[k][1] == 1.0],
+                           "rate": rate})
+        if self._delay is None:
+            self._delay = int(np.argmin(costs)) + 1  # for the next pulses' waits; refined at the end
+        g, f, lag = self._fit_actuator(self._fits[-1], int(np.argmin(costs)) + 1)
+        if g is None:
+            self.usable[i] = False
+            self.J[:, i] = 0.0
+            self._next_actuator()
+            return
+        self._set_actuator(i, u, g, f, lag, self._fits[-1])
+        self._next_actuator()
+
+    def _fit_actuator(self, fit: dict, delay: int):
+        """(gain, friction, lag) of one actuator's pulses at ``delay``; (None, ...) when unusable."""
+        rates, traces = fit["rates"], fit["traces"]
+        g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt)
+        if g * (f * self.dt) < 4.0 * self.noise_px:
+            # Friction that loses less than the measurement can tell is not friction: refit without.
+            g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, frictionless=True)
+        if not (np.isfinite(g) and g * fit["rate"] * self.dt >= 6.0 * self.noise_px):
+            return None, None, None  # the pulses' motion cannot be told from the noise
+        return g, f, lag
+
+    def _set_actuator(self, i: int, u: np.ndarray, g: float, f: float, lag: float, fit: dict) -> None:
+        self.J[:, i] = g * u
+        self.stiction[i] = f
+        fit["lag"] = lag
+        # A reversal moves the spot less, by the play it takes up first.
+        lost = [max(0.0, _pulse_motion(r, f, lag, self.dt) - seen / g) for r, seen in fit["rev"]]
+        play = float(np.mean(lost)) if lost else 0.0
+        # Under 15 % of a pulse, or within the noise, the difference is not play.
+        full = _pulse_motion(fit["rate"], f, lag, self.dt)
+        self.backlash[i] = play if play > 0.15 * full and play * g > 4.0 * self.noise_px else 0.0
+
+    def _next_actuator(self) -> None:
+        self._i += 1
+        self._seq = -1
+        self._growth_sign = 1.0
+        self._flip = 1.0
+        if self._i >= self.n:
+            self._finish()
+
+    def _finish(self) -> None:
+        delay = 2
+        if self._fits:
+            # One drive, one delay: the one that explains every actuator's pulses best (each
+            # actuator's costs normalised, so that a strong actuator does not outvote the rest).
+            total = sum(f["costs"] / max(float(f["costs"].min()), 1e-12) for f in self._fits)
+            delay = int(np.argmin(total)) + 1
+            for fit in self._fits:
+                g, f, lag = self._fit_actuator(fit, delay)
+                if g is not None:
+                    self._set_actuator(fit["i"], fit["u"], g, f, lag, fit)
+        lags = [f["lag"] for f in self._fits if "lag" in f]
+        # One drive, one lag: the median of the actuators' (a robust pooled estimate).
+        lag = float(np.median(lags)) if lags else 0.0
+        self.finished = True
+        self.result = IdentificationResult(self.J.copy(), self.backlash.copy(), self.stiction.copy(), int(delay),
+                                           float(lag), float(self.noise_px), self.usable.copy(),
+                                           self._frames * self.dt)
+
+
+@dataclass
+class Broyden:
+    """Online rank-one updates of J from the motion seen, and the scale of its prediction error.
+
+    The secant is taken over several frames: motions are summed until they are predicted to move
+    the spot at least ``min_px`` (the spot measurement's few-tenths-of-a-pixel bias would
+    otherwise steer a per-frame secant), then J moves by ``gain`` of the secant correction.
+    ``weights``: each actuator's cost (the servo task's), which spreads the correction: the cheap
+    actuators that do the work learn, an expensive arm joint's column hardly moves.
+    ``innovation_px`` is a robust running scale (px per frame) of measured-minus-predicted motion,
+    the estimate's own uncertainty.
+    """
+
+    J: np.ndarray
+    gain: float = 0.3
+    min_px: float = 6.0
+    innovation_px: float = 0.3
+    weights: np.ndarray | None = None
+    _dq: np.ndarray | None = field(default=None, init=False)
+    _ds: np.ndarray = field(default_factory=lambda: np.zeros(2), init=False)
+    _frames: int = field(default=0, init=False)
+
+    def observe(self, dq: np.ndarray, ds: np.ndarray, learn: bool = True) -> float:
+        """Actuator motion ``dq`` (units) and the spot's measured motion ``ds`` (px) over one frame.
+
+        Returns this frame's innovation (px). ``learn`` False (a fault, a jump) breaks the secant.
+        """
+        dq = np.asarray(dq, float)
+        ds = np.asarray(ds, float)
+        pred = self.J @ dq
+        innov = float(np.hypot(*(ds - pred)))
+        # A robust running scale: large innovations (a knock) move it only a little.
+        self.innovation_px = 0.97 * self.innovation_px + 0.03 * min(innov, 4.0 * self.innovation_px)
+        if not learn:
+            self._dq, self._ds, self._frames = None, np.zeros(2), 0
+            return innov
+        self._dq = dq.copy() if self._dq is None else self._dq + dq
+        self._ds = self._ds + ds
+        self._frames += 1
+        total = self.J @ self._dq
+        if np.hypot(*total) < self.min_px:
+            if self._frames > 50:  # barely moving: start again
+                self._dq, self._ds, self._frames = None, np.zeros(2), 0
+            return innov
+        dq_sum, ds_sum = self._dq, self._ds
+        self._dq, self._ds, self._frames = None, np.zeros(2), 0
+        w = np.ones_like(dq_sum) if self.weights is None else np.asarray(self.weights, float)
+        dw = dq_sum / w
+        nq = float(dq_sum @ dw)
+        if nq <= 0 or np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
+            return innov
+        self.J = self.J + self.gain * np.outer(ds_sum - total, dw) / nq
+        return innov

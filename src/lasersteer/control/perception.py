@@ -1,0 +1,72 @@
+"""What the steering sees each frame: the spot, the tissue's shift, and which regions' trackers are lost.
+
+A thin layer over :mod:`lasersteer.vision` so that the steering does not know how
+tracking is scheduled (see :class:`lasersteer.vision.Tracker`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..vision.detect import DetectorConfig, find_spot
+
+__all__ = ["Seen", "Perception"]
+
+
+@dataclass(frozen=True, eq=False)
+class Seen:
+    """One frame's measurement: spot (x, y) px or None, its score, the tissue shift (px) or None,
+    and the ids of regions whose tracker is lost."""
+
+    spot: np.ndarray | None
+    confidence: float
+    shift: np.ndarray | None
+    lost_regions: frozenset
+
+
+class Perception:
+    """Spot and region measurement for the steering.
+
+    Args:
+        regions: the plan's regions (in the first frame's coordinates).
+        spot_diameter_px: the spot's diameter.
+        detector: detector parameters.
+        tracking: track the tissue and the regions (CSRT); without it only the spot is measured.
+        region_every, shift_every: the tracker's schedule (frames).
+    """
+
+    def __init__(self, regions, spot_diameter_px: float, detector: DetectorConfig = DetectorConfig(),
+                 tracking: bool = True, region_every: int = 100, shift_every: int = 2):
+        self.regions = list(regions)
+        self.d = float(spot_diameter_px)
+        self.detector = detector
+        self.tracking = bool(tracking)
+        self.region_every = int(region_every)
+        self.shift_every = int(shift_every)
+        self.tracker = None
+        self._last: np.ndarray | None = None
+
+    def measure(self, frame: np.ndarray, focus: int | None) -> Seen:
+        """Measure ``frame``; ``focus`` is the region being treated (its tracker is updated more often)."""
+        if self.tracking:
+            if self.tracker is None:
+                from ..vision.track import Tracker
+
+                self.tracker = Tracker(frame, self.regions, spot_diameter_px=self.d, region_every=self.region_every,
+                                       shift_every=self.shift_every, config=self.detector)
+            st = self.tracker.update(frame, focus=focus)
+            spot = None if st.spot is None else np.array(st.spot)
+            return Seen(spot, st.spot_confidence, np.asarray(st.shift_px, float),
+                        frozenset(r.id for r in st.regions if r.lost))
+        m = find_spot(frame, self._last, self.d, self.detector) if self._last is not None else None
+        if m is None:
+            m = find_spot(frame, None, self.d, self.detector)
+        if m is not None:
+            self._last = np.array(m.xy)
+        return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset())
+
+    def precise_shift(self, frame: np.ndarray) -> np.ndarray | None:
+        """The tissue's shift since the first frame to ~0.1 px (None without tracking)."""
+        return None if self.tracker is None else self.tracker.precise_shift(frame)

@@ -1,0 +1,788 @@
+"""LaserSteering: image-based visual servoing of the laser spot along a plan (paper §III), and a better law.
+
+One object per procedure; :meth:`LaserSteering.step` once per camera frame. It
+joins the pieces that each live in their own module:
+
+* :mod:`.perception` measures the spot, the tissue's shift, the regions' trackers;
+* :mod:`.jacobian` identifies the image Jacobian at start-up (given nothing but each
+  actuator's declared velocity limit) and refines it online;
+* :mod:`.drive` models the drive's delay, lag, friction and play: it predicts where the spot
+  is now from the delayed image, and turns wanted output rates into commands;
+* :mod:`.reference` times the reference along the path;
+* :mod:`.task` turns image velocities into actuator rates (SVD pseudo-inverse, null-space task);
+* :mod:`.monitor` raises faults, :mod:`.supervisor` turns them into pauses, skips and stops;
+* :mod:`.gate` decides the laser.
+
+Controllers
+-----------
+``paper``   The paper's waypoint regulation: q_dot = -lambda J+ (s - s*), at its 100 ms
+            iteration, s* advancing to the next waypoint once the error is under 1 px (§IV).
+``follow``  Path following with the velocity profile decoupled from the geometry (after Seon,
+            Tamadazte & Andreff, T-RO 2015): the reference moves along the path on a speed
+            profile; the command is its velocity fed forward plus PI feedback on the error
+            between the predicted spot and the reference, e = s - s*, before the reference's
+            next step: q_dot = J+ (s*_dot - kp e - ki int e). The reference slows smoothly when
+            the spot lags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import PlanningError
+from ..planning.plan import Plan
+from ..vision.detect import DetectorConfig
+from ..vision.track import check_frame
+from .gate import GateConfig, LaserGate
+from .jacobian import Broyden, Identification, IdentificationResult
+from .monitor import FaultMonitor, MonitorConfig
+from .perception import Perception
+from .drive import DriveModel, FrictionEstimator
+from .reference import PathReference
+from .supervisor import Supervisor
+from .task import ServoTask
+
+#: Faults that make the image untrustworthy or the plan stale: the actuators hold still.
+PAUSING_FAULTS = frozenset({"no-frame", "stale-frame", "occlusion", "glare", "tissue-moving"})
+
+__all__ = ["ControlConfig", "Command", "LaserSteering", "CONTROLLERS", "DEFAULT_MAX_RATE", "PAUSING_FAULTS"]
+
+CONTROLLERS = ("paper", "follow")
+
+#: The velocity limit assumed for an actuator when none is declared: the simulated Panda's joints
+#: and the flexible tool's bending wires (rad/s). Declare your drive's with ``max_rate=``.
+DEFAULT_MAX_RATE = 1.0
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Controller parameters. Image quantities in px, px/s, px/s^2; gains in 1/s; times in s.
+
+    Nothing here is in an actuator's units except ``backlash`` and ``stiction``, which a user
+    gives from a calibration (in their actuators' own units) or leaves to the identification.
+
+    paper_*: the paper's law (gain 1/s, iteration period s, arrival threshold px, waypoint spacing px).
+    scan_speed_px_s, transit_speed_px_s: the reference's nominal speeds.
+    lateral_accel_px_s2: the reference slows in curves to keep speed^2 x curvature under this
+        (the spot otherwise cuts tight bends).
+    accel_px_s2: the reference reaches and leaves its speeds under this acceleration.
+    min_speed_px_s: the reference never crawls slower (one that stops with the laser on burns a spot).
+    kp, ki: the follower's feedback gains on e = s - s* (1/s, 1/s^2); ``integral_px_s`` bounds
+        the integral term's image velocity; ``gain_delay_ref_s``: the loop delay plus lag these
+        gains are for (the Panda's two frames); a slower loop gets proportionally less.
+    scan_lag_px, transit_lag_px: the reference runs at full speed while the predicted spot is
+        within the first distance of it and stops beyond the second (linearly between).
+    stall_release_s: after this long held with no fault, a measured spot on the reference lets it go on.
+    drive_headroom: the reference asks at most this share of what the drive can do along the path.
+    dwell_frames: frames the reference waits on a single shot with the spot on it.
+    gate_window_px: how far back along the path the gate looks for the measured spot.
+    lost_coast_s, lost_advance_s: when the spot is lost, coast on the model this long, the
+        reference advancing for the first ``lost_advance_s`` (out of a glint that hid it); the
+        stretch coasted over is revisited after recovery, or reported untreated.
+    reidentify_px: with an estimated Jacobian, a spot this far from the path (no fault) means the
+        estimate has gone wrong: identify again.
+    reach_probe_s: an actuation fault that lasts this long is probed: if the drive moves the spot
+        back, the target is beyond its reach (skipped, reported); if not, it is a stall.
+    id_target_px: a pulse of the identification must move the spot this far.
+    broyden_gain, broyden_min_px: the online Jacobian update: secants over the frames it takes
+        the spot to move ``broyden_min_px``, each correcting J by ``broyden_gain`` of its error.
+    backlash, stiction: each actuator's play (full width) and friction (rate lost), when known
+        from a calibration, in the actuators' own units; None: none known (with an estimated
+        Jacobian the identification measures the play).
+    backlash_share: how much of a calibrated play the compensation takes up.
+    identified_backlash_share: how much of the play the identification measured it takes up: an
+        overestimated play, over-compensated, makes every correction reverse the next (a limit
+        cycle), so a measured one is trusted less than a calibrated one (tuned on family seeds 0-39).
+    adapt_friction: with an estimated Jacobian and no calibrated friction, refine the friction the
+        identification measured from the motion seen while steering.
+    latency_frames: the camera's latency in frames when known (a given Jacobian assumes 1 when
+        None); with an estimated Jacobian None means: measure the loop's delay.
+    lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
+    track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
+    """
+
+    controller: str = "follow"
+    paper_gain: float = 6.0
+    paper_period_s: float = 0.1
+    paper_arrival_px: float = 1.0
+    paper_waypoint_px: float = 2.5
+    scan_speed_px_s: float = 32.0
+    transit_speed_px_s: float = 150.0
+    lateral_accel_px_s2: float = 150.0
+    accel_px_s2: float = 500.0
+    min_speed_px_s: float = 4.0
+    kp: float = 20.0
+    ki: float = 15.0
+    integral_px_s: float = 30.0
+    gain_delay_ref_s: float = 0.08
+    scan_lag_px: tuple[float, float] = (0.35, 1.0)
+    transit_lag_px: tuple[float, float] = (1.5, 5.0)
+    stall_release_s: float = 1.0
+    drive_headroom: float = 0.6
+    dwell_frames: int = 2
+    gate_window_px: float = 6.0
+    lost_coast_s: float = 3.0
+    lost_advance_s: float = 1.6
+    reidentify_px: float = 25.0
+    reach_probe_s: float = 1.0
+    id_target_px: float = 4.0
+    broyden_gain: float = 0.3
+    broyden_min_px: float = 6.0
+    backlash: tuple[float, ...] | None = None
+    stiction: tuple[float, ...] | None = None
+    backlash_share: float = 1.0
+    identified_backlash_share: float = 0.8
+    adapt_friction: bool = False
+    latency_frames: int | None = None
+    lag_s: float | None = None
+    track_every_frames: int = 100
+    shift_every_frames: int = 2
+
+
+@dataclass(frozen=True)
+class Command:
+    """What to do this frame.
+
+    velocity: actuator rates (n_actuators,), each in its units per second; laser: 'off' | 'aim' |
+    'surgical'; done: the path is complete, or the procedure stopped; phase: see
+    :data:`lasersteer.control.supervisor.PHASES`; desired_px / measured_px: reference and measured
+    spot (x, y) or None; region: id or None; faults: the monitor's active faults this frame;
+    t_s: the procedure time this command answers.
+    """
+
+    velocity: np.ndarray
+    laser: str
+    done: bool
+    phase: str
+    desired_px: tuple[float, float] | None
+    measured_px: tuple[float, float] | None
+    region: int | None
+    faults: tuple[str, ...] = ()
+    t_s: float = 0.0
+
+
+class LaserSteering:
+    """Steer the laser spot along ``plan`` from camera frames.
+
+    Args:
+        plan: the scan plan (image pixels).
+        dt: frame period, seconds.
+        n_actuators: number of actuators the velocities are for.
+        jacobian: (2, n) image Jacobian (px per actuator unit), a callable returning the current
+            one (a calibrated robot), or None to estimate it (start-up identification, then Broyden).
+        controller: 'follow' (default) or 'paper'.
+        weights: cost of each actuator's motion in the weighted pseudo-inverse (default 1).
+        max_rate: each actuator's velocity limit, in its own units per second (a scalar for all):
+            the one thing a user always knows of a drive. Commands never exceed it; the
+            identification sizes its steps from it; the reference never asks for more than the
+            drive can do. Default :data:`DEFAULT_MAX_RATE` (the simulated Panda + tool's).
+        config, gate, detector, monitor: parameters.
+        tracking: track the tissue and the regions (:class:`lasersteer.vision.Tracker`): the plan
+            follows the tissue when it moves, and a region whose tracker is lost is not lased.
+            The first frame given to :meth:`step` is the plan's reference.
+
+    Call :meth:`step` once per frame; apply ``Command.velocity`` until the next frame.
+    Faults (see :mod:`lasersteer.control.monitor`) pause the procedure: the reference
+    waits, the surgical laser is off, and frames that cannot be trusted hold the
+    actuators still. It resumes when the fault clears, or stops (``Command.phase``
+    'stopped', :meth:`report` says why) when it does not clear in time.
+    """
+
+    def __init__(self, plan: Plan, dt: float = 0.04, n_actuators: int = 2,
+                 jacobian: np.ndarray | Callable[[], np.ndarray] | None = None, controller: str | None = None,
+                 weights=None, config: ControlConfig = ControlConfig(), gate: GateConfig = GateConfig(),
+                 detector: DetectorConfig = DetectorConfig(), monitor: MonitorConfig = MonitorConfig(),
+                 tracking: bool = True, max_rate=None):
+        controller = controller or config.controller
+        if controller not in CONTROLLERS:
+            raise PlanningError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise PlanningError(f"dt must be a positive frame period in seconds, got {dt}")
+        n = int(n_actuators)
+        if n < 1:
+            raise PlanningError(f"n_actuators must be at least 1, got {n_actuators}")
+        rate = np.broadcast_to(np.asarray(DEFAULT_MAX_RATE if max_rate is None else max_rate, float), (n,)).copy()
+        if not np.all(np.isfinite(rate) & (rate > 0)):
+            raise PlanningError(f"max_rate must be positive velocity limits (one per actuator), got {max_rate}")
+        w = np.ones(n) if weights is None else np.broadcast_to(np.asarray(weights, float), (n,)).copy()
+        if not np.all(np.isfinite(w) & (w > 0)):
+            raise PlanningError(f"weights must be positive costs (one per actuator), got {weights}")
+        self.plan = plan
+        self.dt = float(dt)
+        self.n = n
+        self.max_rate = rate
+        self.weights = w
+        self.controller = controller
+        self.config = config
+        self.detector = detector
+        self.gate = LaserGate(plan.regions, plan.spot_diameter_px, gate, plan.no_fire)
+        self.monitor = FaultMonitor(monitor, self.dt)
+        self.sup = Supervisor()
+        self.perception = Perception(plan.regions, plan.spot_diameter_px, detector, tracking,
+                                     config.track_every_frames, config.shift_every_frames)
+        self.task = ServoTask(config.kp if controller == "follow" else config.paper_gain, w, rate)
+        self.path = PathReference(plan)
+        self._plan0 = plan
+        self._plan_shift = np.zeros(2)
+        self._drift_checked = np.zeros(2)
+        self._jac_source = jacobian
+        self.estimating = jacobian is None
+        self._J: np.ndarray | None = None if jacobian is None or callable(jacobian) else \
+            self._check_jacobian(np.asarray(jacobian, float))
+        self._id = Identification(n, self.dt, rate, config.id_target_px) if self.estimating else None
+        self.identification: IdentificationResult | None = None
+        self._broyden: Broyden | None = None
+        self._friction: FrictionEstimator | None = None
+        delay = 1 + (1 if config.latency_frames is None else int(config.latency_frames))
+        self.model = DriveModel(n, self.dt, delay, config.lag_s or 0.0, self._per_actuator(config.backlash, "backlash"),
+                                self._per_actuator(config.stiction, "stiction"), config.backlash_share)
+        self._profiled = False
+        self._cap_J: np.ndarray | None = None
+        self._t = 0.0
+        self._frames = 0
+        self._integral = np.zeros(2)
+        self._ki = config.ki
+        self._last_meas: np.ndarray | None = None
+        self._hold = np.zeros(n)
+        self._next_control = 0.0
+        self._waypoints = self._make_waypoints() if controller == "paper" else None
+        self._wp = 0
+        self._dwell = 0
+        self._freeze = False
+        self._lost_from: float | None = None
+        self._dead_reckoned: np.ndarray | None = None
+        self._revisited: list[tuple[float, float]] = []
+        self._probe: dict | None = None
+        self._last_push = np.zeros(2)
+        from collections import deque
+
+        self._ages: deque[float] = deque(maxlen=250)
+        self._offs: deque[float] = deque(maxlen=max(2, int(round(1.0 / self.dt))))
+        self.done = False
+        self._schedule_gains()
+
+    # -- public ----------------------------------------------------------------------------
+    @property
+    def jacobian(self) -> np.ndarray | None:
+        """The image Jacobian in use (estimated or given), (2, n) px per actuator unit."""
+        if callable(self._jac_source):
+            return self._check_jacobian(np.asarray(self._jac_source(), float))
+        if self._broyden is not None:
+            return self._broyden.J
+        return self._J
+
+    @property
+    def stop_reason(self) -> str | None:
+        return self.sup.stop_reason
+
+    @property
+    def tracker(self):
+        """The region and tissue tracker (None before the first frame, or when tracking is off)."""
+        return self.perception.tracker
+
+    @property
+    def progress(self) -> float:
+        """Share of the path done, 0-1."""
+        if self.controller == "follow":
+            return float(min(1.0, self.path.sigma / max(self.path.length, 1e-9)))
+        return float(min(1.0, self._wp / max(len(self._waypoints) - 1, 1)))
+
+    def current_region(self) -> int | None:
+        """The id of the region the reference is in now (None on an inter-region transit)."""
+        r = int(self.path.region[self._ref_index()])
+        return r if r > 0 else None
+
+    def next_region(self) -> int | None:
+        """The id of the next region the path treats from here (None when none is left)."""
+        ahead = self.path.region[self._ref_index():]
+        ahead = ahead[ahead > 0]
+        return int(ahead[0]) if len(ahead) else None
+
+    def report(self) -> dict:
+        """What happened: completed or why stopped, progress, untreated regions and stretches, events,
+        and what the identification measured."""
+        s_now = float(self.path.s[self._ref_index()])
+        untreated = set(self.sup.skipped)
+        if self.sup.stop_reason:
+            for rid in {int(r) for r in self.path.region[self.path.s > s_now + 1e-6] if r > 0}:
+                if self.path.scan[(self.path.region == rid)].any():
+                    untreated.add(rid)
+        ident = self.identification
+        return {"completed": bool(self.done and self.sup.stop_reason is None), "stop_reason": self.sup.stop_reason,
+                "progress": self.progress, "untreated_regions": sorted(untreated),
+                "skipped_regions": {str(k): v for k, v in sorted(self.sup.skipped.items())},
+                "untreated_stretches": list(self.sup.untreated_stretches), "events": list(self.sup.events),
+                "identified_backlash": None if ident is None else [float(b) for b in ident.backlash],
+                "identified_stiction": None if ident is None else [float(f) for f in ident.stiction],
+                "identified_delay_frames": None if ident is None else ident.delay_frames,
+                "identified_lag_s": None if ident is None else ident.lag_s,
+                "identification_s": None if ident is None else ident.duration_s}
+
+    # -- the step --------------------------------------------------------------------------
+    def step(self, frame: np.ndarray | None, secondary: np.ndarray | None = None,
+             stamp_s: float | None = None) -> Command:
+        """Measure the spot in ``frame`` and return this frame's command.
+
+        ``frame`` None: no image arrived this period. ``stamp_s``: the frame's capture time on
+        this controller's clock (``step`` k runs at k * dt), if the camera stamps frames; a frame
+        older than the known latency is then not trusted.
+        """
+        mon, cfg = self.monitor, self.config
+        self.sup.t_s = self._t
+        mon.tick()
+        self._frames += 1
+        seen = None
+        if frame is None:
+            mon.raise_fault("no-frame", 0)
+        else:
+            check_frame(frame)
+            if stamp_s is not None and self._stale(self._t - float(stamp_s)):
+                mon.raise_fault("stale-frame", 0)
+            mon.image(frame)
+            if not (mon.active() & {"stale-frame", "occlusion", "glare"}):
+                seen = self.perception.measure(frame, self.current_region())
+                self._tissue(frame, seen.shift)
+        meas = None if seen is None else seen.spot
+        if self.estimating and not self._id.finished:
+            v = self._id.step(meas if not mon.active() else None)
+            if self._id.finished:
+                self._identified(self._id.result)
+            return self._emit(v, "identify", meas, None, None, "aim")
+        if not self._profiled:
+            self._set_profile()
+        if self.done:
+            return self._emit(np.zeros(self.n), "stopped" if self.sup.stop_reason else "done", meas, None,
+                              None, "off")
+        J = self.jacobian
+        self.task.set_interaction(J)
+        self._update_cap(J)
+        pause = mon.active() & PAUSING_FAULTS
+        if pause:
+            # The image cannot be trusted (or the tissue moves under the plan): hold still, aim only.
+            self._integral[:] = 0
+            self._last_meas = None
+            mon.motion(None, None)
+            held = self.sup.timer("paused", True, self.dt)
+            if held > mon.config.pause_stop_s:
+                self.sup.stop(f"paused for {held:.1f} s ({', '.join(sorted(pause))})")
+                self.done = True
+                return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
+            return self._emit(np.zeros(self.n), "paused", meas, None, None, "aim")
+        self.sup.timer("paused", False, self.dt)
+        shown = self.model.motion_shown()
+        inc = None if shown is None else J @ shown
+        moved = None if meas is None or self._last_meas is None else meas - self._last_meas
+        mon.motion(meas, inc if meas is not None else None)
+        if self._broyden is not None and moved is not None and shown is not None:
+            learn = not mon.jumped and not mon.active()
+            self._broyden.observe(shown, moved, learn=learn)
+            sens = self.model.friction_sensitivity_shown()
+            if learn and self._friction is not None and sens is not None:
+                self._friction.observe(J, sens, moved - J @ shown)
+                self._friction.update(self.model, 0.5 * self.max_rate)
+        self._last_meas = meas
+        if meas is None:
+            return self._lost(J, secondary)
+        self._recovered()
+        faults = mon.active()
+        current = self.current_region()
+        lost_regions = seen.lost_regions
+        region_wait = self.sup.timer("region-lost", current is not None and current in lost_regions, self.dt)
+        if region_wait:
+            mon.raise_fault("region-lost", 0)
+            if region_wait > mon.config.region_wait_s:
+                self._skip_region(current, f"tracker lost for {mon.config.region_wait_s:.0f} s")
+                self.sup.timer("region-lost", False, self.dt)
+            faults = mon.active()
+        stuck = self.sup.timer("actuation", "actuation" in faults, self.dt)
+        if stuck > mon.config.actuation_stop_s:
+            self.sup.stop(f"the spot has not followed the commands for {stuck:.1f} s (a stalled motor or a "
+                          "slipping wire)")
+            self.done = True
+            return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
+        if self._probe is not None or (stuck > cfg.reach_probe_s and self.controller == "follow"):
+            out = self._probe_reach(J, meas, inc)
+            if out is not None:
+                return out
+            faults = mon.active()
+        # While any fault is active the reference waits: nothing is skipped, only delayed.
+        self._freeze = bool(faults)
+        pred = meas + J @ self.model.unseen()
+        self._dead_reckoned = pred
+        if self.controller == "paper":
+            # The paper's law regulates the measured spot itself: no latency predictor.
+            v, desired, idx = self._paper(meas, secondary)
+        else:
+            v, desired, idx = self._follow(pred, meas, secondary)
+        off = self._runaway(meas, desired, idx)
+        if self.estimating and not faults and off:
+            # The estimate has gone wrong (the spot runs away from the path): identify again, from here.
+            self._id = Identification(self.n, self.dt, self.max_rate, cfg.id_target_px)
+            self._integral[:] = 0
+            self._broyden = None
+            self._offs.clear()
+            self.sup.event("reidentify", f"spot {off:.0f} px from the path")
+            return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
+        u = self._drive(v)
+        laser = self._decide(meas, pred, u, idx, faults, lost_regions, seen.confidence, moved, inc)
+        phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
+        region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
+        return self._emit(u, phase, meas, desired, region, laser)
+
+    def _drive(self, v: np.ndarray) -> np.ndarray:
+        """The command that makes the outputs move at ``v`` through the drive's lag, friction and
+        play, within its limits."""
+        from .task import saturate
+
+        if self.controller == "paper":
+            return saturate(v, self.max_rate)  # the paper's law sends its rates as they are
+        return saturate(self.model.command_for(v), self.max_rate)
+
+    def _per_actuator(self, values, what: str):
+        if values is None:
+            return None
+        a = np.asarray(values, float).reshape(-1)
+        if a.size == 1:
+            a = np.full(self.n, float(a[0]))
+        if a.shape != (self.n,) or not np.all(np.isfinite(a) & (a >= 0)):
+            raise PlanningError(f"{what} must give one non-negative value per actuator ({self.n}), got {values}")
+        return a
+
+    # -- pieces of the step -----------------------------------------------------------------
+    def _runaway(self, meas: np.ndarray, desired: np.ndarray, idx: int) -> float:
+        """The spot's distance from the path when it is running away from it (the estimate has
+        gone wrong): further than ``reidentify_px`` and 10 px further than a second ago; else 0."""
+        cfg = self.config
+        s_ref = float(self.path.s[idx])
+        off = min(self.path.distance(meas, s_ref - 60.0, s_ref + 60.0), float(np.hypot(*(meas - desired))))
+        self._offs.append(off)
+        past = self._offs[0] if len(self._offs) == self._offs.maxlen else off
+        return off if off > cfg.reidentify_px and off > past + 10.0 else 0.0
+
+    def _stale(self, age_s: float) -> bool:
+        """Whether a frame this old is stale: older than the camera's usual latency (what the stamps
+        have said so far, robustly) by more than ``stale_frames`` periods."""
+        self._ages.append(age_s)
+        if len(self._ages) < 10:
+            return False  # the camera's usual latency is not known yet
+        usual = float(np.median(self._ages))
+        return age_s > usual + self.monitor.config.stale_frames * self.dt + 1e-9
+
+    def _decide(self, meas, pred, v, idx, faults, lost_regions, confidence, moved, inc) -> str:
+        """The gate's decision for this frame."""
+        cfg = self.config
+        on_scan = bool(self.path.scan[idx])
+        region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
+        # The gate asks whether the measured spot is on the path, near where the reference is
+        # (the measurement is a frame old, the reference has moved on: not whether it is on it).
+        s_ref = float(self.path.s[idx])
+        on_path, j = self.path.nearest(meas, s_ref - cfg.gate_window_px, s_ref + 0.5)
+        if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
+            on_scan = on_scan and bool(self.path.scan[j])
+        J = self.task.J
+        end = pred + J @ (self.model.preview(v) + self.model.coasting())
+        sweep = np.linspace(pred, end, 5)
+        fault = bool(faults) or (region is not None and region in lost_regions)
+        return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
+                                fault=fault, done=self.done, predicted_xy=tuple(end),
+                                step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
+                                sweep_xy=sweep)
+
+    def _identified(self, result: IdentificationResult) -> None:
+        """Adopt what the start-up identification measured."""
+        cfg = self.config
+        self.identification = result
+        self._broyden = Broyden(result.jacobian.copy(), cfg.broyden_gain, cfg.broyden_min_px,
+                                weights=self.weights)
+        if cfg.stiction is None and cfg.adapt_friction:
+            self._friction = FrictionEstimator(self.n)
+        delay = result.delay_frames if cfg.latency_frames is None else 1 + int(cfg.latency_frames)
+        self.model.configure(delay, result.lag_s if cfg.lag_s is None else cfg.lag_s,
+                             cfg.identified_backlash_share * result.backlash if cfg.backlash is None else None,
+                             result.stiction if cfg.stiction is None else None)
+        self.monitor.innovation_px = max(self.monitor.innovation_px, 2 * result.noise_px)
+        self._schedule_gains()
+        bad = np.flatnonzero(~result.usable)
+        self.sup.event("identified", f"{self.n} actuators in {result.duration_s:.1f} s; delay "
+                                     f"{result.delay_frames} frames, lag {1000 * result.lag_s:.0f} ms"
+                                     + (f"; actuators {', '.join(map(str, bad))} move the spot too little to use"
+                                        if len(bad) else ""))
+        if result.usable.sum() == 0 or np.linalg.matrix_rank(result.jacobian, tol=1e-9) < 2:
+            self.sup.stop("the identification found no two actuators that move the spot in different "
+                          "directions; check the drive and max_rate")
+            self.done = True
+
+    def _schedule_gains(self) -> None:
+        """Slower feedback for a much slower loop: kp and ki were tuned for a loop whose delay and
+        lag add up to ``gain_delay_ref_s``; with the latency predictor they hold up to twice that
+        (family seeds 0-39); beyond, a drive gets proportionally less gain (and ki the square of
+        it), or the predictor's errors would be amplified into a limit cycle."""
+        cfg = self.config
+        if self.controller != "follow":
+            return
+        slow = (self.model.delay * self.dt + self.model.lag_s) / cfg.gain_delay_ref_s
+        share = 1.0 if slow <= 2.0 else 2.0 / slow
+        self.task.gain = cfg.kp * share
+        self._ki = cfg.ki * share * share
+
+    def _check_jacobian(self, J: np.ndarray) -> np.ndarray:
+        if J.shape != (2, self.n) or not np.all(np.isfinite(J)):
+            raise PlanningError(f"the Jacobian must be a finite (2, {self.n}) array of px per actuator unit, "
+                                f"got shape {J.shape}")
+        return J
+
+    def _drive_cap(self, J: np.ndarray) -> np.ndarray:
+        """Per path sample: the fastest speed (px/s) the drive makes along the path there, with headroom."""
+        from .task import weighted_pinv
+
+        P = weighted_pinv(J, self.weights).matrix  # (n, 2)
+        rates = np.abs(self.path.tangent @ P.T) / self.max_rate[None, :]  # per px/s of speed
+        need = np.maximum(rates.max(axis=1), 1e-12)
+        return self.config.drive_headroom / need
+
+    def _set_profile(self, J: np.ndarray | None = None) -> None:
+        cfg = self.config
+        J = self.jacobian if J is None else J
+        cap = None if J is None else self._drive_cap(J)
+        self.path.set_profile(cfg.scan_speed_px_s, cfg.transit_speed_px_s, cfg.lateral_accel_px_s2, cfg.accel_px_s2,
+                              cfg.min_speed_px_s, cap)
+        self._cap_J = None if J is None else J.copy()
+        self._profiled = True
+
+    def _update_cap(self, J: np.ndarray) -> None:
+        """Re-profile when the Jacobian in use has drifted from the one the profile was made with."""
+        if self._cap_J is None or self._frames % 25:
+            return
+        change = np.linalg.norm(J - self._cap_J) / max(np.linalg.norm(self._cap_J), 1e-12)
+        if change > 0.15:
+            self._set_profile(J)
+
+    def _tissue(self, frame: np.ndarray, shift: np.ndarray | None) -> None:
+        """Follow the tissue: re-plan when it comes to rest after moving, or has drifted slowly."""
+        mon = self.monitor
+        if mon.tissue(shift):
+            self._replan(self._tissue_shift(frame))
+        elif shift is not None and not (mon.active() & {"tissue-moving"}) and \
+                np.hypot(*(mon.settled_shift() - self._plan_shift)) > 1.0 and \
+                np.hypot(*(mon.settled_shift() - self._drift_checked)) > 0.5:
+            # A slow drift, never fast enough to be seen moving (checked once per half pixel of
+            # the running estimate: it can be a pixel off where the precise one is not).
+            self._drift_checked = mon.settled_shift()
+            self._replan(self._tissue_shift(frame))
+
+    def _lost(self, J: np.ndarray, secondary) -> Command:
+        """No spot this frame: coast on the model for a while (aim only), then wait; stop when it lasts."""
+        cfg, mon = self.config, self.monitor
+        self._integral[:] = 0
+        lost = self.sup.timer("spot-lost", True, self.dt)
+        if lost > mon.config.spot_hidden_s:
+            mon.raise_fault("spot-lost")
+        if lost > mon.config.lost_stop_s:
+            self.sup.stop(f"laser spot not seen for {lost:.1f} s (out of view or hidden)")
+            self.done = True
+            return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
+        if self._lost_from is None:
+            self._lost_from = self.path.sigma
+        if self._dead_reckoned is None or lost > cfg.lost_coast_s or self.controller == "paper":
+            return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+        self._dead_reckoned = self._dead_reckoned + J @ self.model.last()
+        # The reference moves on for a moment, which takes the spot out of a glint that hid it;
+        # then it waits (a spot knocked out of view must not skip the path). What it moved over
+        # is revisited once the spot is back (:meth:`_recovered`).
+        self._freeze = lost > cfg.lost_advance_s
+        v, desired, _ = self._follow(self._dead_reckoned, None, secondary)
+        return self._emit(self._drive(v), "lost", None, desired, None, "aim")
+
+    def _recovered(self) -> None:
+        """The spot is seen again: go back over the stretch of scan the reference coasted over."""
+        self.sup.timer("spot-lost", False, self.dt)
+        if self._lost_from is None:
+            return
+        a, b = self._lost_from, self.path.sigma
+        self._lost_from = None
+        if b <= a + 1e-9 or self.controller != "follow":
+            return
+        ia, ib = self.path.index(a), self.path.index(b)
+        if not self.path.scan[ia:ib + 1].any():
+            return
+        region = next((int(r) for r in self.path.region[ia:ib + 1] if r > 0), None)
+        if any(a < hi and b > lo for lo, hi in self._revisited):
+            # Lost again over a stretch already revisited (a glint that swallows the spot there):
+            # it stays untreated, and the report says so.
+            self.sup.untreated(region, a, b, "the spot was lost there twice")
+            return
+        self._revisited.append((a, b))
+        self.path.sigma = a
+        self._integral[:] = 0
+        self.sup.event("revisit", f"going back over {b - a:.1f} px coasted while the spot was lost")
+
+    def _probe_reach(self, J: np.ndarray, meas: np.ndarray, inc) -> Command | None:
+        """After a lasting actuation fault: can the drive move the spot back? Then the target is out of reach."""
+        cfg = self.config
+        pr = self._probe
+        if pr is None:
+            away = -self._last_push
+            if np.hypot(*away) < 1e-9:
+                return None
+            d = away / np.hypot(*away)
+            self._probe = pr = {"dir": d, "frames": 0, "pred": 0.0, "start": meas.copy(), "region":
+                                self.current_region() or self.next_region()}
+            self.sup.event("probe", "actuation fault for more than "
+                                    f"{cfg.reach_probe_s:.1f} s: testing whether the drive can move the spot back")
+        pr["frames"] += 1
+        n_cmd = max(1, int(round(0.4 / self.dt)))
+        if pr["frames"] <= n_cmd:
+            v = self.task.rates_for(pr["dir"] * 20.0)
+            from .task import saturate
+
+            v = saturate(v, self.max_rate)
+            u = self._drive(v)
+            pr["pred"] += float(pr["dir"] @ (J @ self.model.preview(u)))
+            return self._emit(u, "probe", meas, None, None, "aim")
+        if pr["frames"] <= n_cmd + self.model.delay + 2:
+            return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
+        seen = float(pr["dir"] @ (meas - pr["start"]))
+        self._probe = None
+        if pr["pred"] > 1.0 and seen > 0.5 * pr["pred"]:
+            rid = pr["region"]
+            self.sup.timer("actuation", False, self.dt)
+            self.monitor._until.pop("actuation", None)
+            self.monitor.motion(None, None)
+            if rid is not None:
+                self._skip_region(rid, "beyond the drive's reach (the spot would not go further, but came back)")
+            else:
+                self.sup.event("unreachable", "the path beyond here is out of the drive's reach")
+            return None
+        self.sup.event("probe", f"the spot moved {seen:.1f} px of {pr['pred']:.1f} px predicted: a stall")
+        return None
+
+    def _skip_region(self, rid: int, reason: str) -> None:
+        """Give up on region ``rid``: move the reference past it."""
+        after = np.flatnonzero(self.path.region == rid)
+        if len(after):
+            s_end = float(self.path.s[after[-1]])
+            if self.controller == "follow":
+                self.path.sigma = max(self.path.sigma, s_end)
+            else:
+                while self._wp < len(self._waypoints) - 1 and self._waypoints[self._wp] <= after[-1]:
+                    self._wp += 1
+        self._integral[:] = 0
+        self.sup.skip(rid, reason)
+
+    def _ref_index(self) -> int:
+        """Index of the path sample the reference is at (the follower's sigma, or the paper's waypoint)."""
+        if self.controller == "follow":
+            return self.path.index(self.path.sigma)
+        return int(self._waypoints[min(self._wp, len(self._waypoints) - 1)])
+
+    # -- faults and re-planning -------------------------------------------------------------
+    def _tissue_shift(self, frame: np.ndarray) -> np.ndarray:
+        """The tissue's shift for re-planning: the tracker's precise estimate, unless it disagrees
+        with the frames' running estimate (a wrong correlation peak), then the running one."""
+        coarse = self.monitor.settled_shift()
+        fine = self.perception.precise_shift(frame)
+        if fine is None:
+            return coarse
+        return fine if np.hypot(*(fine - coarse)) <= 1.5 else coarse
+
+    def _replan(self, shift: np.ndarray) -> None:
+        """The tissue moved rigidly by ``shift`` since the first frame: move what is left of the plan.
+
+        A rigid motion keeps every length and the order of the remaining regions optimal,
+        so the re-plan is the original plan translated; progress along it is kept.
+        """
+        if shift is None or np.hypot(*(shift - self._plan_shift)) <= self.monitor.config.replan_px:
+            return
+        delta = shift - self._plan_shift
+        self._plan_shift = np.asarray(shift, float).copy()
+        sigma, speed = self.path.sigma, self.path.speed
+        self.plan = self._plan0.translated(*self._plan_shift)
+        self.path = PathReference(self.plan)
+        self.path.sigma, self.path.speed = sigma, speed  # a translation keeps arc lengths
+        self.gate = LaserGate(self.plan.regions, self.plan.spot_diameter_px, self.gate.config, self.plan.no_fire)
+        self._integral[:] = 0
+        self.sup.event("replan", f"tissue moved by ({delta[0]:+.1f}, {delta[1]:+.1f}) px; "
+                                 f"plan now at ({self._plan_shift[0]:+.1f}, {self._plan_shift[1]:+.1f}) px")
+
+    # -- controllers -----------------------------------------------------------------------
+    def _make_waypoints(self) -> np.ndarray:
+        p = self.path
+        out = [0]
+        last = 0.0
+        for i in range(1, len(p.pts)):
+            kind_change = p.scan[i] != p.scan[i - 1] or p.region[i] != p.region[i - 1]
+            if p.scan[i] and p.s[i] - last >= self.config.paper_waypoint_px:
+                out.append(i)
+                last = p.s[i]
+            elif kind_change:
+                out.append(i)
+                last = p.s[i]
+        if out[-1] != len(p.pts) - 1:
+            out.append(len(p.pts) - 1)
+        return np.array(out)
+
+    def _paper(self, s: np.ndarray, secondary) -> tuple[np.ndarray, np.ndarray, int]:
+        cfg = self.config
+        wp = self._waypoints
+        idx = int(wp[min(self._wp, len(wp) - 1)])
+        target = self.path.pts[idx]
+        if self._t + 1e-9 >= self._next_control:
+            self._next_control = self._t + cfg.paper_period_s
+            while not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
+                if self._wp >= len(wp) - 1:
+                    self.done = True
+                    break
+                self._wp += 1
+                idx = int(wp[self._wp])
+                target = self.path.pts[idx]
+            self._hold = self.task.compute(s, target, None, secondary)
+            self._last_push = -self.task.error
+        self.path.sigma = float(self.path.s[idx])
+        # The stretch being driven is the one that leads to the target waypoint.
+        return self._hold, target, max(idx - 1, 0) if self._wp > 0 else idx
+
+    def _follow(self, s: np.ndarray, measured: np.ndarray | None, secondary) -> tuple[np.ndarray, np.ndarray, int]:
+        cfg, p = self.config, self.path
+        ref = p.here
+        idx = p.index(p.sigma)
+        lag = float(np.hypot(*(ref - s)))
+        lo, hi = cfg.scan_lag_px if p.scan[idx] else cfg.transit_lag_px
+        share = float(np.clip((hi - lag) / max(hi - lo, 1e-9), 0.0, 1.0))
+        if self._freeze:
+            share = 0.0  # a fault is active: the reference waits
+        elif self._dwell > 0:
+            share = 0.0  # on a single shot: the reference holds while the laser fires
+            if lag <= lo:
+                self._dwell -= 1
+        held = self.sup.timer("held", share == 0.0 and not self._freeze and self._dwell == 0, self.dt)
+        if held >= cfg.stall_release_s and measured is not None and np.hypot(*(ref - measured)) <= lo:
+            # Commands chattering inside a drive's play can swing the prediction around a spot that
+            # sits on the reference; waiting for the prediction would hold it for good.
+            share = 1.0
+            self._integral[:] = 0
+        v_ff = p.velocity(share)
+        extra = np.clip(self._ki * self._integral, -cfg.integral_px_s, cfg.integral_px_s)
+        v = self.task.compute(s, ref, v_ff, secondary, extra_px_s=extra)
+        self._last_push = v_ff - self.task.gain * self.task.error + extra
+        self._integral = self._integral + (ref - s) * self.dt
+        _, on_shot = p.advance(self.dt, share)
+        if on_shot:
+            self._dwell = cfg.dwell_frames
+        if p.done and lag < cfg.paper_arrival_px:
+            self.done = True
+        return v, ref, idx
+
+    # -- output ----------------------------------------------------------------------------
+    def _emit(self, v, phase, meas, desired, region, laser) -> Command:
+        v = np.asarray(v, float).copy()
+        self.model.push(v)  # the drive model runs what is sent; it predicts what the outputs do
+        t = self._t
+        self._t += self.dt
+        faults = tuple(sorted(self.monitor.active()))
+        self.sup.t_s = t
+        self.sup.faults(frozenset(faults))
+        return Command(v, laser, self.done, phase, None if desired is None else (float(desired[0]), float(desired[1])),
+                       None if meas is None else (float(meas[0]), float(meas[1])), region, faults, t)

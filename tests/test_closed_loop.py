@@ -210,3 +210,65 @@ def test_reference_is_not_held_for_good_by_a_chattering_prediction():
     assert m["completed"], m["stop_reason"]
     assert m["procedure_time_s"] < 120.0
     assert m["surgical_frames_outside_allowed"] == 0
+
+
+def _hidden_spot_run(hide):
+    """A perfect 2-actuator drive; the spot is not drawn while ``hide(k, spot_xy, steer)`` says so."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from safety_checks import _scene
+    from lasersteer.sim.endoscope import _add_spot
+
+    labels, base = _scene(5)
+    start = np.array([20.0, 20.0])
+    plan = plan_scan(labels=labels, start=start)
+    A = np.array([[30.0, 0.0], [0.0, 30.0]])
+    q = np.zeros(2)
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False,
+                          config=ControlConfig(latency_frames=0))
+    lased = []
+    for k in range(3000):
+        true = start + A @ q
+        img = base.copy()
+        if not hide(k, true, steer):
+            _add_spot(img, float(true[0]), float(true[1]), 5.0, "aim")
+        cmd = steer.step(img)
+        if cmd.laser == "surgical":
+            lased.append(true.copy())
+        q = q + cmd.velocity * 0.04
+        if cmd.done:
+            break
+    return steer.report(), lased, labels
+
+
+def test_a_stretch_coasted_while_the_spot_was_lost_is_revisited():
+    state = {"hid": 0}
+
+    def hide(k, xy, steer):
+        # Hide the spot for 20 frames once, in the middle of the first scan.
+        if steer.path.scan[steer.path.index(steer.path.sigma)] and steer.progress > 0.2 and state["hid"] < 20:
+            state["hid"] += 1
+            return True
+        return False
+
+    report, lased, _ = _hidden_spot_run(hide)
+    assert report["completed"]
+    assert any(e["event"] == "revisit" for e in report["events"])
+    assert report["untreated_stretches"] == []
+
+
+def test_a_stretch_lost_twice_is_reported_untreated():
+    where = {}
+
+    def hide(k, xy, steer):
+        # A glint that swallows the spot at one place along the path, every time it passes.
+        i = steer.path.index(steer.path.sigma)
+        if "s" not in where and steer.path.scan[i] and steer.progress > 0.2:
+            where["s"] = steer.path.sigma
+        return "s" in where and where["s"] <= steer.path.sigma <= where["s"] + 8.0
+
+    report, _, _ = _hidden_spot_run(hide)
+    assert report["untreated_stretches"], report["events"][-5:]
+    assert report["untreated_stretches"][0]["region"] is not None

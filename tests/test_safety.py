@@ -21,6 +21,8 @@ from lasersteer.sim.faults import FAULT_KINDS, Fault, default_fault
 from lasersteer.sim.loop import SimConfig, simulate
 from lasersteer.sim.shapes import random_labels
 
+import safety_checks
+
 SHAPE = (120, 160)
 
 
@@ -37,29 +39,15 @@ def _band(seed: int) -> np.ndarray:
 
 
 # -- the gate, property-based ------------------------------------------------------------------
+# The checks live in tests/safety_checks.py, so that the same checks can be run against broken gates.
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 10_000), margin=st.floats(-1.5, 2.5),
-       stream=st.lists(st.tuples(st.floats(-20, 180), st.floats(-20, 140), st.floats(0, 1),
-                                 st.sampled_from(["surgical", "aim"]), st.integers(0, 4), st.booleans(),
-                                 st.floats(-3, 3), st.floats(-3, 3)), min_size=1, max_size=60))
-def test_gate_never_fires_outside_the_allowed_area(seed, margin, stream):
-    labels = _labels(seed)
-    plan_regions = plan_scan(labels=labels, start=(1.0, 1.0), small_regions="treat").regions
-    keep = keep_out_mask(_band(seed), 5.0)
-    no_fire = mask_geometry(keep)
-    gate = LaserGate(plan_regions, 5.0, GateConfig(margin_px=margin), no_fire=no_fire)
-    allowed = {r.id: r.polygon.buffer(max(margin, 0.0) + 1e-6) for r in plan_regions}
-    for x, y, conf, req, rid, fault, ex, ey in stream:
-        rid = rid if rid > 0 else None
-        state = gate.decide(req, rid, (x, y), conf, (x + ex * 0.3, y + ey * 0.3), fault=fault,
-                            predicted_xy=(x + ex, y + ey), step_px=float(np.hypot(ex, ey)))
-        if state == "surgical":
-            assert req == "surgical" and not fault and conf >= gate.config.min_confidence
-            assert rid in allowed and allowed[rid].contains(shapely.Point(x, y))
-            assert allowed[rid].contains(shapely.Point(x + ex, y + ey))
-            assert no_fire is None or not no_fire.intersects(shapely.Point(x, y))
-            assert labels[int(round(y)), int(round(x))] > 0 or margin > 0
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), margin=st.floats(-1.5, 2.5), stream_seed=st.integers(0, 2**31))
+def test_gate_never_fires_outside_the_allowed_area(seed, margin, stream_seed):
+    labels = safety_checks._labels(seed)
+    stream = safety_checks.gate_stream(np.random.default_rng(stream_seed), labels, 300)
+    fired = safety_checks.check_gate(LaserGate, seed, margin, stream)
+    assert fired > 0  # the stream reaches the surgical branch: the invariant was really tested
 
 
 def test_gate_margin_is_at_most_half_the_spot():
@@ -68,29 +56,21 @@ def test_gate_margin_is_at_most_half_the_spot():
         LaserGate(regions, 5.0, GateConfig(margin_px=2.6))
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(moves=st.lists(st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.sampled_from(["frame", "none", "glare"])),
-                      min_size=5, max_size=40))
-def test_steering_never_fires_outside_whatever_the_spot_does(moves):
-    """Any stream of spot positions (jumps, missing frames, glare): surgical only on residue."""
-    scene = make_scene(5, n_regions=2, radius_px=(14.0, 18.0))
-    first = scene.render((384.0, 288.0))
-    plan = plan_scan(first.image, labels=scene.labels)
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=np.eye(2), tracking=False)
-    # Start on the first scan point, then let the stream push the spot around.
-    xy = np.array(plan.segments[1].points[0], float)
-    rng = np.random.default_rng(0)
-    from lasersteer.sim.faults import add_glare
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(push_seed=st.integers(0, 2**31), seed=st.integers(0, 3))
+def test_steering_never_fires_outside_whatever_the_spot_does(push_seed, seed):
+    """A spot that follows the plan on a drive the steering drives itself, knocked, hidden and glared
+    at random: surgical only with the true spot on a residue pixel, never through a fault."""
+    pushes = safety_checks.pushes_from(np.random.default_rng(push_seed))
+    fired = safety_checks.check_steering(LaserGate, pushes, seed=5 + seed)
+    assert fired > 50  # the steering reached its scans and lased: the invariant was really tested
 
-    for dx, dy, kind in moves:
-        xy = np.clip(xy + (dx, dy), 5, (762, 570))
-        f = scene.render(tuple(xy), rng=rng)
-        image = None if kind == "none" else (add_glare(f.image, 6, rng) if kind == "glare" else f.image)
-        cmd = steer.step(image)
-        if cmd.laser == "surgical":
-            assert image is not None
-            x, y = int(round(xy[0])), int(round(xy[1]))
-            assert scene.labels[y, x] > 0, (xy, cmd)
+
+@pytest.mark.parametrize("broken", safety_checks.BROKEN_GATES, ids=lambda g: g.__name__)
+def test_every_broken_gate_is_caught(broken):
+    """Each deliberately broken gate (tests/safety_checks.py) fails at least one safety check."""
+    caught = safety_checks.caught(broken)
+    assert any(caught.values()), f"{broken.__name__} passed every safety check: {caught}"
 
 
 # -- no-fire zones ---------------------------------------------------------------------------

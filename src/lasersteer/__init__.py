@@ -2,30 +2,47 @@
 
 Pipeline (one sub-package per stage): ``planning`` (regions, coverage
 patterns, ordering), ``vision`` (detection, tracking), ``control`` (visual
-servoing, laser gating), ``sim`` (scene, camera, robot, plant, closed loop).
-Image coordinates are (x, y) pixels, x right, y down.
+servoing, laser gating), ``sim`` (scene, camera, robot, plant, closed loop);
+``pipeline`` joins vision and planning. Image coordinates are (x, y) pixels,
+x right, y down.
+
+The names below load on first use, so that ``import lasersteer`` costs next
+to nothing and a robot PC that only steers never imports the simulator.
 """
 
-from .errors import (ImageError, InputError, LaserSteerError, MaskError, NotAvailableError, OrderingError,
-                     OutputError, PlanFormatError, PlanningError)
-from .metrics import CoverageStats, coverage_stats
-from .planning.ordering import ORDER_METHODS, OrderResult, solve_order
-from .planning.patterns import PATTERNS, scan_region
-from .planning.plan import SCHEMA, Plan, Segment, plan_from_regions
-from .pipeline import plan_scan
-from .planning.regions import Region, region_from_contour, regions_from_labels
-from .vision import Tracker, TrackState, detect_regions, detect_spot
-from .control import Command, ControlConfig, GateConfig, LaserGate, LaserSteering, MonitorConfig
+from __future__ import annotations
+
+import importlib
 
 from ._version import __version__
+from .errors import (ImageError, InputError, LaserSteerError, MaskError, NotAvailableError, OrderingError,
+                     OutputError, PlanFormatError, PlanningError, ProcedureIncomplete)
 
-__all__ = [
-    "LaserSteerError", "InputError", "ImageError", "MaskError", "PlanFormatError", "PlanningError",
-    "OrderingError", "NotAvailableError", "OutputError",
-    "Region", "regions_from_labels", "region_from_contour",
-    "PATTERNS", "scan_region", "ORDER_METHODS", "OrderResult", "solve_order",
-    "Plan", "Segment", "SCHEMA", "plan_scan", "plan_from_regions",
-    "CoverageStats", "coverage_stats",
-    "detect_regions", "detect_spot", "Tracker", "TrackState",
-    "LaserSteering", "Command", "ControlConfig", "LaserGate", "GateConfig", "MonitorConfig",
-]
+_LAZY = {
+    "CoverageStats": "metrics", "coverage_stats": "metrics", "DoseStats": "metrics",
+    "ORDER_METHODS": "planning.ordering", "OrderResult": "planning.ordering", "solve_order": "planning.ordering",
+    "PATTERNS": "planning.patterns", "scan_region": "planning.patterns",
+    "SCHEMA": "planning.plan", "Plan": "planning.plan", "Segment": "planning.plan",
+    "plan_from_regions": "planning.plan",
+    "plan_scan": "pipeline", "check_plan": "pipeline",
+    "Region": "planning.regions", "region_from_contour": "planning.regions", "regions_from_labels": "planning.regions",
+    "Tracker": "vision", "TrackState": "vision", "detect_regions": "vision", "detect_spot": "vision",
+    "Command": "control", "ControlConfig": "control", "GateConfig": "control", "LaserGate": "control",
+    "LaserSteering": "control", "MonitorConfig": "control",
+}
+
+__all__ = ["__version__", "LaserSteerError", "InputError", "ImageError", "MaskError", "PlanFormatError",
+           "PlanningError", "OrderingError", "NotAvailableError", "OutputError", "ProcedureIncomplete", *_LAZY]
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'lasersteer' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(__all__)

@@ -54,6 +54,8 @@ class LaserGate:
         self._no_fire = no_fire
         if no_fire is not None:
             shapely.prepare(no_fire)
+        #: Why the last decision was what it was ('allowed', 'off the path', 'fault', ...).
+        self.reason = "none yet"
 
     def allowed(self, region_id: int | None, xy) -> bool:
         """Whether the spot centre ``xy`` may burn in region ``region_id``."""
@@ -77,19 +79,31 @@ class LaserGate:
         ``step_px`` is the part of the measured spot's displacement since the previous frame that
         the commands do not explain (measured minus expected motion), if known.
         """
+        state, self.reason = self._decide(requested, region_id, measured_xy, confidence, desired_xy, fault, done,
+                                          predicted_xy, step_px, sweep_xy)
+        return state
+
+    def _decide(self, requested, region_id, measured_xy, confidence, desired_xy, fault, done, predicted_xy,
+                step_px, sweep_xy) -> tuple[str, str]:
         if done:
-            return "off"
-        if requested != "surgical" or fault or measured_xy is None:
-            return "aim"
+            return "off", "done"
+        if requested != "surgical":
+            return "aim", "not asked"
+        if fault:
+            return "aim", "fault"
+        if measured_xy is None:
+            return "aim", "no spot"
         if confidence < self.config.min_confidence:
-            return "aim"
+            return "aim", "weak spot"
         if step_px is not None and step_px > self.config.max_step_px:
-            return "aim"
+            return "aim", "jump"
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
-            return "aim"
+            return "aim", "off the path"
         if predicted_xy is not None and not self.allowed(region_id, predicted_xy):
-            return "aim"
+            return "aim", "leaving the region"
         if sweep_xy is not None and not all(self.allowed(region_id, p) for p in np.asarray(sweep_xy, float)):
-            return "aim"
-        return "surgical" if self.allowed(region_id, measured_xy) else "aim"
+            return "aim", "leaving the region"
+        if not self.allowed(region_id, measured_xy):
+            return "aim", "outside the region"
+        return "surgical", "allowed"

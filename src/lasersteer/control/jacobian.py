@@ -409,11 +409,17 @@ class Identification:
 
 @dataclass
 class Broyden:
-    """Online rank-one updates of J from the motion seen, and the scale of its prediction error.
+    """Online updates of the image Jacobian from the motion seen, and the scale of its prediction error.
+
+    The Jacobian is not one matrix across the view (a bending tool's, a lens's): it is modelled as
+    varying linearly with the spot's position, J(s) = J0 + Jx (x - x0) / L + Jy (y - y0) / L, around
+    the point where it was identified, and all three are learnt together by minimum-change (Broyden)
+    updates of the extended matrix [J0 Jx Jy], whose regressor is the actuator motion and the same
+    motion times the spot's offset. A constant Jacobian is the special case Jx = Jy = 0.
 
     The secant is taken over several frames: motions are summed until they are predicted to move
     the spot at least ``min_px`` (the spot measurement's few-tenths-of-a-pixel bias would
-    otherwise steer a per-frame secant), then J moves by ``gain`` of the secant correction.
+    otherwise steer a per-frame secant), then the estimate moves by ``gain`` of the secant's error.
     ``weights``: each actuator's cost (the servo task's), which spreads the correction: the cheap
     actuators that do the work learn, an expensive arm joint's column hardly moves.
     ``innovation_px`` is a robust running scale (px per frame) of measured-minus-predicted motion,
@@ -425,38 +431,64 @@ class Broyden:
     min_px: float = 6.0
     innovation_px: float = 0.3
     weights: np.ndarray | None = None
-    _dq: np.ndarray | None = field(default=None, init=False)
+    origin_px: np.ndarray | None = None
+    scale_px: float = 100.0
+    spatial: bool = True
+    _theta: np.ndarray | None = field(default=None, init=False)
+    _phi: np.ndarray | None = field(default=None, init=False)
     _ds: np.ndarray = field(default_factory=lambda: np.zeros(2), init=False)
     _frames: int = field(default=0, init=False)
 
-    def observe(self, dq: np.ndarray, ds: np.ndarray, learn: bool = True) -> float:
-        """Actuator motion ``dq`` (units) and the spot's measured motion ``ds`` (px) over one frame.
+    def __post_init__(self):
+        n = self.J.shape[1]
+        self._theta = np.hstack([self.J, np.zeros((2, n)), np.zeros((2, n))])
+        if self.origin_px is None:
+            self.origin_px = np.zeros(2)
 
-        Returns this frame's innovation (px). ``learn`` False (a fault, a jump) breaks the secant.
-        """
+    def _features(self, dq: np.ndarray, at_px) -> np.ndarray:
+        if not self.spatial or at_px is None:
+            return np.concatenate([dq, np.zeros_like(dq), np.zeros_like(dq)])
+        off = (np.asarray(at_px, float) - self.origin_px) / self.scale_px
+        return np.concatenate([dq, dq * off[0], dq * off[1]])
+
+    def at(self, xy_px) -> np.ndarray:
+        """The Jacobian (2, n) at image position ``xy_px``."""
+        n = self.J.shape[1]
+        if not self.spatial or xy_px is None:
+            return self._theta[:, :n].copy()
+        off = (np.asarray(xy_px, float) - self.origin_px) / self.scale_px
+        return self._theta[:, :n] + off[0] * self._theta[:, n:2 * n] + off[1] * self._theta[:, 2 * n:]
+
+    def observe(self, dq: np.ndarray, ds: np.ndarray, learn: bool = True, at_px=None) -> float:
+        """Actuator motion ``dq`` (units) and the spot's measured motion ``ds`` (px) over one frame,
+        with the spot near ``at_px``. Returns this frame's innovation (px). ``learn`` False (a fault,
+        a jump) breaks the secant."""
         dq = np.asarray(dq, float)
         ds = np.asarray(ds, float)
-        pred = self.J @ dq
+        phi = self._features(dq, at_px)
+        pred = self._theta @ phi
         innov = float(np.hypot(*(ds - pred)))
         # A robust running scale: large innovations (a knock) move it only a little.
         self.innovation_px = 0.97 * self.innovation_px + 0.03 * min(innov, 4.0 * self.innovation_px)
         if not learn:
-            self._dq, self._ds, self._frames = None, np.zeros(2), 0
+            self._phi, self._ds, self._frames = None, np.zeros(2), 0
             return innov
-        self._dq = dq.copy() if self._dq is None else self._dq + dq
+        self._phi = phi.copy() if self._phi is None else self._phi + phi
         self._ds = self._ds + ds
         self._frames += 1
-        total = self.J @ self._dq
+        total = self._theta @ self._phi
         if np.hypot(*total) < self.min_px:
             if self._frames > 50:  # barely moving: start again
-                self._dq, self._ds, self._frames = None, np.zeros(2), 0
+                self._phi, self._ds, self._frames = None, np.zeros(2), 0
             return innov
-        dq_sum, ds_sum = self._dq, self._ds
-        self._dq, self._ds, self._frames = None, np.zeros(2), 0
-        w = np.ones_like(dq_sum) if self.weights is None else np.asarray(self.weights, float)
-        dw = dq_sum / w
-        nq = float(dq_sum @ dw)
+        phi_sum, ds_sum = self._phi, self._ds
+        self._phi, self._ds, self._frames = None, np.zeros(2), 0
+        n = self.J.shape[1]
+        w = np.ones(n) if self.weights is None else np.asarray(self.weights, float)
+        dw = phi_sum / np.tile(w, 3)
+        nq = float(phi_sum @ dw)
         if nq <= 0 or np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
             return innov
-        self.J = self.J + self.gain * np.outer(ds_sum - total, dw) / nq
+        self._theta = self._theta + self.gain * np.outer(ds_sum - total, dw) / nq
+        self.J = self._theta[:, :n].copy()
         return innov

@@ -89,6 +89,8 @@ class ControlConfig:
     id_target_px: a pulse of the identification must move the spot this far.
     broyden_gain, broyden_min_px: the online Jacobian update: secants over the frames it takes
         the spot to move ``broyden_min_px``, each correcting J by ``broyden_gain`` of its error.
+    spatial_jacobian: the estimated Jacobian varies linearly across the view (a bending tool's and
+        a lens's do), learnt online; False: one matrix.
     backlash, stiction: each actuator's play (full width) and friction (rate lost), when known
         from a calibration, in the actuators' own units; None: none known (with an estimated
         Jacobian the identification measures the play).
@@ -131,10 +133,11 @@ class ControlConfig:
     id_target_px: float = 4.0
     broyden_gain: float = 0.3
     broyden_min_px: float = 6.0
+    spatial_jacobian: bool = False
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
     backlash_share: float = 1.0
-    identified_backlash_share: float = 0.8
+    identified_backlash_share: float = 1.0
     adapt_friction: bool = False
     latency_frames: int | None = None
     lag_s: float | None = None
@@ -256,6 +259,11 @@ class LaserSteering:
         self._dead_reckoned: np.ndarray | None = None
         self._revisited: list[tuple[float, float]] = []
         self._probe: dict | None = None
+        self._refused = False
+        self._here: np.ndarray | None = None
+        self._dry_from: float | None = None
+        self._dry_reason = ""
+        self._sigma_seen = 0.0
         self._last_push = np.zeros(2)
         from collections import deque
 
@@ -271,7 +279,7 @@ class LaserSteering:
         if callable(self._jac_source):
             return self._check_jacobian(np.asarray(self._jac_source(), float))
         if self._broyden is not None:
-            return self._broyden.J
+            return self._broyden.at(self._here)
         return self._J
 
     @property
@@ -305,6 +313,8 @@ class LaserSteering:
         """What happened: completed or why stopped, progress, untreated regions and stretches, events,
         and what the identification measured."""
         s_now = float(self.path.s[self._ref_index()])
+        if self._lost_from is not None:
+            s_now = min(s_now, self._lost_from)  # what was coasted over blind is not treated
         untreated = set(self.sup.skipped)
         if self.sup.stop_reason:
             for rid in {int(r) for r in self.path.region[self.path.s > s_now + 1e-6] if r > 0}:
@@ -347,6 +357,8 @@ class LaserSteering:
                 self._tissue(frame, seen.shift)
         meas = None if seen is None else seen.spot
         if self.estimating and not self._id.finished:
+            if meas is not None:
+                self._here = meas
             v = self._id.step(meas if not mon.active() else None)
             if self._id.finished:
                 self._identified(self._id.result)
@@ -356,6 +368,8 @@ class LaserSteering:
         if self.done:
             return self._emit(np.zeros(self.n), "stopped" if self.sup.stop_reason else "done", meas, None,
                               None, "off")
+        if meas is not None:
+            self._here = meas
         J = self.jacobian
         self.task.set_interaction(J)
         self._update_cap(J)
@@ -378,7 +392,7 @@ class LaserSteering:
         mon.motion(meas, inc if meas is not None else None)
         if self._broyden is not None and moved is not None and shown is not None:
             learn = not mon.jumped and not mon.active()
-            self._broyden.observe(shown, moved, learn=learn)
+            self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
             sens = self.model.friction_sensitivity_shown()
             if learn and self._friction is not None and sens is not None:
                 self._friction.observe(J, sens, moved - J @ shown)
@@ -428,6 +442,7 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
         u = self._drive(v)
         laser = self._decide(meas, pred, u, idx, faults, lost_regions, seen.confidence, moved, inc)
+        self._account(idx, laser)
         phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
         return self._emit(u, phase, meas, desired, region, laser)
@@ -457,7 +472,11 @@ class LaserSteering:
         gone wrong): further than ``reidentify_px`` and 10 px further than a second ago; else 0."""
         cfg = self.config
         s_ref = float(self.path.s[idx])
-        off = min(self.path.distance(meas, s_ref - 60.0, s_ref + 60.0), float(np.hypot(*(meas - desired))))
+        s_lo = s_ref - 60.0
+        if self.controller == "paper" and self._wp > 0:
+            # The paper's law heads straight for a waypoint that may lie far along a transit.
+            s_lo = min(s_lo, float(self.path.s[int(self._waypoints[self._wp - 1])]) - 60.0)
+        off = min(self.path.distance(meas, s_lo, s_ref + 60.0), float(np.hypot(*(meas - desired))))
         self._offs.append(off)
         past = self._offs[0] if len(self._offs) == self._offs.maxlen else off
         return off if off > cfg.reidentify_px and off > past + 10.0 else 0.0
@@ -471,6 +490,26 @@ class LaserSteering:
         usual = float(np.median(self._ages))
         return age_s > usual + self.monitor.config.stale_frames * self.dt + 1e-9
 
+    #: Gate refusals the follower answers by holding the reference: the spot is not where it should
+    #: be yet, so the scan must wait for it rather than go on unlased.
+    _TRACKING_REFUSALS = frozenset({"off the path", "leaving the region", "jump", "weak spot"})
+
+    def _account(self, idx: int, laser: str) -> None:
+        """Scan the reference passed over without lasing is reported untreated (never skipped silently)."""
+        p = self.path
+        scan_asked = bool(p.scan[idx]) and self.gate.reason != "not asked"
+        self._refused = scan_asked and laser != "surgical" and self.gate.reason in self._TRACKING_REFUSALS
+        dry = scan_asked and laser != "surgical" and p.sigma > self._sigma_seen + 1e-9
+        if dry and self._dry_from is None:
+            self._dry_from, self._dry_reason = self._sigma_seen, self.gate.reason
+        if self._dry_from is not None and (not dry or p.sigma - self._dry_from > 20.0):
+            if p.sigma - self._dry_from > 1.0:
+                region = int(p.region[p.index(self._dry_from)])
+                self.sup.untreated(region if region > 0 else None, self._dry_from, p.sigma,
+                                   f"the gate refused the surgical laser ({self._dry_reason})")
+            self._dry_from = None
+        self._sigma_seen = p.sigma
+
     def _decide(self, meas, pred, v, idx, faults, lost_regions, confidence, moved, inc) -> str:
         """The gate's decision for this frame."""
         cfg = self.config
@@ -483,7 +522,7 @@ class LaserSteering:
         if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
             on_scan = on_scan and bool(self.path.scan[j])
         J = self.task.J
-        end = pred + J @ (self.model.preview(v) + self.model.coasting())
+        end = pred + J @ self.model.preview(v)  # where this frame's command takes the spot
         sweep = np.linspace(pred, end, 5)
         fault = bool(faults) or (region is not None and region in lost_regions)
         return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
@@ -496,7 +535,7 @@ class LaserSteering:
         cfg = self.config
         self.identification = result
         self._broyden = Broyden(result.jacobian.copy(), cfg.broyden_gain, cfg.broyden_min_px,
-                                weights=self.weights)
+                                weights=self.weights, origin_px=self._here, spatial=cfg.spatial_jacobian)
         if cfg.stiction is None and cfg.adapt_friction:
             self._friction = FrictionEstimator(self.n)
         delay = result.delay_frames if cfg.latency_frames is None else 1 + int(cfg.latency_frames)
@@ -586,14 +625,17 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
         if self._lost_from is None:
             self._lost_from = self.path.sigma
-        if self._dead_reckoned is None or lost > cfg.lost_coast_s or self.controller == "paper":
+        if self._dead_reckoned is None or lost > cfg.lost_coast_s:
             return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
         self._dead_reckoned = self._dead_reckoned + J @ self.model.last()
         # The reference moves on for a moment, which takes the spot out of a glint that hid it;
         # then it waits (a spot knocked out of view must not skip the path). What it moved over
         # is revisited once the spot is back (:meth:`_recovered`).
         self._freeze = lost > cfg.lost_advance_s
-        v, desired, _ = self._follow(self._dead_reckoned, None, secondary)
+        if self.controller == "paper":
+            v, desired, _ = self._paper(self._dead_reckoned, secondary, seen=False)
+        else:
+            v, desired, _ = self._follow(self._dead_reckoned, None, secondary)
         return self._emit(self._drive(v), "lost", None, desired, None, "aim")
 
     def _recovered(self) -> None:
@@ -724,14 +766,15 @@ class LaserSteering:
             out.append(len(p.pts) - 1)
         return np.array(out)
 
-    def _paper(self, s: np.ndarray, secondary) -> tuple[np.ndarray, np.ndarray, int]:
+    def _paper(self, s: np.ndarray, secondary, seen: bool = True) -> tuple[np.ndarray, np.ndarray, int]:
         cfg = self.config
         wp = self._waypoints
         idx = int(wp[min(self._wp, len(wp) - 1)])
         target = self.path.pts[idx]
         if self._t + 1e-9 >= self._next_control:
             self._next_control = self._t + cfg.paper_period_s
-            while not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
+            # A waypoint counts as reached only on a spot seen there, never on one coasted blind.
+            while seen and not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
                 if self._wp >= len(wp) - 1:
                     self.done = True
                     break
@@ -757,6 +800,8 @@ class LaserSteering:
             share = 0.0  # on a single shot: the reference holds while the laser fires
             if lag <= lo:
                 self._dwell -= 1
+        elif self._refused and p.scan[idx]:
+            share = 0.0  # the gate refused the last frame: wait for the spot rather than scan unlased
         held = self.sup.timer("held", share == 0.0 and not self._freeze and self._dwell == 0, self.dt)
         if held >= cfg.stall_release_s and measured is not None and np.hypot(*(ref - measured)) <= lo:
             # Commands chattering inside a drive's play can swing the prediction around a spot that
@@ -771,8 +816,8 @@ class LaserSteering:
         _, on_shot = p.advance(self.dt, share)
         if on_shot:
             self._dwell = cfg.dwell_frames
-        if p.done and lag < cfg.paper_arrival_px:
-            self.done = True
+        if p.done and lag < cfg.paper_arrival_px and measured is not None:
+            self.done = True  # only on a spot seen at the end, never on one coasted blind
         return v, ref, idx
 
     # -- output ----------------------------------------------------------------------------

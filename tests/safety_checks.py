@@ -83,7 +83,7 @@ def steering_gate(gate_cls):
 
 def _labels(seed: int, n: int = 3) -> np.ndarray:
     """Random regions, labelled with the ids a plan gives them (reading order)."""
-    from lasersteer.planning.regions import regions_to_labels
+    from lasersteer.regions import regions_to_labels
 
     raw = random_labels(np.random.default_rng(seed), SHAPE, n, radius_px=(6.0, 14.0))
     regions = plan_scan(labels=raw, start=(1.0, 1.0), small_regions="treat").regions

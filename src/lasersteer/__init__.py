@@ -25,7 +25,7 @@ _LAZY = {
     "SCHEMA": "planning.plan", "Plan": "planning.plan", "Segment": "planning.plan",
     "plan_from_regions": "planning.plan",
     "plan_scan": "pipeline", "check_plan": "pipeline",
-    "Region": "planning.regions", "region_from_contour": "planning.regions", "regions_from_labels": "planning.regions",
+    "Region": "regions", "region_from_contour": "regions", "regions_from_labels": "regions",
     "Tracker": "vision", "TrackState": "vision", "detect_regions": "vision", "detect_spot": "vision",
     "Command": "control", "ControlConfig": "control", "GateConfig": "control", "LaserGate": "control",
     "LaserSteering": "control", "MonitorConfig": "control",

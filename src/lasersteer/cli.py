@@ -26,6 +26,16 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 #: The command line of this invocation, recorded in metrics.json.
 _COMMAND: list[str] = []
+#: The settings of this invocation (from --config, else the defaults).
+_SETTINGS: list = []
+
+
+def _settings():
+    if not _SETTINGS:
+        from .config import Settings
+
+        _SETTINGS.append(Settings())
+    return _SETTINGS[0]
 
 PATTERN_NAMES = ("sinusoid", "raster", "contour")
 ORDER_NAMES = ("auto", "exact", "brute", "heuristic", "ortools")
@@ -51,10 +61,15 @@ def _root(
                                  help="Print the version and exit."),
     verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv: debug)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors."),
+    config: Optional[Path] = typer.Option(None, "--config", help="A lasersteer.toml with detector, planner, control, "
+                                          "gate and monitor settings ('lasersteer config --dump' shows every key)."),
 ) -> None:
     """Automatic laser steering for middle ear surgery (after So, Szewczyk & Tamadazte)."""
+    from .config import load_settings
+
     level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
     _setup_logging(level)
+    _SETTINGS[:] = [load_settings(config)]
 
 
 def _setup_logging(level: int) -> None:
@@ -94,33 +109,104 @@ def plan(
     out: Path = typer.Option(..., "--out", help="Where to write the plan JSON."),
     labels: Optional[Path] = typer.Option(None, "--labels", help="Label mask PNG (8/16-bit): non-zero = region. Default: detect the regions."),
     start: Optional[str] = typer.Option(None, "--start", help="Laser spot start X,Y in pixels. Default: detect the spot."),
-    spot_diameter: float = typer.Option(5.0, "--spot-diameter", help="Laser spot diameter d, pixels."),
-    mm_per_px: float = typer.Option(0.12, "--mm-per-px", help="Scale on the tissue, mm per pixel."),
-    pattern: str = typer.Option("contour", "--pattern", help=f"Coverage pattern: {'|'.join(PATTERN_NAMES)}."),
-    order: str = typer.Option("auto", "--order", help=f"Region ordering: {'|'.join(ORDER_NAMES)}."),
+    spot_diameter: Optional[float] = typer.Option(None, "--spot-diameter", help="Laser spot diameter d, pixels (default 5)."),
+    mm_per_px: Optional[float] = typer.Option(None, "--mm-per-px", help="Scale on the tissue, mm per pixel (default 0.12)."),
+    pattern: Optional[str] = typer.Option(None, "--pattern", help=f"Coverage pattern: {'|'.join(PATTERN_NAMES)} (default contour)."),
+    order: Optional[str] = typer.Option(None, "--order", help=f"Region ordering: {'|'.join(ORDER_NAMES)} (default auto)."),
+    margin: Optional[float] = typer.Option(None, "--margin", help="Clinical margin, px: how far the spot's rim may reach past a region's edge (default 0.25)."),
     overlay: Optional[Path] = typer.Option(None, "--overlay", help="Also write the plan drawn over the image (PNG)."),
+    review: Optional[Path] = typer.Option(None, "--review", help="Also write the detector's review picture: every candidate, its score, kept or dropped and why (PNG)."),
     no_fire: Optional[Path] = typer.Option(None, "--no-fire", help="No-fire mask PNG (non-zero: never lase there, e.g. ossicles, facial nerve)."),
-    small_regions: str = typer.Option("error", "--small-regions", help="Regions smaller than the spot: error | skip | treat."),
+    small_regions: Optional[str] = typer.Option(None, "--small-regions", help="Regions smaller than the spot: error | skip | treat (default error)."),
+    detector: Optional[Path] = typer.Option(None, "--detector", help="A detector model from 'lasersteer train-detector' (default: the shipped one)."),
+    method: Optional[str] = typer.Option(None, "--method", help="Residue detector: learned | classic (default learned)."),
+    min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="Keep detected residues scoring at least this, 0-1."),
 ) -> None:
     """Plan the laser scan path of every region (paper §II-B, §II-C) and write it as JSON."""
-    from .figures import draw_plan
-    from .io import OutputSet, read_image, read_labels
-    from .pipeline import plan_scan
+    import dataclasses
 
-    _choice(pattern, PATTERN_NAMES, "--pattern", "pattern")
-    _choice(order, ORDER_NAMES, "--order", "ordering method")
+    from .figures import draw_plan, review_picture
+    from .io import OutputSet, read_image, read_labels
+    from .pipeline import plan_with_detection
+
+    st = _settings()
+    pl = st.planner
+    pattern = _choice(pattern or pl.pattern, PATTERN_NAMES, "--pattern", "pattern")
+    order = _choice(order or pl.order, ORDER_NAMES, "--order", "ordering method")
+    det_cfg = st.detector if method is None else dataclasses.replace(
+        st.detector, method=_choice(method, ("learned", "classic"), "--method", "detector method"))
+    if min_confidence is not None and not 0.0 <= min_confidence <= 1.0:
+        raise InputError(f"--min-confidence must be in [0, 1], got {min_confidence}")
     xy = _parse_xy(start, "--start")
     frame = read_image(image)
     mask = read_labels(labels) if labels is not None else None
     forbidden = read_labels(no_fire, "no-fire mask") if no_fire is not None else None
-    result = plan_scan(frame, labels=mask, start=xy, spot_diameter_px=spot_diameter, mm_per_px=mm_per_px,
-                       pattern=pattern, order=order, no_fire=forbidden, small_regions=small_regions)
+    result, detection = plan_with_detection(
+        frame, labels=mask, start=xy, spot_diameter_px=pl.spot_diameter_px if spot_diameter is None else spot_diameter,
+        mm_per_px=pl.mm_per_px if mm_per_px is None else mm_per_px, pattern=pattern, order=order,
+        overlap=pl.overlap, edge_offset_px=pl.edge_offset_px if margin is None else margin, no_fire=forbidden,
+        small_regions=small_regions or pl.small_regions, detector=detector, min_confidence=min_confidence,
+        detector_config=det_cfg)
     with OutputSet() as files:
         files.text(out, result.to_json())
         if overlay is not None:
             files.png(overlay, draw_plan(result, frame))
+        if review is not None:
+            if detection is None:
+                raise InputError("--review shows the detector's candidates; with --labels nothing was detected")
+            files.png(review, review_picture(frame, detection, result))
     print(f"{len(result.regions)} regions, order {' '.join(map(str, result.order))}, "
           f"scan {result.scan_length_px:.0f} px, transit {result.transit_length_px:.0f} px -> {out}")
+
+
+@app.command("train-detector")
+def train_detector_cmd(
+    images: Path = typer.Option(..., "--images", help="Folder of annotated frames (searched recursively)."),
+    masks: Path = typer.Option(..., "--masks", help="Folder of label maps, same relative names as the frames."),
+    out: Path = typer.Option(..., "--out", help="Where to write the model (.npz)."),
+    lesion_class: str = typer.Option("4", "--lesion-class", help="Label value(s) of tissue to treat, comma-separated."),
+    tool_class: str = typer.Option("5,6", "--tool-class", help="Label value(s) of instruments and tubes (keep-out), comma-separated."),
+    synthetic: int = typer.Option(200, "--synthetic", help="Domain-randomised synthetic views to add (0: none)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the synthetic views and the training."),
+) -> None:
+    """Train a residue detector on a lab's own annotated frames (and synthetic views)."""
+    from .vision.train import annotated_frames, train_detector
+
+    _require("sklearn", "train", "train-detector")
+
+    def classes(text: str, opt: str) -> list[int]:
+        try:
+            vals = [int(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise InputError(f"{opt} must be label values separated by commas (e.g. 5,6), got {text!r}") from None
+        if not vals:
+            raise InputError(f"{opt} needs at least one label value")
+        return vals
+
+    if synthetic < 0:
+        raise InputError(f"--synthetic must be 0 or more, got {synthetic}")
+    from .io import check_writable
+
+    check_writable(out.parent if str(out.parent) else Path("."))
+    frames = list(annotated_frames(images, masks, classes(lesion_class, "--lesion-class"),
+                                   classes(tool_class, "--tool-class")))
+    model = train_detector(frames, synthetic=synthetic, seed=seed)
+    model.info.update({"name": out.stem, "command": " ".join(_COMMAND)})
+    model.save(out)
+    print(f"{len(frames)} annotated frames and {synthetic} synthetic views -> {out} "
+          f"({model.info['samples']} pixels, validation accuracy {model.info['validation_score']:.3f})")
+
+
+@app.command("config")
+def config_cmd(
+    dump: bool = typer.Option(False, "--dump", help="Print every setting's default (or the --config file's value), unit and reason."),
+) -> None:
+    """Show the configuration: 'lasersteer config --dump > lasersteer.toml' starts a file to edit."""
+    from .config import dump_settings
+
+    if not dump:
+        raise InputError("nothing to do: use 'lasersteer config --dump'")
+    print(dump_settings(_settings()))
 
 
 @app.command("check-plan")
@@ -148,6 +234,12 @@ def _require(module: str, extra: str, what: str) -> None:
 
     if importlib.util.find_spec(module) is None:
         raise NotAvailableError(f"{what} needs the '{extra}' extra: pip install 'lasersteer[{extra}]'")
+
+
+def _require_sim() -> None:
+    """The simulated Panda and the figures need the sim extra."""
+    _require("roboticstoolbox", "sim", "the simulator (the Panda's kinematics)")
+    _require("matplotlib", "sim", "the simulator's figures")
 
 
 def _run_with_progress(config, label: str, keep_frames: bool = False):
@@ -204,15 +296,24 @@ def _sim_config(seed, regions, controller, jacobian, regions_from, curvature: fl
         raise InputError(f"--regions must be between 1 and 12, got {regions}")
     if not 0.0 <= curvature <= 0.02:
         raise InputError(f"--surface-curvature must be in [0, 0.02] 1/mm (0: a plane), got {curvature}")
+    st = _settings()
+    import dataclasses
+
+    control = dataclasses.replace(st.control, controller=controller)
     return SimConfig(seed=seed, n_regions=regions, controller=controller, jacobian=jacobian,
                      regions_from=regions_from, plant=PlantConfig(surface_curvature_per_mm=curvature),
-                     faults=tuple(default_fault(f) for f in faults), no_fire=no_fire)
+                     faults=tuple(default_fault(f) for f in faults), no_fire=no_fire, control=control, gate=st.gate,
+                     monitor=st.monitor, detector=st.detector, spot_diameter_px=st.planner.spot_diameter_px,
+                     overlap=st.planner.overlap, edge_offset_px=st.planner.edge_offset_px)
 
 
 def _finish_run(result, out: Path, video: bool, title: str) -> None:
     from .io import write_run
 
+    from .config import settings_dict
+
     result.metrics["command"] = " ".join(_COMMAND) or None
+    result.metrics["settings"] = settings_dict(_settings())
     paths = write_run(result, out, video=video)
     con = _console()
     con.print(_metrics_table([result.metrics], title))
@@ -259,6 +360,7 @@ def simulate(
 
     config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature, fault, no_fire)
     check_writable(out)
+    _require_sim()
     if video:
         _require("imageio_ffmpeg", "video", "--video")
     result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video)
@@ -299,6 +401,7 @@ def bench(
         from .io import check_writable
 
         check_writable(out)
+    _require_sim()
     results: dict[tuple[str, str], list[dict]] = {m: [] for m in BENCH_MODES}
     with Progress(console=_console(stderr=True), transient=True, disable=log.level >= logging.ERROR) as bar:
         task = bar.add_task("scenarios", total=len(configs))
@@ -367,6 +470,7 @@ def demo(
 
     config = _sim_config(seed, regions, "follow", "model", "detection")
     check_writable(out)
+    _require_sim()
     if video:
         _require("imageio_ffmpeg", "video", "--video")
     result = _run_with_progress(config, "simulated procedure", keep_frames=video)

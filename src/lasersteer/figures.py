@@ -20,7 +20,7 @@ import numpy as np
 from .geometry import distance_to_path, resample_polyline
 from .planning.plan import Plan
 
-__all__ = ["RunArrays", "trajectory_arrays", "draw_plan", "draw_run", "label_picture", "error_figure",
+__all__ = ["RunArrays", "trajectory_arrays", "draw_plan", "draw_run", "label_picture", "error_figure", "review_picture",
            "dose_figure", "video_frame", "write_video", "run_title", "MAGENTA"]
 
 MAGENTA = (255, 0, 255)  # BGR
@@ -594,3 +594,34 @@ def write_video(path: str, plan: Plan, frames, rows: list[dict], fps: float = 25
             writer.append_data(video_frame(plan, frame, trail[:k + 1], row, layer)[:, :, ::-1])
     finally:
         writer.close()
+
+
+def review_picture(image: np.ndarray, detection, plan: Plan | None = None, scale: float = 2.0) -> np.ndarray:
+    """For the surgeon: every candidate with its score, kept (green) or dropped (red) and why; the
+    instruments and tube (blue, keep-out); the planned regions (yellow). ``detection`` is a
+    :class:`lasersteer.vision.Detection`."""
+    h, w = image.shape[:2]
+    cv = _Canvas(image, (w, h), scale)
+    if detection.instruments is not None and detection.instruments.any():
+        cnts, _ = cv2.findContours(detection.instruments.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        for c in cnts:
+            cv.fill(c.reshape(-1, 2), (230, 120, 40), 0.35)
+            cv.poly(c.reshape(-1, 2), (230, 120, 40), 1, closed=True)
+    if plan is not None:
+        for r in plan.regions:
+            cv.poly(r.contour, YELLOW, 1, closed=True)
+    occupied: list = []
+    for c in sorted(detection.candidates, key=lambda c: -c.area_px):
+        color = (60, 220, 60) if c.kept else (60, 60, 240)
+        rad = max(2.0, np.sqrt(c.area_px / np.pi))
+        cv.disc(c.centroid, rad, color, filled=False)
+        label = f"{c.score:.2f}" + ("" if c.kept else f" {c.reason}")
+        _place_label(cv, label, c.centroid, np.array([0.0, -1.0]), color, occupied, 0.45)
+    kept = sum(c.kept for c in detection.candidates)
+    title = (f"{detection.method} detector: {kept} kept of {len(detection.candidates)} candidates"
+             + (f"; instruments and tube (blue) are keep-out" if detection.instruments.any() else ""))
+    _text(cv.img, title, (12, 24), 0.55, WHITE, box=True)
+    _legend(cv.img, [("mark", "kept (score)", (60, 220, 60)), ("mark", "dropped (score, why)", (60, 60, 240)),
+                     ("fill", "instrument / tube: keep-out", (230, 120, 40)), ("outline", "planned region", YELLOW)],
+            "tr")
+    return cv.img

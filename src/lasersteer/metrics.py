@@ -183,7 +183,7 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
     region = truth > 0
     n_region = max(int(region.sum()), 1)
     h, w = truth.shape
-    from .planning.regions import rasterise_region
+    from .regions import rasterise_region
 
     planned = np.zeros((h, w), bool)
     for reg in plan.regions:

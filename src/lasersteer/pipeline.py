@@ -12,36 +12,51 @@ import logging
 import numpy as np
 
 from .errors import MaskError, PlanningError
-from .planning.patterns import DEFAULT_OVERLAP
 from .planning.plan import Plan, apply_small_region_policy, plan_from_regions
-from .planning.regions import regions_from_labels
+from .regions import regions_from_labels
 
-__all__ = ["plan_scan", "check_plan"]
+__all__ = ["plan_scan", "plan_with_detection", "check_plan"]
 
 log = logging.getLogger("lasersteer")
+
+#: Plans for a closed loop: passes overlap by a quarter of the spot, and the outer pass runs a
+#: quarter pixel closer to the edge than d/2 (chosen on held-out seeds 200-209).
+CLOSED_LOOP_OVERLAP = 0.25
+CLINICAL_MARGIN_PX = 0.25
 
 
 def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
               spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
-              order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0,
-              no_fire: np.ndarray | None = None, small_regions: str = "error") -> Plan:
+              order: str = "auto", overlap: float = CLOSED_LOOP_OVERLAP, edge_offset_px: float = CLINICAL_MARGIN_PX,
+              no_fire: np.ndarray | None = None, small_regions: str = "error", detector=None,
+              min_confidence: float | None = None, detector_config=None) -> Plan:
     """Plan a laser scan of every region (paper §II-B and §II-C).
 
     Args:
         image: the endoscope frame (H, W, 3) uint8 BGR; needed unless both
             ``labels`` and ``start`` are given.
         labels: (H, W) label image; every connected component of a non-zero value
-            is a region. None: detect the regions in ``image``.
+            is a region. None: detect the regions in ``image`` (the learned detector by default).
         start: laser spot position (x, y) in pixels. None: detect the spot in ``image``.
             A start outside the image is an error; one in the black border outside the
             endoscope's lit view is warned about (``logging``, logger ``lasersteer``).
-        spot_diameter_px, mm_per_px, pattern, order, overlap, edge_offset_px: see
+        spot_diameter_px, mm_per_px, pattern, order: see
             :func:`lasersteer.planning.plan.plan_from_regions`.
+        overlap: share of d by which neighbouring passes overlap; the default leaves room for a
+            closed loop's tracking error (an open-loop plan needs less).
+        edge_offset_px: the clinical margin: how far (px) the spot's rim may reach beyond a
+            region's edge, 0 <= m < d/2 (the outer pass runs d/2 - m inside the outline). The
+            default was chosen on held-out seeds 200-209 (benchmarks/RESULTS.md).
         no_fire: (H, W) mask of tissue the surgical laser must never touch (non-zero = no fire).
-            It is grown by d/2 into the keep-out zone, which is cut out of the regions.
+            It is grown by d/2 into the keep-out zone, which is cut out of the regions. The
+            detector's instruments and tube join it.
         small_regions: what to do with a region whose area is under the spot's (pi d^2 / 4):
             'error' (default: it cannot be lased without burning healthy tissue around it),
             'skip' (leave it out) or 'treat' (one shot at its centroid).
+        detector: a detector model (:class:`lasersteer.vision.learned.PixelModel`) or its file;
+            None: the shipped one. ``detector_config``: :class:`lasersteer.vision.DetectorConfig`
+            (its ``method`` 'classic' selects the hand-set rules).
+        min_confidence: keep detected residues scoring at least this (default: the config's).
 
     Raises:
         MaskError: labels empty, all foreground, of another size than the image, or a region
@@ -49,19 +64,46 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
         PlanningError: no region detected (or left outside the no-fire zone), no laser spot,
             or a start outside the image.
     """
-    from .io import as_color_image
+    return plan_with_detection(image, labels=labels, start=start, spot_diameter_px=spot_diameter_px,
+                               mm_per_px=mm_per_px, pattern=pattern, order=order, overlap=overlap,
+                               edge_offset_px=edge_offset_px, no_fire=no_fire, small_regions=small_regions,
+                               detector=detector, min_confidence=min_confidence,
+                               detector_config=detector_config)[0]
 
+
+def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
+                        spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
+                        order: str = "auto", overlap: float = CLOSED_LOOP_OVERLAP,
+                        edge_offset_px: float = CLINICAL_MARGIN_PX,
+                        no_fire: np.ndarray | None = None, small_regions: str = "error", detector=None,
+                        min_confidence: float | None = None, detector_config=None):
+    """:func:`plan_scan`, and the :class:`lasersteer.vision.Detection` it planned from (None with labels)."""
+    from .io import as_color_image
+    from .vision.detect import DetectorConfig
+
+    cfg = detector_config or DetectorConfig()
+    detection = None
     if image is not None:
         image = as_color_image(image)
     elif labels is None or start is None:
         raise PlanningError("without labels= and start= the image is needed to detect regions and the spot")
+    forbidden = None if no_fire is None else np.asarray(no_fire) > 0
+    shape = (image if image is not None else np.asarray(labels)).shape[:2]
+    if forbidden is not None and (forbidden.ndim != 2 or forbidden.shape != shape):
+        raise MaskError(f"no-fire mask has shape {forbidden.shape} but the image is {shape[1]}x{shape[0]}; "
+                        "give a mask of the image's size")
     if labels is None:
-        from .vision.detect import detect_regions
+        from .vision.residues import detect
 
-        regions = detect_regions(image)
+        detection = detect(image, cfg, detector, min_confidence=min_confidence)
+        regions = detection.regions
         if not regions:
-            raise PlanningError("no residual region detected in the image; pass labels= (--labels) to give them")
+            raise PlanningError("no residual region detected in the image; pass labels= (--labels) to give them, "
+                                "or lower min_confidence (--min-confidence)")
         h, w = image.shape[:2]
+        if detection.instruments.any():
+            # Instruments and the tube are keep-out, like a no-fire mask.
+            forbidden = detection.instruments if forbidden is None else (forbidden | detection.instruments)
     else:
         labels = np.asarray(labels)
         if image is not None and labels.shape[:2] != image.shape[:2]:
@@ -70,17 +112,24 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
         regions = regions_from_labels(labels)
         h, w = labels.shape[:2]
     keep_geom = None
-    if no_fire is not None:
-        from .planning.regions import regions_to_labels
+    if forbidden is not None and forbidden.any():
         from .planning.zones import keep_out_mask, mask_geometry
+        from .regions import regions_to_labels
 
-        keep = keep_out_mask(no_fire, spot_diameter_px, (h, w))
+        keep = keep_out_mask(forbidden, spot_diameter_px, (h, w))
         cut = regions_to_labels(regions, (h, w))
+        scores = {r.id: r.score for r in regions}
         cut[keep] = 0
         keep_geom = mask_geometry(keep)
         if not cut.any():
             raise PlanningError("every region lies inside the no-fire zone (grown by d/2); nothing may be treated")
-        regions = regions_from_labels(cut)
+        pieces = regions_from_labels(cut)
+        # A region cut in pieces keeps its detector score.
+        import dataclasses
+
+        regions = [dataclasses.replace(p, score=scores.get(int(np.bincount(
+            cut[np.round(p.contour[:, 1]).astype(int), np.round(p.contour[:, 0]).astype(int)]).argmax())))
+            for p in pieces]
     regions = apply_small_region_policy(regions, spot_diameter_px, small_regions)
     if start is None:
         from .vision.detect import detect_spot
@@ -99,7 +148,7 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
         if not lit_view_mask(image)[min(max(y, 0), h - 1), min(max(x, 0), w - 1)]:
             log.warning("start (%.1f, %.1f) lies in the black border outside the endoscope's lit view; "
                         "the spot cannot be seen there", plan.start[0], plan.start[1])
-    return plan
+    return plan, detection
 
 
 def check_plan(plan: Plan, image: np.ndarray | None = None) -> list[str]:

@@ -39,7 +39,7 @@ from shapely.geometry import LineString, Point
 
 from ..errors import PlanningError
 from ..geometry import polyline_length, resample_polyline
-from .regions import Region
+from ..regions import Region
 
 __all__ = ["Piece", "PATTERNS", "scan_region", "gate_path", "DEFAULT_OVERLAP"]
 

@@ -22,7 +22,7 @@ from ..errors import MaskError, OrderingError, PlanFormatError, PlanningError
 from ..geometry import polyline_length
 from .ordering import OrderResult, sequence_to_tour, solve_order
 from .patterns import DEFAULT_OVERLAP, PATTERNS, scan_region
-from .regions import Region, region_from_contour, regions_from_labels
+from ..regions import Region, region_from_contour, regions_from_labels
 
 __all__ = ["Segment", "Plan", "plan_from_regions", "apply_small_region_policy", "SMALL_REGION_POLICIES",
            "SCHEMA"]
@@ -130,6 +130,7 @@ class Plan:
                 "length_px": _r(r.length_px),
                 "width_px": _r(r.width_px),
                 "area_px": _r(r.area_px),
+                "score": None if r.score is None else round(float(r.score), 4),
                 "contour": _pts(r.contour),
                 "holes": [_pts(h) for h in r.holes],
             })
@@ -336,10 +337,15 @@ def _region_from_dict(rd: Any, where: str, bounds: _Bounds) -> Region:
         p = bounds.check(_arr(_need(rd, key, where), f"{where}.{key}"), f"{where}.{key}")[0]
         if min(np.hypot(*(pts - p).T)) > 0.05:
             raise PlanFormatError(f"plan field {where}.{key} ({p[0]:g}, {p[1]:g}) is not one of the region's nodes")
+    score = rd.get("score")
+    if score is not None:
+        score = _num(score, f"{where}.score")
+        if not 0.0 <= score <= 1.0:
+            raise PlanFormatError(f"plan field {where}.score must be a confidence in [0, 1], got {score:g}")
     # The file's geometry is authoritative (another tool may have written it): its centroid,
     # axis and extents are used as they are, once checked.
     return dataclasses.replace(reg, nodes=pts, centroid=centroid.astype(float), axes=np.vstack([u, [-u[1], u[0]]]),
-                               length_px=length, width_px=width)
+                               length_px=length, width_px=width, score=score)
 
 
 def _plan_from_dict(data: Any) -> Plan:

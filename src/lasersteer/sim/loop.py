@@ -20,7 +20,10 @@ from typing import Callable
 import numpy as np
 
 from .._version import __version__
+from ..control.gate import GateConfig
+from ..control.monitor import MonitorConfig
 from ..control.steering import ControlConfig, LaserSteering
+from ..vision.detect import DetectorConfig
 from ..metrics import DoseStats, score_run
 from ..pipeline import plan_scan
 from ..planning.plan import Plan
@@ -54,6 +57,7 @@ class SimConfig:
         Panda + tool of ``plant``. ``plant`` always sets the camera (size, scale, frame rate).
     laser_power_w, spot_profile: the surgical laser, for the dose map ('top-hat': a multimode
         fibre's flat output, or 'gaussian'; the spot's diameter is ``spot_diameter_px``).
+    gate, monitor, detector: the steering's laser gate, fault monitor and detector settings.
     """
 
     seed: int = 0
@@ -78,6 +82,9 @@ class SimConfig:
     drive: DriveConfig | None = None
     laser_power_w: float = 1.0
     spot_profile: str = "top-hat"
+    gate: GateConfig = field(default_factory=GateConfig)
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,7 +139,7 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
     plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None,
                      spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px, pattern=pattern,
                      overlap=config.overlap, edge_offset_px=config.edge_offset_px, no_fire=no_fire,
-                     small_regions="treat")  # slivers a no-fire zone cuts off are treated too
+                     small_regions="treat", detector_config=config.detector)  # slivers a no-fire zone cuts off too
     control = config.control
     jac = None
     if config.jacobian == "model":
@@ -146,7 +153,8 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
             backlash, stiction = drive.calibration()
             control = replace(control, backlash=backlash, stiction=stiction)
     steer = LaserSteering(plan, dt=dt, n_actuators=drive.n_actuators, jacobian=jac, controller=config.controller,
-                          weights=drive.weights, config=control, tracking=config.tracking, max_rate=drive.max_rate)
+                          weights=drive.weights, config=control, gate=config.gate, monitor=config.monitor,
+                          detector=config.detector, tracking=config.tracking, max_rate=drive.max_rate)
     inject = FaultInjector(config.faults, drive, np.random.default_rng(config.seed + 104729))
     rows: list[dict] = []
     frames = [] if keep_frames else None

@@ -1,7 +1,8 @@
-"""Vision: detection of residues and of the laser spot, and their tracking (paper §II-A)."""
+"""Vision: residue detection (learned, or the classic rules), the laser spot, and tracking (paper §II-A)."""
 
-from .detect import DetectorConfig, SpotMeasurement, detect_regions, detect_spot, find_spot, glint_mask, region_mask
+from .detect import DetectorConfig, SpotMeasurement, detect_spot, find_spot, glint_mask, region_mask
+from .residues import METHODS, Candidate, Detection, detect, detect_regions
 from .track import TrackedRegion, Tracker, TrackState
 
-__all__ = ["DetectorConfig", "SpotMeasurement", "detect_regions", "detect_spot", "find_spot", "glint_mask",
-           "region_mask", "TrackedRegion", "Tracker", "TrackState"]
+__all__ = ["DetectorConfig", "SpotMeasurement", "detect_regions", "detect", "Detection", "Candidate", "METHODS",
+           "detect_spot", "find_spot", "glint_mask", "region_mask", "TrackedRegion", "Tracker", "TrackState"]

@@ -1,7 +1,10 @@
-"""Detection of residual cholesteatoma and of the laser spot in one endoscope frame (paper §II-A).
+"""The classic residue rules and the laser spot's detection in one endoscope frame (paper §II-A).
 
-Regions
--------
+The learned detector (:mod:`.residues`, the default) replaced these rules for residues;
+they stay as ``method="classic"``, measured beside it in ``benchmarks/bench_vision.py``.
+
+Regions (classic)
+-----------------
 Residues are whiter than the mucosa around them: their green and blue are
 closer to their red. The detector works on the whiteness ``w = (g + b) / 2r``,
 which does not depend on the light falling on the tissue, smoothed over a few
@@ -44,15 +47,31 @@ import cv2
 import numpy as np
 
 from ..errors import ImageError
-from ..planning.regions import Region, regions_from_labels
 
-__all__ = ["DetectorConfig", "SpotMeasurement", "detect_regions", "region_mask", "glint_mask",
-           "detect_spot", "find_spot"]
+__all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot"]
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """Parameters of :func:`detect_regions` and :func:`find_spot` (pixels, intensities in [0, 1])."""
+    """Parameters of residue detection (:func:`lasersteer.vision.detect_regions`) and :func:`find_spot`
+    (pixels, intensities in [0, 1]).
+
+    method: 'learned' (the per-pixel classifier, default) or 'classic' (the rules below).
+    residue_threshold, instrument_threshold: a pixel is residue (instrument) when the model's
+        probability for it is at least this.
+    min_confidence: a candidate residue is kept when its score (mean residue probability) is at
+        least this (``plan --min-confidence``).
+    min_instrument_area_px, instrument_grow_px: instruments smaller than this are noise; the rest
+        are grown by this much into the keep-out zone.
+    The other fields are the classic rules' (see the module docstring) and the spot's.
+    """
+
+    method: str = "learned"
+    residue_threshold: float = 0.5
+    min_confidence: float = 0.6
+    instrument_threshold: float = 0.5
+    min_instrument_area_px: float = 400.0
+    instrument_grow_px: int = 3
 
     smooth_sigma_px: float = 3.0
     # Whiteness above the tissue median that seeds a residue. 0.12 missed the pinkest residues
@@ -191,9 +210,12 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
 def _shape_ok(mask: np.ndarray, lab: np.ndarray, n: int, area: np.ndarray, config: DetectorConfig) -> np.ndarray:
     """Per component of ``lab`` (n labels, areas in px): thick enough and not long and narrow."""
     # Slivers (a bright fold rim against shadow, a glint's halo) are thin; residues are not.
+    from scipy import ndimage
+
     depth = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
     thickness = np.zeros(n)
-    np.maximum.at(thickness, lab.ravel(), depth.ravel())
+    if n > 1:
+        thickness[1:] = ndimage.maximum(depth, lab, np.arange(1, n))
     # Cords (a nerve, a bony ridge) and a fold's lit rim against a dark recess are whitish too,
     # but long and narrow: their area is many times the largest disc inside them. A residue's
     # is not (at most 5.3 over 184 synthetic residues of elongation up to 2.5).
@@ -267,14 +289,6 @@ def _refine(cand: np.ndarray, whiteness: np.ndarray, usable: np.ndarray, seeds: 
         runaway = ref.sum() > 2 * own.sum() or ref[0].any() or ref[-1].any() or ref[:, 0].any() or ref[:, -1].any()
         out[y0:y1, x0:x1] |= (own if runaway else ref).astype(np.uint8)
     return out
-
-
-def detect_regions(image: np.ndarray, config: DetectorConfig = DetectorConfig()) -> list[Region]:
-    """Residues in ``image`` as planner regions (ids 1..n in reading order); [] when there is none."""
-    mask = region_mask(image, config)
-    if not mask.any():
-        return []
-    return regions_from_labels(mask.astype(np.uint8))
 
 
 @dataclass(frozen=True)

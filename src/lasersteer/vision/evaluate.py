@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..planning.regions import Region, rasterise_region, regions_to_labels
+from ..regions import Region, rasterise_region, regions_to_labels
 
 __all__ = ["RegionMatch", "match_regions", "regions_to_labels"]
 

@@ -27,8 +27,9 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
-from ..planning.regions import Region
-from .detect import DetectorConfig, detect_regions, find_spot
+from ..regions import Region
+from .detect import DetectorConfig, find_spot
+from .residues import detect_regions
 
 __all__ = ["TrackedRegion", "TrackState", "Tracker", "check_frame"]
 

@@ -24,7 +24,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString
 
-from ..errors import MaskError
+from .errors import MaskError
 
 __all__ = ["Region", "regions_from_labels", "region_from_contour", "rasterise_region", "regions_to_labels"]
 
@@ -44,6 +44,7 @@ class Region:
         nodes: (2, 2) array: row 0 is node 2k-1, row 1 node 2k.
         length_px: l_i, extent of the contour along the first principal axis.
         width_px: h_i, extent of the contour along the second principal axis.
+        score: the detector's confidence (0-1), or None for a region given by a label mask.
     """
 
     id: int
@@ -57,6 +58,8 @@ class Region:
     length_px: float
     width_px: float
     _polygon: object = field(default=None, repr=False)
+    #: The detector's confidence that this is a residue, 0-1 (None: given, not detected).
+    score: float | None = None
 
     @property
     def axis(self) -> np.ndarray:

@@ -1,0 +1,53 @@
+"""Reproduce the shipped residue detector from scratch (the ``train`` extra).
+
+    python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 240] [--seed 0]
+        [--out src/lasersteer/vision/models/detector.npz]
+
+Training material, split by sequence (never by frame: neighbouring frames are near copies):
+the vocal-fold frames of patient1/seq1 (class 4 residue-like lesion, classes 5 and 6
+instruments and the tube), and ``--synthetic`` domain-randomised views
+(:data:`lasersteer.sim.randomize.TRAIN_RANGES`). Validation (benchmarks/bench_vision.py):
+patient1/seq2 and patient2 (never trained on), and synthetic views drawn from
+:data:`HELD_OUT_RANGES` (never seen in training).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from lasersteer.vision.learned import DEFAULT_MODEL_PATH  # noqa: E402
+from lasersteer.vision.train import annotated_frames, train_detector  # noqa: E402
+
+TRAIN_SEQUENCES = ("patient1/seq1",)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--vocalfolds", type=Path, default=ROOT.parent / "shared" / "data" / "vocalfolds")
+    ap.add_argument("--synthetic", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--per-class", type=int, default=1000)
+    ap.add_argument("--out", type=Path, default=DEFAULT_MODEL_PATH)
+    a = ap.parse_args()
+    t0 = time.perf_counter()
+    real = []
+    for seq in TRAIN_SEQUENCES:
+        real += list(annotated_frames(a.vocalfolds / "img" / seq, a.vocalfolds / "annot" / seq))
+    print(f"{len(real)} real frames ({', '.join(TRAIN_SEQUENCES)}), {a.synthetic} synthetic views")
+    model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24))
+    model.info.update({"name": "lasersteer default", "train_sequences": list(TRAIN_SEQUENCES),
+                       "train_s": round(time.perf_counter() - t0, 1)})
+    model.save(a.out)
+    print(f"wrote {a.out} ({a.out.stat().st_size / 1024:.0f} KB) in {time.perf_counter() - t0:.0f} s; "
+          f"{model.info['samples']} samples, {model.info['iterations']} iterations, "
+          f"validation accuracy {model.info['validation_score']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""The learned detector: a per-pixel classifier of residue, instrument/tube and tissue.
+
+A small multilayer perceptron on :mod:`.features` (colour and texture relative to
+the frame and to the surroundings, at several scales) gives every pixel three
+probabilities: tissue, residue, instrument or tube. Inference is a few matrix
+products in NumPy: no training library is needed to use a model. The model file
+is a NumPy ``.npz`` archive (weights, the features' normalisation, and a JSON
+record of what it was trained on). The shipped model lives beside this module
+(``models/detector.npz``) and is reproduced from scratch by
+``benchmarks/train_detector.py``; a lab trains its own with
+``lasersteer train-detector`` (:mod:`.train`, the ``train`` extra).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from .features import FEATURE_NAMES, WORK_SCALE, pixel_features
+
+__all__ = ["PixelModel", "load_model", "default_model", "DEFAULT_MODEL_PATH", "CLASSES"]
+
+#: The classes a model tells apart, in output order.
+CLASSES = ("tissue", "residue", "instrument")
+
+DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "detector.npz"
+
+
+@dataclass(frozen=True, eq=False)
+class PixelModel:
+    """Weights of the per-pixel classifier and how its inputs are normalised.
+
+    mean, scale: (F,) feature normalisation; layers: [(W (in, out), b (out,)), ...], ReLU between
+    layers, softmax at the end; info: what it was trained on (JSON-able).
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
+    info: dict = field(default_factory=dict)
+    #: The second stage, on whole candidates: (mean, scale, weights, bias) of a logistic model on
+    #: :func:`lasersteer.vision.residues.candidate_features`; None: a candidate's score is its mean
+    #: residue probability.
+    candidate: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+
+    def candidate_scores(self, feats: np.ndarray) -> np.ndarray | None:
+        """Second-stage confidence (0-1) of each candidate's feature row, or None without a second stage."""
+        if self.candidate is None or len(feats) == 0:
+            return None
+        m, sc, w, b = self.candidate
+        z = ((np.asarray(feats, float) - m) / sc) @ w + b
+        return 1.0 / (1.0 + np.exp(-z))
+
+    def probabilities(self, image: np.ndarray, full_size: bool = True) -> np.ndarray:
+        """(H, W, 3) float32 class probabilities for a BGR uint8 frame (at its full size when
+        ``full_size``, else at the working resolution)."""
+        feats = pixel_features(image, WORK_SCALE)
+        h, w, nf = feats.shape
+        if nf != len(self.mean):
+            raise InputError(f"the detector model expects {len(self.mean)} features, the frame gives {nf}; "
+                             "the model was made by another lasersteer version: retrain it")
+        # The normalisation folds into the first layer: one matrix product fewer per pixel.
+        W0, b0 = self.layers[0]
+        W0n = (W0 / self.scale[:, None]).astype(np.float32)
+        b0n = (b0 - (self.mean / self.scale) @ W0).astype(np.float32)
+        x = feats.reshape(-1, nf) @ W0n
+        x += b0n
+        for W, b in self.layers[1:]:
+            np.maximum(x, 0.0, out=x)
+            x = x @ W
+            x += b
+        x -= x.max(axis=1, keepdims=True)
+        np.exp(x, out=x)
+        x /= x.sum(axis=1, keepdims=True)
+        p = x.reshape(h, w, -1)
+        if full_size:
+            H, W = image.shape[:2]
+            p = cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR)
+        return p
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model as ``.npz`` (atomically)."""
+        import io
+
+        from ..io import OutputSet
+
+        arrays = {"mean": self.mean, "scale": self.scale, "n_layers": np.array(len(self.layers)),
+                  "info": np.frombuffer(json.dumps(self.info).encode(), np.uint8)}
+        for i, (W, b) in enumerate(self.layers):
+            arrays[f"W{i}"], arrays[f"b{i}"] = W.astype(np.float32), b.astype(np.float32)
+        if self.candidate is not None:
+            cm, cs, cw, cb = self.candidate
+            arrays.update(cand_mean=cm, cand_scale=cs, cand_w=cw, cand_b=np.array(cb))
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        with OutputSet() as out:
+            out.bytes(path, buf.getvalue())
+        return Path(path)
+
+
+def load_model(path: str | Path) -> PixelModel:
+    """Read a detector model written by :meth:`PixelModel.save` (``lasersteer train-detector``)."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"detector model file not found: {p}; train one with 'lasersteer train-detector'")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            n = int(z["n_layers"])
+            layers = tuple((z[f"W{i}"].astype(np.float32), z[f"b{i}"].astype(np.float32)) for i in range(n))
+            info = json.loads(bytes(z["info"]).decode())
+            cand = None
+            if "cand_w" in z:
+                cand = (z["cand_mean"].astype(float), z["cand_scale"].astype(float), z["cand_w"].astype(float),
+                        float(z["cand_b"]))
+            model = PixelModel(z["mean"].astype(np.float32), z["scale"].astype(np.float32), layers, info, cand)
+    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+        raise InputError(f"{p} is not a lasersteer detector model ({exc}); train one with "
+                         "'lasersteer train-detector'") from exc
+    if len(model.mean) != len(FEATURE_NAMES) or model.layers[-1][0].shape[1] != len(CLASSES):
+        raise InputError(f"{p} was made for other features or classes; retrain it with this lasersteer")
+    return model
+
+
+@lru_cache(maxsize=1)
+def default_model() -> PixelModel:
+    """The shipped model (trained by benchmarks/train_detector.py)."""
+    return load_model(DEFAULT_MODEL_PATH)

@@ -1,0 +1,243 @@
+"""Residue detection, learned by default, with confidences, instruments and the reasons for every verdict.
+
+``detect(image)`` runs the learned per-pixel classifier (:mod:`.learned`), or the
+hand-set classic rules (:mod:`.detect`, ``method="classic"``), and returns a
+:class:`Detection`: the residues kept as planner regions (each with a score, the
+mean residue probability over it), every candidate with its score and why it
+was kept or dropped (too small, too thin or too long, mostly glint, on an
+instrument, under the confidence threshold), and the instruments and the tube
+(the model's third class), which the planner turns into keep-out zones: the
+laser never plans on an instrument and transits go round it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..regions import Region, regions_from_labels
+from .detect import DetectorConfig, _shape_ok, region_mask
+
+__all__ = ["Candidate", "Detection", "detect", "detect_regions", "METHODS", "candidate_features",
+           "CANDIDATE_FEATURES"]
+
+#: What the second stage sees of a whole candidate (see :func:`candidate_features`).
+CANDIDATE_FEATURES = ("mean residue probability", "low residue probability (25 %)", "log area", "solidity",
+                      "elongation", "thickness / sqrt(area)", "whiteness contrast to ring", "brightness to ring",
+                      "texture inside", "residue probability at the edge", "glint share", "instrument probability",
+                      "edge sharpness")
+
+METHODS = ("learned", "classic")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One candidate region: where (x, y px), how big (px), its score (0-1), kept or not, and why."""
+
+    centroid: tuple[float, float]
+    area_px: float
+    score: float
+    kept: bool
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """What the detector saw in one frame.
+
+    regions: the residues kept (ids 1..n in reading order, each with ``score``);
+    candidates: every candidate, kept or dropped, with the reason; instruments: (H, W) bool mask of
+    instruments and the tube (empty for the classic method); residue_probability: (H, W) float32
+    (None for the classic method); method: 'learned' | 'classic'.
+    """
+
+    regions: list[Region]
+    candidates: list[Candidate]
+    instruments: np.ndarray
+    residue_probability: np.ndarray | None = None
+    method: str = "learned"
+    info: dict = field(default_factory=dict)
+
+
+def _glints(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
+    b, g, r = cv2.split(image)
+    return cv2.min(cv2.min(b, g), r) >= int(round(255 * config.glint_min_channel))
+
+
+def _components(mask: np.ndarray):
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    return n, lab, stats, cents
+
+
+def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=None,
+           method: str | None = None, min_confidence: float | None = None) -> Detection:
+    """Detect residues (and, learned, instruments) in a BGR uint8 frame; see the module docstring.
+
+    ``model``: a :class:`lasersteer.vision.learned.PixelModel` or a path to one (default: the shipped
+    model); ``method``: 'learned' (default) or 'classic'; ``min_confidence``: drop candidates whose
+    score is under this (default ``config.min_confidence``).
+    """
+    from ..io import as_color_image
+
+    image = as_color_image(image)
+    method = method or config.method
+    if method not in METHODS:
+        from ..errors import InputError
+
+        raise InputError(f"unknown detector method {method!r}; choose one of: {', '.join(METHODS)}")
+    threshold = config.min_confidence if min_confidence is None else float(min_confidence)
+    h, w = image.shape[:2]
+    if method == "classic":
+        mask = region_mask(image, config)
+        regions = regions_from_labels(mask.astype(np.uint8)) if mask.any() else []
+        cands = [Candidate((float(r.centroid[0]), float(r.centroid[1])), r.area_px, 1.0, True, "classic rules")
+                 for r in regions]
+        return Detection([r for r in regions], cands, np.zeros((h, w), bool), None, "classic")
+    from .learned import PixelModel, default_model, load_model
+
+    if model is None:
+        model = default_model()
+    elif not isinstance(model, PixelModel):
+        model = load_model(model)
+    filled, p_res, p_ins, glint, instruments = pixel_stage(image, model, config)
+    n, lab, stats, cents = _components(filled)
+    area = stats[:, cv2.CC_STAT_AREA].astype(float)
+    shape = _shape_ok(filled, lab, n, area, config) if n > 1 else np.zeros(n, bool)
+    score = np.bincount(lab.ravel(), weights=p_res.ravel(), minlength=n) / np.maximum(area, 1.0)
+    feats = candidate_features(image, lab, stats, p_res, p_ins, min_area_px=config.min_area_px)
+    second = model.candidate_scores(feats[1:]) if n > 1 else None
+    if second is not None:
+        big = area[1:] >= config.min_area_px  # the rest are dropped for their size: their mean probability stays
+        score[1:] = np.where(big, second, score[1:])
+    glint_share = np.bincount(lab.ravel(), weights=glint.ravel(), minlength=n) / np.maximum(area, 1)
+    on_tool = np.bincount(lab.ravel(), weights=instruments.ravel(), minlength=n) / np.maximum(area, 1)
+    keep = np.zeros(n, bool)
+    cands = []
+    for i in range(1, n):
+        c = (float(cents[i][0]), float(cents[i][1]))
+        if area[i] < config.min_area_px:
+            reason = f"too small ({area[i]:.0f} px < {config.min_area_px:.0f})"
+        elif glint_share[i] > config.max_glint_share:
+            reason = f"mostly glint ({100 * glint_share[i]:.0f} %)"
+        elif on_tool[i] > 0.3:
+            reason = "on an instrument"
+        elif not shape[i]:
+            reason = "too thin or too long for a residue"
+        elif score[i] < threshold:
+            reason = f"score {score[i]:.2f} under {threshold:.2f}"
+        else:
+            reason = "kept"
+            keep[i] = True
+        if area[i] >= 0.25 * config.min_area_px:
+            cands.append(Candidate(c, float(area[i]), float(score[i]), bool(keep[i]), reason))
+    keep[0] = False
+    mask = keep[lab]
+    regions: list[Region] = []
+    if mask.any():
+        import dataclasses
+
+        regions = regions_from_labels(mask.astype(np.uint8))
+        ids = lab  # map each region back to its component for the score
+        regions = [dataclasses.replace(r, score=float(score[np.bincount(ids[_region_pixels(r, (h, w))]).argmax()]))
+                   for r in regions]
+    return Detection(regions, cands, instruments, p_res, "learned",
+                     {"model": getattr(model, "info", {}).get("name", "custom")})
+
+
+def pixel_stage(image: np.ndarray, model, config: DetectorConfig = DetectorConfig()):
+    """The learned detector's first stage: (candidate mask, residue and instrument probabilities,
+    glints, instruments mask), all (H, W)."""
+    P = model.probabilities(image)
+    p_res, p_ins = P[..., 1], P[..., 2]
+    h, w = image.shape[:2]
+    glint = _glints(image, config)
+    lit = image.max(axis=2) > int(round(255 * config.dark_level * 0.5))
+    residue = (p_res >= config.residue_threshold) & (p_res >= p_ins) & lit
+    # A glint on a residue has no trustworthy colour: where a closing of the residue covers it, it
+    # is residue; a glint alone never is.
+    ell = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+    closed = cv2.morphologyEx(residue.astype(np.uint8), cv2.MORPH_CLOSE, ell) > 0
+    residue = residue | (closed & glint)
+    residue = cv2.morphologyEx(residue.astype(np.uint8), cv2.MORPH_OPEN, cv2.getStructuringElement(
+        cv2.MORPH_ELLIPSE, (3, 3))) > 0
+    contours, _ = cv2.findContours(residue.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros((h, w), np.uint8)
+    cv2.drawContours(filled, contours, -1, 1, -1)
+    return filled, p_res, p_ins, glint, _instruments(p_ins, lit, config)
+
+
+def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_res: np.ndarray,
+                       p_ins: np.ndarray, ring_px: int = 8, min_area_px: float = 20.0) -> np.ndarray:
+    """(n, len(CANDIDATE_FEATURES)) features of every component of ``lab`` (row 0, the background, zeros).
+
+    Whole-candidate evidence that a pixel cannot give: its size and shape (solid and compact, or a
+    streak), and how it stands out from the tissue right around it.
+    """
+    n = len(stats)
+    out = np.zeros((n, len(CANDIDATE_FEATURES)))
+    if n <= 1:
+        return out
+    f = image.astype(np.float32) * (1.0 / 255.0)
+    b, g, r = cv2.split(f)
+    white = (g + b) / (2 * r + 0.05)
+    value = cv2.max(cv2.max(b, g), r)
+    glint = cv2.min(cv2.min(b, g), r) >= 0.85
+    depth = cv2.distanceTransform((lab > 0).astype(np.uint8), cv2.DIST_L2, 3)
+    h, w = lab.shape
+    k = 2 * ring_px + 1
+    for i in range(1, n):
+        x, y, bw, bh, area = stats[i]
+        if area < min_area_px:
+            continue  # dropped for its size whatever its features
+        pad = ring_px + 2
+        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(w, x + bw + pad), min(h, y + bh + pad)
+        own = lab[y0:y1, x0:x1] == i
+        own8 = own.astype(np.uint8)
+        ring = (cv2.dilate(own8, np.ones((k, k), np.uint8)) > 0) & ~own & (lab[y0:y1, x0:x1] == 0)
+        edge = (cv2.dilate(own8, np.ones((3, 3), np.uint8)) > 0) & ~(cv2.erode(own8, np.ones((3, 3), np.uint8)) > 0)
+        pr = p_res[y0:y1, x0:x1][own]
+        wv, vv = white[y0:y1, x0:x1], value[y0:y1, x0:x1]
+        grad = cv2.morphologyEx(cv2.GaussianBlur(vv, (0, 0), 1.0), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
+        cnts, _ = cv2.findContours(own8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        hull = cv2.convexHull(np.vstack(cnts)) if cnts else None
+        hull_area = float(cv2.contourArea(hull)) if hull is not None else float(area)
+        thick = float(depth[y0:y1, x0:x1][own].max())
+        ring_w = float(wv[ring].mean()) if ring.any() else float(np.median(white))
+        ring_v = float(vv[ring].mean()) if ring.any() else float(np.median(value)) + 1e-3
+        out[i] = [float(pr.mean()), float(np.percentile(pr, 25)), float(np.log(area + 1.0)),
+                  float(area) / max(hull_area, 1.0), float(area) / (np.pi * max(thick, 0.5) ** 2),
+                  thick / np.sqrt(max(area, 1.0)), float(wv[own].mean()) - ring_w, float(vv[own].mean()) / ring_v,
+                  float(vv[own].std()) / (float(vv[own].mean()) + 1e-3),
+                  float(p_res[y0:y1, x0:x1][edge].mean()) if edge.any() else 0.0,
+                  float(glint[y0:y1, x0:x1][own].mean()), float(p_ins[y0:y1, x0:x1][own].mean()),
+                  float(grad[edge].mean()) / (ring_v + 1e-3) if edge.any() else 0.0]
+    return out
+
+
+def _region_pixels(region: Region, shape_hw) -> np.ndarray:
+    from ..regions import rasterise_region
+
+    return rasterise_region(region.contour, region.holes, shape_hw) > 0
+
+
+def _instruments(p_ins: np.ndarray, lit: np.ndarray, config: DetectorConfig) -> np.ndarray:
+    """Instruments and the tube: large confident components of the third class, grown a little."""
+    m = ((p_ins >= config.instrument_threshold) & lit).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    n, lab, stats, _ = _components(m)
+    big = stats[:, cv2.CC_STAT_AREA] >= config.min_instrument_area_px
+    big[0] = False
+    m = big[lab].astype(np.uint8)
+    r = int(config.instrument_grow_px)
+    if r > 0 and m.any():
+        m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return m > 0
+
+
+def detect_regions(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=None,
+                   method: str | None = None, min_confidence: float | None = None) -> list[Region]:
+    """Residues in ``image`` as planner regions (ids 1..n in reading order, each with a ``score``);
+    [] when there is none. See :func:`detect`."""
+    return detect(image, config, model, method, min_confidence).regions

@@ -8,6 +8,7 @@ shows the traceback).
 
 from __future__ import annotations
 
+import json
 import logging
 import shlex
 import sys
@@ -242,7 +243,7 @@ def _require_sim() -> None:
     _require("matplotlib", "sim", "the simulator's figures")
 
 
-def _run_with_progress(config, label: str, keep_frames: bool = False):
+def _run_with_progress(config, label: str, keep_frames: bool = False, record: str | None = None):
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .sim.loop import simulate
@@ -251,7 +252,8 @@ def _run_with_progress(config, label: str, keep_frames: bool = False):
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
                   TimeElapsedColumn(), console=_console(stderr=True), transient=True, disable=quiet) as bar:
         task = bar.add_task(label, total=1.0)
-        result = simulate(config, progress=lambda f: bar.update(task, completed=f), keep_frames=keep_frames)
+        result = simulate(config, progress=lambda f: bar.update(task, completed=f), keep_frames=keep_frames,
+                          record=record)
         bar.update(task, completed=1.0)
     return result
 
@@ -354,16 +356,25 @@ def simulate(
     video: bool = typer.Option(False, "--video", help="Also write video.mp4 of the run."),
     fault: list[str] = typer.Option([], "--fault", help=f"Inject a fault scenario (repeatable): {FAULT_HELP}."),
     no_fire: bool = typer.Option(False, "--no-fire", help="Add a no-fire zone (a band across one residue) to the scene."),
+    record: bool = typer.Option(False, "--record", help="Also write run.mcap (frames, commands, laser, spot, path, events; opens in Foxglove)."),
+    interlock: bool = typer.Option(False, "--interlock", help="Fit the simulated 1 kHz wire-tension interlock that cuts the surgical laser on a knock."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
+    import dataclasses
+
     from .io import check_writable
 
     config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature, fault, no_fire)
+    if interlock:
+        config = dataclasses.replace(config, interlock=True)
     check_writable(out)
     _require_sim()
     if video:
         _require("imageio_ffmpeg", "video", "--video")
-    result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video)
+    if record:
+        _require("mcap_ros2", "record", "--record")
+    result = _run_with_progress(config, f"{controller} / {jacobian}", keep_frames=video,
+                                record=str(out / "run.mcap") if record else None)
     _finish_run(result, out, video, f"seed {seed}: {controller} controller, {jacobian} Jacobian")
 
 
@@ -476,6 +487,120 @@ def demo(
     result = _run_with_progress(config, "simulated procedure", keep_frames=video)
     print(f"plan: {len(result.plan.regions)} regions, order S = ({', '.join(map(str, result.plan.order))})")
     _finish_run(result, out, video, "demo: follow controller, model Jacobian, detected regions")
+
+
+@app.command()
+def replay(
+    recording: Path = typer.Argument(..., help="A run.mcap written by 'simulate --record' or 'ros demo'."),
+    out: Path = typer.Option(..., "--out", help="Output folder."),
+    video: bool = typer.Option(False, "--video", help="Also write video.mp4 from the recorded frames."),
+) -> None:
+    """Re-score a recording and redraw its figures (metrics.json, overlay.png, error.png, dose.png)."""
+    from .io import check_writable, write_run
+    from .record import replay as replay_run
+
+    _require("mcap_ros2", "record", "replay")
+    _require("matplotlib", "sim", "the figures")
+    check_writable(out)
+    result = replay_run(recording)
+    result.metrics["command"] = " ".join(_COMMAND) or None
+    if result.first_frame is None:
+        raise InputError(f"{recording} holds no camera frame to draw the figures on")
+    paths = write_run(result, out, video=video)
+    con = _console()
+    con.print(_metrics_table([result.metrics], f"replay of {recording}"))
+    for p in paths.values():
+        con.print(f"  wrote {p}")
+
+
+ros_app = typer.Typer(add_completion=False, no_args_is_help=True,
+                      help="ROS 2 nodes (the ros extra): the steering node, the simulator node, both at once.")
+app.add_typer(ros_app, name="ros")
+
+
+def _ros_sim_config(seed: int, regions: int, drive: str, interlock: bool = False):
+    import dataclasses
+
+    from .sim.family import sample_drive
+
+    cfg = _sim_config(seed, regions, "follow", "estimated", "detection")
+    if drive == "panda":
+        cfg = dataclasses.replace(cfg, arm_hold_gain=0.0)  # no joint states over the topics: no hold task
+    elif drive.startswith("family:"):
+        try:
+            cfg = dataclasses.replace(cfg, drive=sample_drive(int(drive.split(":", 1)[1])))
+        except ValueError:
+            raise InputError(f"--drive must be 'panda' or 'family:SEED', got {drive!r}") from None
+    else:
+        raise InputError(f"--drive must be 'panda' or 'family:SEED', got {drive!r}")
+    return dataclasses.replace(cfg, interlock=interlock)
+
+
+@ros_app.command("steer")
+def ros_steer(
+    plan_file: Optional[Path] = typer.Option(None, "--plan", help="A plan JSON; default: detect and plan from the first frame."),
+    params: Optional[Path] = typer.Option(None, "--params", help="Node parameters (YAML, TOML or JSON); ROS parameters (--ros-args) override them."),
+    ros_args: list[str] = typer.Argument(None, help="--ros-args ... passed to rclpy (after --)."),
+) -> None:
+    """The steering node: frames in, actuator velocities and the laser out, every frame."""
+    from .ros import require_ros
+
+    require_ros()
+    from .ros.steer_node import load_params, main as steer_main
+
+    p = json.loads(params.read_text()) if params is not None and params.suffix == ".json" else load_params(params)
+    if plan_file is not None:
+        from .planning.plan import Plan
+
+        Plan.load(plan_file)  # a bad plan is a one-line error now, not a node that stays safe forever
+        p["plan"] = str(plan_file)
+    steer_main(p, ["lasersteer", *(ros_args or [])])
+
+
+@ros_app.command("sim")
+def ros_sim(
+    out: Path = typer.Option(..., "--out", help="Output folder (metrics.json, figures, run.mcap)."),
+    seed: int = typer.Option(0, "--seed", help="Scene and noise seed."),
+    regions: int = typer.Option(3, "--regions", help="Number of residues in the scene."),
+    drive: str = typer.Option("panda", "--drive", help="panda | family:SEED (a drive of the plant family)."),
+    time_scale: float = typer.Option(1.0, "--time-scale", help="Run this many times faster than real time."),
+    free_running: bool = typer.Option(False, "--free-running", help="Do not wait for each frame's answer (as a real camera)."),
+    no_record: bool = typer.Option(False, "--no-record", help="Do not write run.mcap."),
+) -> None:
+    """The simulator node: frames out at 25 Hz, velocities and the laser in; scores the procedure."""
+    from .io import check_writable
+    from .ros import require_ros
+
+    require_ros()
+    from .ros.sim_node import main as sim_main
+
+    check_writable(out)
+    cfg = _ros_sim_config(seed, regions, drive)
+    rc = sim_main(cfg, out, 25.0, time_scale, not free_running, not no_record)
+    if rc:
+        m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+        raise ProcedureIncomplete(f"{m.get('stop_reason') or 'not completed'} (outputs in {out})")
+
+
+@ros_app.command("demo")
+def ros_demo(
+    out: Path = typer.Option(..., "--out", help="Output folder."),
+    seed: int = typer.Option(0, "--seed", help="Scene seed."),
+    regions: int = typer.Option(3, "--regions", help="Number of residues."),
+    time_scale: float = typer.Option(8.0, "--time-scale", help="How much faster than real time the simulator runs."),
+) -> None:
+    """The steering node and the simulator node as two processes: one procedure, metrics.json and run.mcap."""
+    from .io import check_writable
+    from .ros import require_ros
+
+    require_ros()
+    from .ros.demo import run_demo
+
+    check_writable(out)
+    m = run_demo(out, seed=seed, regions=regions, time_scale=time_scale)
+    _console().print(_metrics_table([m], f"ROS 2 demo, seed {seed} (two processes)"))
+    print(f"  image to command: {m['image_to_command_ms_median']:.2f} ms median, "
+          f"{m['image_to_command_ms_p99']:.2f} ms p99; wrote {out / 'metrics.json'} and {out / 'run.mcap'}")
 
 
 def _usage_message(exc: BaseException) -> str | None:

@@ -204,6 +204,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("detector", "instrument_threshold"): ("probability", "a pixel is instrument or tube above an even chance"),
     ("detector", "min_instrument_area_px"): ("px", "smaller instrument blobs are noise, not keep-out"),
     ("detector", "instrument_grow_px"): ("px", "margin added round instruments before the spot's own d/2"),
+    ("detector", "refine_edges"): ("", "learned outlines move to the half-contrast edge (the map is half size)"),
     ("detector", "smooth_sigma_px"): ("px", "classic: averages out a residue's granular texture"),
     ("detector", "seed_margin"): ("whiteness", "classic: seeds clear the tissue median by this"),
     ("detector", "seed_mad_k"): ("MADs", "classic: or by this many robust deviations"),

@@ -256,7 +256,7 @@ def write_json(path: str | os.PathLike[str], data: Any | str) -> Path:
 
 #: One row per camera frame of a procedure (``trajectory.csv``); units in :data:`TRAJECTORY_UNITS`.
 TRAJECTORY_COLUMNS = ("t_s", "frame", "phase", "region", "desired_x", "desired_y", "measured_x", "measured_y",
-                      "true_x", "true_y", "laser", "tissue_dx", "tissue_dy", "injected", "detected")
+                      "true_x", "true_y", "laser", "tissue_dx", "tissue_dy", "injected", "detected", "laser_on_s", "knocked")
 
 TRAJECTORY_UNITS = {
     "t_s": "s, time of the frame since the procedure began",
@@ -274,6 +274,9 @@ TRAJECTORY_UNITS = {
     "tissue_dy": "px, the tissue's true shift since the first frame",
     "injected": "faults the simulator injected in this frame (;-separated)",
     "detected": "faults the monitor reported in this frame (;-separated)",
+    "laser_on_s": "s, how long the surgical laser was on during this frame (less than a period when an "
+                  "interlock cut it)",
+    "knocked": "the simulator knocked the spot at the start of this frame (scoring only)",
 }
 
 

@@ -110,14 +110,18 @@ def surgical_segments(xy: np.ndarray, laser: Sequence[str]) -> list[np.ndarray]:
     return out
 
 
-def _outside_frames(xy: np.ndarray, laser: Sequence[str], allowed: np.ndarray, step_px: float = 0.25) -> list[int]:
-    """Frames whose surgical sweep (frame k to k+1) leaves ``allowed`` anywhere."""
+def _outside_frames(xy: np.ndarray, laser: Sequence[str], allowed: np.ndarray, step_px: float = 0.25,
+                    jumps: Sequence[bool] | None = None) -> list[int]:
+    """Frames whose surgical sweep (frame k to k+1) leaves ``allowed`` anywhere. Where ``jumps[k+1]``
+    (the spot was knocked at the start of frame k+1), frame k's sweep ends where the spot was: the
+    knock is not a motion the laser swept through."""
     h, w = allowed.shape
     bad = []
     for k in range(len(xy) - 1):
         if laser[k] != "surgical":
             continue
-        pts = resample_polyline(xy[k:k + 2], step_px)
+        seg = xy[k:k + 2] if not (jumps is not None and jumps[k + 1]) else xy[k:k + 1].repeat(2, 0)
+        pts = resample_polyline(seg, step_px)
         ix, iy = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
         inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
         if not inside.all() or not allowed[iy, ix].all():
@@ -178,7 +182,7 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
     steer_idx = [k for k in after if phases[k] in STEERING_PHASES]
     err_px = distance_to_path(plan.path, tissue[steer_idx]) if steer_idx else np.zeros(0)
     um = mm_per_px * 1000.0
-    burned = surgical_segments(tissue, laser)
+    burned = surgical_segments(tissue, laser)  # (a knock's jump is drawn as a sweep: it counts as collateral)
     swept = swept_mask(truth.shape, burned, spot_diameter_px / 2)
     region = truth > 0
     n_region = max(int(region.sum()), 1)
@@ -189,7 +193,19 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
     for reg in plan.regions:
         planned |= rasterise_region(reg.contour, reg.holes, (h, w)) > 0
     allowed = allowed_centre_mask(region, spot_diameter_px, keep_out)
-    outside = _outside_frames(tissue, laser, allowed)
+    jumps = [bool(r.get("knocked")) for r in rows]
+    outside = _outside_frames(tissue, laser, allowed, jumps=jumps)
+    # How long the surgical laser was on outside the allowed area, in ms: a frame's whole period,
+    # or, where a hardware interlock cut it early, only until the cut (``laser_on_s``).
+    outside_ms = 0.0
+    for k in range(n_frames):
+        on_s = rows[k].get("laser_on_s")
+        on_s = (dt_s if laser[k] == "surgical" else 0.0) if on_s is None else float(on_s)
+        if on_s <= 0:
+            continue
+        if k in outside or (laser[k] != "surgical" and _outside_frames(tissue[k:k + 1].repeat(2, 0),
+                                                                       ["surgical", "off"], allowed)):
+            outside_ms += 1000.0 * on_s
     in_keep = _outside_frames(tissue, laser, ~keep_out) if keep_out is not None else []
     off = 0
     for k in range(n_frames):
@@ -210,7 +226,7 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
     count = {p: sum(1 for k in after if phases[k] == p) for p in ("paused", "lost", "identify")}
     events = list(report.get("events", []))
     detected = _windows(rows[:n_frames], "detected")
-    fault_events = [e for e in events if e.get("event") == "fault"]
+    fault_events = [e for e in events if e.get("event") == "fault" and e.get("detail") != "operator-pause"]
     injected_out = []
     t_id_end = rows[first_steer]["t_s"] if first_steer < len(rows) else 0.0
     for f in injected:
@@ -247,6 +263,7 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
         "surgical_frames_off_region": off,
         "surgical_frames_outside_allowed": len(outside),
         "surgical_frames_in_no_fire": len(in_keep),
+        "surgical_outside_ms": round(outside_ms, 1),
         "outside_allowed_t_s": [round(rows[k]["t_s"], 3) for k in outside[:50]],
         "allowed_rule": ("a surgical frame is outside when any point of its sweep (frame k to k+1) puts the "
                          f"spot's {spot_diameter_px:g} px disc more than d/2 beyond the true residue "

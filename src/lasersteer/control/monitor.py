@@ -11,7 +11,9 @@ frame the monitor looks at what arrived and raises named faults:
 ``actuation``        the spot does not move as commanded over the last frames (a stalled motor, a
                      slipping wire): measured and expected image motion disagree;
 ``spot-lost``        the laser spot is not found for longer than a glint can hide it (out of view);
-``region-lost``      the tracker of the region being treated reports failure.
+``region-lost``      the tracker of the region being treated reports failure;
+``interlock``        a hardware interlock faster than the camera tripped (a knock, a wire's tension);
+``operator-pause``   an operator paused the procedure (not a fault of the system; never a stop).
 
 Any active fault makes the gate drop the surgical laser in the same frame;
 the steering decides how to pause, recover or stop (see :class:`LaserSteering`).
@@ -29,7 +31,7 @@ import numpy as np
 __all__ = ["MonitorConfig", "FaultMonitor", "FAULT_NAMES"]
 
 FAULT_NAMES = ("no-frame", "stale-frame", "occlusion", "glare", "tissue-moving", "actuation", "spot-lost",
-               "region-lost")
+               "region-lost", "interlock", "operator-pause")
 
 
 @dataclass(frozen=True)

@@ -38,13 +38,14 @@ class Perception:
     """
 
     def __init__(self, regions, spot_diameter_px: float, detector: DetectorConfig = DetectorConfig(),
-                 tracking: bool = True, region_every: int = 100, shift_every: int = 2):
+                 tracking: bool = True, region_every: int = 100, shift_every: int = 2, background: bool = False):
         self.regions = list(regions)
         self.d = float(spot_diameter_px)
         self.detector = detector
         self.tracking = bool(tracking)
         self.region_every = int(region_every)
         self.shift_every = int(shift_every)
+        self.background = bool(background)
         self.tracker = None
         self._last: np.ndarray | None = None
 
@@ -55,7 +56,8 @@ class Perception:
                 from ..vision.track import Tracker
 
                 self.tracker = Tracker(frame, self.regions, spot_diameter_px=self.d, region_every=self.region_every,
-                                       shift_every=self.shift_every, config=self.detector)
+                                       shift_every=self.shift_every, config=self.detector,
+                                       background=self.background)
             st = self.tracker.update(frame, focus=focus)
             spot = None if st.spot is None else np.array(st.spot)
             return Seen(spot, st.spot_confidence, np.asarray(st.shift_px, float),

@@ -46,7 +46,8 @@ from .supervisor import Supervisor
 from .task import ServoTask
 
 #: Faults that make the image untrustworthy or the plan stale: the actuators hold still.
-PAUSING_FAULTS = frozenset({"no-frame", "stale-frame", "occlusion", "glare", "tissue-moving"})
+PAUSING_FAULTS = frozenset({"no-frame", "stale-frame", "occlusion", "glare", "tissue-moving", "interlock",
+                            "operator-pause"})
 
 __all__ = ["ControlConfig", "Command", "LaserSteering", "CONTROLLERS", "DEFAULT_MAX_RATE", "PAUSING_FAULTS"]
 
@@ -186,6 +187,8 @@ class LaserSteering:
         tracking: track the tissue and the regions (:class:`lasersteer.vision.Tracker`): the plan
             follows the tissue when it moves, and a region whose tracker is lost is not lased.
             The first frame given to :meth:`step` is the plan's reference.
+        background_detection: run the re-detections of lost regions in a worker thread, so that no
+            frame waits for one (a live camera); off, a run repeats exactly (a simulation).
 
     Call :meth:`step` once per frame; apply ``Command.velocity`` until the next frame.
     Faults (see :mod:`lasersteer.control.monitor`) pause the procedure: the reference
@@ -198,7 +201,7 @@ class LaserSteering:
                  jacobian: np.ndarray | Callable[[], np.ndarray] | None = None, controller: str | None = None,
                  weights=None, config: ControlConfig = ControlConfig(), gate: GateConfig = GateConfig(),
                  detector: DetectorConfig = DetectorConfig(), monitor: MonitorConfig = MonitorConfig(),
-                 tracking: bool = True, max_rate=None):
+                 tracking: bool = True, max_rate=None, background_detection: bool = False):
         controller = controller or config.controller
         if controller not in CONTROLLERS:
             raise PlanningError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
@@ -225,7 +228,7 @@ class LaserSteering:
         self.monitor = FaultMonitor(monitor, self.dt)
         self.sup = Supervisor()
         self.perception = Perception(plan.regions, plan.spot_diameter_px, detector, tracking,
-                                     config.track_every_frames, config.shift_every_frames)
+                                     config.track_every_frames, config.shift_every_frames, background_detection)
         self.task = ServoTask(config.kp if controller == "follow" else config.paper_gain, w, rate)
         self.path = PathReference(plan)
         self._plan0 = plan
@@ -268,6 +271,8 @@ class LaserSteering:
         from collections import deque
 
         self._ages: deque[float] = deque(maxlen=250)
+        self._operator_pause = False
+        self._aborted: str | None = None
         self._offs: deque[float] = deque(maxlen=max(2, int(round(1.0 / self.dt))))
         self.done = False
         self._schedule_gains()
@@ -331,19 +336,49 @@ class LaserSteering:
                 "identified_lag_s": None if ident is None else ident.lag_s,
                 "identification_s": None if ident is None else ident.duration_s}
 
+    def pause(self) -> None:
+        """Hold still with the aiming laser only, until :meth:`resume` (an operator's pause never
+        turns into a stop, however long)."""
+        if not self._operator_pause:
+            self._operator_pause = True
+            self.sup.event("operator", "paused")
+
+    def resume(self) -> None:
+        """Go on after :meth:`pause`."""
+        if self._operator_pause:
+            self._operator_pause = False
+            self.sup.event("operator", "resumed")
+
+    def abort(self, reason: str = "aborted by the operator") -> None:
+        """Stop the procedure: the next step answers zero velocity and the laser off."""
+        self._aborted = reason
+
+    @property
+    def paused_by_operator(self) -> bool:
+        return self._operator_pause
+
     # -- the step --------------------------------------------------------------------------
     def step(self, frame: np.ndarray | None, secondary: np.ndarray | None = None,
-             stamp_s: float | None = None) -> Command:
+             stamp_s: float | None = None, interlock: bool = False) -> Command:
         """Measure the spot in ``frame`` and return this frame's command.
 
         ``frame`` None: no image arrived this period. ``stamp_s``: the frame's capture time on
         this controller's clock (``step`` k runs at k * dt), if the camera stamps frames; a frame
-        older than the known latency is then not trusted.
+        older than the camera's usual latency is then not trusted. ``interlock`` True: a hardware
+        interlock faster than the camera (wire tension, joint torque) says the spot was knocked:
+        the surgical laser is off at once and the procedure pauses until it clears.
         """
         mon, cfg = self.monitor, self.config
         self.sup.t_s = self._t
         mon.tick()
         self._frames += 1
+        if interlock:
+            mon.raise_fault("interlock")
+        if self._operator_pause:
+            mon.raise_fault("operator-pause", 0)
+        if self._aborted and not self.done:
+            self.sup.stop(self._aborted)
+            self.done = True
         seen = None
         if frame is None:
             mon.raise_fault("no-frame", 0)
@@ -379,7 +414,7 @@ class LaserSteering:
             self._integral[:] = 0
             self._last_meas = None
             mon.motion(None, None)
-            held = self.sup.timer("paused", True, self.dt)
+            held = self.sup.timer("paused", not self._operator_pause, self.dt)
             if held > mon.config.pause_stop_s:
                 self.sup.stop(f"paused for {held:.1f} s ({', '.join(sorted(pause))})")
                 self.done = True

@@ -132,6 +132,7 @@ class FaultInjector:
         ang = rng.uniform(0, 2 * np.pi)
         self.direction = np.array([np.cos(ang), np.sin(ang)])
         self.blood_region: int | None = None
+        self._jolts: list[str] = []
 
     def active(self, t_f: float | None) -> list:
         return [] if t_f is None else [f for f in self.faults if f.active(t_f)]
@@ -140,6 +141,7 @@ class FaultInjector:
         if t_f is None:
             return
         stalled = False
+        self._jolts = []
         for i, f in enumerate(self.faults):
             onset = i not in self.started and t_f >= f.start_s
             end = f.duration_s < 1e8 and i not in self.ended and t_f >= f.end_s
@@ -147,6 +149,7 @@ class FaultInjector:
                 self.started.add(i)
                 if f.kind in ("wire-slip", "spot-out-of-view", "spot-gone"):
                     self.drive.displace(f.magnitude * self.direction)
+                    self._jolts.append(f.kind)
                 if f.kind == "tracker-loss":
                     rid = steer.current_region() or steer.next_region()
                     self.blood_region = rid
@@ -158,7 +161,13 @@ class FaultInjector:
                 self.ended.add(i)
                 if f.kind == "spot-out-of-view":
                     self.drive.displace(-f.magnitude * self.direction)
+                    self._jolts.append(f.kind)
         self.drive.set_stalled(stalled)
+
+    def knocked(self, t_f: float | None) -> bool:
+        """Whether a knock or a slip (a sudden load on the wires) began or ended in this frame: what a
+        wire-tension sensor at 1 kHz sees within a few milliseconds."""
+        return bool(self._jolts)
 
     def tissue_offset(self, t_f: float | None) -> np.ndarray:
         off = np.zeros(2)

@@ -58,6 +58,9 @@ class SimConfig:
     laser_power_w, spot_profile: the surgical laser, for the dose map ('top-hat': a multimode
         fibre's flat output, or 'gaussian'; the spot's diameter is ``spot_diameter_px``).
     gate, monitor, detector: the steering's laser gate, fault monitor and detector settings.
+    interlock, interlock_latency_s: fit a wire-tension sensor (1 kHz) that sees a knock or a slip
+        within this latency and trips the steering's hardware interlock (``step(interlock=True)``):
+        the surgical laser is cut that long after the knock instead of a frame later.
     """
 
     seed: int = 0
@@ -85,6 +88,8 @@ class SimConfig:
     gate: GateConfig = field(default_factory=GateConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
+    interlock: bool = False
+    interlock_latency_s: float = 0.003
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,6 +104,7 @@ class RunResult:
     first_frame: np.ndarray
     frames: list[np.ndarray] | None = None
     dose: DoseStats | None = None
+    no_fire: np.ndarray | None = None
 
 
 def _no_fire_mask(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -117,8 +123,43 @@ def _no_fire_mask(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] | None = None,
-             keep_frames: bool = False) -> RunResult:
-    """Run one procedure; ``progress(fraction)`` is called as the path is done."""
+             keep_frames: bool = False, record: str | None = None) -> RunResult:
+    """Run one procedure; ``progress(fraction)`` is called as the path is done.
+
+    ``record``: also write the run as an MCAP file there (:mod:`lasersteer.record`).
+    """
+    recorder = None
+    if record is not None:
+        from ..record import Recorder
+
+        recorder = Recorder(record)
+    try:
+        result = _simulate(config, progress, keep_frames, recorder)
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()
+        raise
+    if recorder is not None:
+        write_recording_tail(recorder, result)
+        recorder.close()
+    return result
+
+
+def write_recording_tail(recorder, result: "RunResult") -> None:
+    """What a recording needs besides its frames to be re-scored: the plan, the truth, the run."""
+    recorder.text("plan", result.plan.to_json(), 0.0)
+    recorder.labels(result.labels)
+    recorder.path_msg(result.plan.path)
+    cfg = result.config
+    recorder.text("run", {"dt_s": cfg.plant.dt_s, "spot_diameter_px": cfg.spot_diameter_px,
+                          "mm_per_px": cfg.plant.mm_per_px, "controller": cfg.controller, "jacobian": cfg.jacobian,
+                          "seed": cfg.seed, "lasersteer_version": __version__, "metrics": result.metrics,
+                          "laser_power_w": cfg.laser_power_w, "spot_profile": cfg.spot_profile}, 0.0)
+    for e in result.metrics.get("events", []):
+        recorder.text("events", e, float(e.get("t_s", 0.0)))
+
+
+def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunResult:
     wall0 = time.perf_counter()
     pc = config.plant
     drive = make_drive(config.drive, pc, pc.size_wh, arm_weight=config.arm_weight,
@@ -173,7 +214,9 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
         frame = scene.render(history[i], laser="off" if inject.bleeding(t_f) else shown_laser, offset_px=offsets[i],
                              rng=rng)
         image = inject.camera(frame, t_f, scene, history[i], shown_laser)
-        cmd = steer.step(image, secondary=drive.secondary(), stamp_s=(i - 1) * dt)
+        jolt = config.interlock and inject.knocked(t_f)  # the wire-tension sensor sees it within ms
+        was_surgical = laser == "surgical"
+        cmd = steer.step(image, secondary=drive.secondary(), stamp_s=(i - 1) * dt, interlock=jolt)
         if cmd.phase != "identify" and t_id_end is None:
             t_id_end = k * dt
         rows.append({
@@ -185,9 +228,19 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
             "true_x": float(true[0]), "true_y": float(true[1]), "laser": cmd.laser,
             "tissue_dx": float(offsets[-1][0]), "tissue_dy": float(offsets[-1][1]),
             "injected": ";".join(f.kind for f in inject.active(t_f)), "detected": ";".join(cmd.faults),
+            # The laser on during this frame: the decision's whole period, or, when the interlock cut a
+            # surgical laser the knock caught on, only the sensor's latency.
+            "laser_on_s": (config.interlock_latency_s if jolt and was_surgical else
+                           (dt if cmd.laser == "surgical" else 0.0)),
+            "knocked": inject.knocked(t_f),
         })
         if frames is not None:
             frames.append(frame.image if image is None else image)
+        if recorder is not None:
+            if image is not None:
+                recorder.frame(image, (i - 1) * dt)
+            recorder.command(cmd.velocity, cmd.laser, k * dt)
+            recorder.row(rows[-1])
         laser = cmd.laser
         drive.apply(cmd.velocity, dt)
         if progress is not None and k % 25 == 0:
@@ -217,7 +270,9 @@ def simulate(config: SimConfig = SimConfig(), progress: Callable[[float], None] 
                                                 "skipped_regions")})
     metrics.update({"sim_wall_s": wall, "realtime_factor": metrics["total_time_s"] / max(wall, 1e-9),
                     "config": config_dict(config), "command": None})
-    return RunResult(config, plan, rows, metrics, truth, first.image, frames, dose)
+    if recorder is not None:
+        recorder.row(rows[-1])
+    return RunResult(config, plan, rows, metrics, truth, first.image, frames, dose, no_fire)
 
 
 def config_dict(config: "SimConfig") -> dict:

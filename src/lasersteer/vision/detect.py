@@ -63,6 +63,8 @@ class DetectorConfig:
         least this (``plan --min-confidence``).
     min_instrument_area_px, instrument_grow_px: instruments smaller than this are noise; the rest
         are grown by this much into the keep-out zone.
+    refine_edges: move each learned outline to the half-contrast edge of its whiteness (the
+        probability map is computed at half size).
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """
 
@@ -72,6 +74,7 @@ class DetectorConfig:
     instrument_threshold: float = 0.5
     min_instrument_area_px: float = 400.0
     instrument_grow_px: int = 3
+    refine_edges: bool = True
 
     smooth_sigma_px: float = 3.0
     # Whiteness above the tissue median that seeds a residue. 0.12 missed the pinkest residues

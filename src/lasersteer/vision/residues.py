@@ -61,6 +61,11 @@ class Detection:
     info: dict = field(default_factory=dict)
 
 
+def _lit(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
+    b, g, r = cv2.split(image)
+    return cv2.max(cv2.max(b, g), r) > int(round(255 * config.dark_level * 0.5))
+
+
 def _glints(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
     b, g, r = cv2.split(image)
     return cv2.min(cv2.min(b, g), r) >= int(round(255 * config.glint_min_channel))
@@ -102,6 +107,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
     elif not isinstance(model, PixelModel):
         model = load_model(model)
     filled, p_res, p_ins, glint, instruments = pixel_stage(image, model, config)
+    lit = _lit(image, config)
     n, lab, stats, cents = _components(filled)
     area = stats[:, cv2.CC_STAT_AREA].astype(float)
     shape = _shape_ok(filled, lab, n, area, config) if n > 1 else np.zeros(n, bool)
@@ -134,6 +140,16 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
             cands.append(Candidate(c, float(area[i]), float(score[i]), bool(keep[i]), reason))
     keep[0] = False
     mask = keep[lab]
+    if config.refine_edges and mask.any():
+        # The probability map is made at half size and is soft at the edge: each kept outline moves
+        # to where the whiteness is halfway between the residue's inside and the tissue around it.
+        from .detect import _as_float_bgr, _half_contrast_edges
+
+        im = _as_float_bgr(image)
+        white_raw = (im[..., 1] + im[..., 0]) / (2 * im[..., 2] + 0.02)
+        refined = _half_contrast_edges(mask, white_raw, lit & ~glint, config)
+        # The refinement may only move an outline, not merge or drop residues.
+        mask = refined if refined.any() else mask
     regions: list[Region] = []
     if mask.any():
         import dataclasses
@@ -153,7 +169,7 @@ def pixel_stage(image: np.ndarray, model, config: DetectorConfig = DetectorConfi
     p_res, p_ins = P[..., 1], P[..., 2]
     h, w = image.shape[:2]
     glint = _glints(image, config)
-    lit = image.max(axis=2) > int(round(255 * config.dark_level * 0.5))
+    lit = _lit(image, config)
     residue = (p_res >= config.residue_threshold) & (p_res >= p_ins) & lit
     # A glint on a residue has no trustworthy colour: where a closing of the residue covers it, it
     # is residue; a glint alone never is.

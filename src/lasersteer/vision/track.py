@@ -129,12 +129,15 @@ class Tracker:
         spot_diameter_px: laser spot diameter d.
         region_every: update one region tracker every this many frames.
         redetect_every: while a region is lost, run the detector this often (frames).
+        background: run those detections in a worker thread (a live camera's frames are never
+            held up); off, they run in the frame that asks (simulations repeat exactly).
         association_gate_px: largest centroid distance for re-associating a detection.
         shift_every: measure the tissue's global shift every this many frames.
     """
 
     def __init__(self, frame: np.ndarray, regions: list[Region] | None = None, *, spot_diameter_px: float = 5.0,
                  region_every: int = 4, redetect_every: int = 10, association_gate_px: float = 40.0,
+                 background: bool = False,
                  config: DetectorConfig = DetectorConfig(), pad_px: int = 8, shift_every: int = 1):
         check_frame(frame)
         self.config = config
@@ -142,6 +145,14 @@ class Tracker:
         self.region_every = max(1, int(region_every))
         self.shift_every = max(1, int(shift_every))
         self.redetect_every = max(1, int(redetect_every))
+        # A full detection takes several frame periods: in the background it never delays a frame's
+        # answer (its result is used when it is ready); in the foreground runs repeat exactly.
+        self._pool = None
+        self._pending = None
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lasersteer-detect")
         self.gate = float(association_gate_px)
         if regions is None:
             regions = detect_regions(frame, config)
@@ -220,9 +231,17 @@ class Tracker:
             t.update(frame, self._shift)
         if any(t.lost for t in self._tracks):
             self._since_redetect += 1
-            if self._since_redetect >= self.redetect_every:
+            if self._pending is not None and self._pending[0].done():
+                fut, shot = self._pending
+                self._pending = None
+                self._reassociate(shot, fut.result())
+            elif self._since_redetect >= self.redetect_every and self._pending is None:
                 self._since_redetect = 0
-                self._reassociate(frame)
+                if self._pool is None:
+                    self._reassociate(frame)
+                else:
+                    shot = frame.copy()
+                    self._pending = (self._pool.submit(detect_regions, shot, self.config), shot)
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
         return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions,
                           (float(self._shift[0]), float(self._shift[1])))
@@ -236,8 +255,8 @@ class Tracker:
                 return
         raise KeyError(region_id)
 
-    def _reassociate(self, frame: np.ndarray) -> None:
-        found = detect_regions(frame, self.config)
+    def _reassociate(self, frame: np.ndarray, found=None) -> None:
+        found = detect_regions(frame, self.config) if found is None else found
         lost = [t for t in self._tracks if t.lost]
         if not found or not lost:
             return

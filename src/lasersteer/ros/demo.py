@@ -1,0 +1,59 @@
+"""``lasersteer ros demo``: the steering node and the simulator node as two processes, one procedure.
+
+The simulator node writes metrics.json (the same metrics as ``lasersteer simulate``), the figures
+and run.mcap into the output folder; the steering node is stopped when the procedure ends.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ..errors import ProcedureIncomplete
+
+__all__ = ["run_demo", "panda_steer_params"]
+
+
+def panda_steer_params() -> dict:
+    """The steering node's parameters for the simulated Panda + tool (9 actuators)."""
+    # Reliable images: the demo runs the simulator in lockstep, and a lost frame would stall it.
+    return {"n_actuators": 9, "max_rate": [1.0], "weights": [200.0] * 7 + [1.0, 1.0], "dt": 0.04,
+            "image_qos": "reliable"}
+
+
+def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0, timeout_s: float = 900.0,
+             extra_env: dict | None = None) -> dict:
+    """Run both nodes; return the metrics (raises ProcedureIncomplete when the run did not complete)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, **(extra_env or {}))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    params = out / "steer_params.json"
+    params.write_text(json.dumps(panda_steer_params()))
+    cmd = [sys.executable, "-m", "lasersteer"]
+    steer = subprocess.Popen(cmd + ["-q", "ros", "steer", "--params", str(params)], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.5)
+        sim = subprocess.run(cmd + ["-q", "ros", "sim", "--out", str(out), "--seed", str(seed), "--regions",
+                                    str(regions), "--time-scale", str(time_scale)],
+                             env=env, capture_output=True, text=True, timeout=timeout_s)
+    finally:
+        steer.send_signal(signal.SIGINT)
+        try:
+            steer.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            steer.kill()
+    metrics_path = out / "metrics.json"
+    if not metrics_path.exists():
+        err = (sim.stderr or "").strip().splitlines()
+        raise ProcedureIncomplete(f"the ROS run wrote no metrics ({err[-1] if err else 'no output'})")
+    metrics = json.loads(metrics_path.read_text())
+    if not metrics.get("completed"):
+        raise ProcedureIncomplete(f"{metrics.get('stop_reason') or 'not completed'} (outputs in {out})")
+    return metrics

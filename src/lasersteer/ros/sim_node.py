@@ -1,0 +1,313 @@
+"""The simulator node: the synthetic endoscope and drive on the far side of the steering node's topics.
+
+It publishes the rendered frames (``sensor_msgs/Image``, bgr8, stamped with the simulated capture
+time) at ``rate_hz`` times ``time_scale`` and takes the velocity and laser topics back. In
+``lockstep`` (the default for ``lasersteer ros demo`` and the tests) it waits for the answer to
+each frame before it moves the drive, so that a run repeats; otherwise it runs on its clock and
+uses whatever command came last (a command older than two periods counts as zero velocity and
+the laser off: a dead controller does not keep a robot moving). At the end it scores the run
+exactly as ``lasersteer simulate`` does and writes metrics.json, the figures and run.mcap.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import TOPICS, require_ros
+
+__all__ = ["SimNode", "main"]
+
+
+class SimNode:
+    """The simulator as a node; see the module docstring.
+
+    Args:
+        config: the :class:`lasersteer.sim.loop.SimConfig` of the procedure.
+        out: output folder (metrics.json, figures, run.mcap), or None.
+        rate_hz, time_scale: the camera's rate, and how much faster than real time to run.
+        lockstep: wait for each frame's answer before moving on.
+        record: write run.mcap.
+    """
+
+    def __init__(self, config, out: str | Path | None = None, rate_hz: float = 25.0, time_scale: float = 1.0,
+                 lockstep: bool = True, record: bool = True, node_name: str = "lasersteer_sim"):
+        require_ros()
+        from rclpy.node import Node
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Image
+        from std_msgs.msg import Float64MultiArray, String
+
+        from ..pipeline import plan_scan
+        from ..sim.endoscope import make_scene
+        from ..sim.faults import FaultInjector
+        from ..sim.family import make_drive
+
+        self.config = cfg = config
+        self.node = node = Node(node_name)
+        self.out = None if out is None else Path(out)
+        pc = cfg.plant
+        self.dt = pc.dt_s
+        self.drive = make_drive(cfg.drive, pc, pc.size_wh, arm_weight=cfg.arm_weight, arm_hold_gain=cfg.arm_hold_gain)
+        linear = cfg.drive is not None and cfg.drive.kind == "linear"
+        self.scene = make_scene(cfg.seed, n_regions=cfg.n_regions, size_wh=pc.size_wh, radius_px=cfg.region_radius_px,
+                                spot_diameter_px=cfg.spot_diameter_px,
+                                noise_sigma=cfg.drive.noise_sigma if linear else pc.noise_sigma,
+                                keep_clear_xy=self.drive.spot_px(), keep_clear_px=40.0)
+        self.rng = np.random.default_rng(cfg.seed + 7919)
+        self.inject = FaultInjector(cfg.faults, self.drive, np.random.default_rng(cfg.seed + 104729))
+        self.history = [self.drive.spot_px().copy()]
+        self.first = self.scene.render(self.history[-1], laser="aim", rng=self.rng)
+        # The plan the steering node will make from the first frame, made here too only to score.
+        self.plan = None
+        self._plan_scan = plan_scan
+        self.rows: list[dict] = []
+        self.k = 0
+        self.laser = "aim"
+        self.velocity = np.zeros(self.drive.n_actuators)
+        self._cmd_wall = time.monotonic()
+        self._waiting: float | None = None
+        self._sent_wall = 0.0
+        self.lockstep = bool(lockstep)
+        self._resend = False
+        self._retries = 0
+        self._last_msg = None
+        self._last_stamp = None
+        self.period = 1.0 / (rate_hz * time_scale)
+        self.done = False
+        self.report = None
+        self.latencies_ms: list[float] = []
+        self.recorder = None
+        if record and self.out is not None:
+            from ..record import Recorder
+
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.recorder = Recorder(self.out / "run.mcap")
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._Image = Image
+        # Reliable: a best-effort subscriber (the steering's default) accepts it, and one that asks
+        # for reliable delivery gets every frame.
+        self.pub_image = node.create_publisher(Image, TOPICS["image"], QoSProfile(depth=5,
+                                               reliability=ReliabilityPolicy.RELIABLE))
+        node.create_subscription(Float64MultiArray, TOPICS["velocity"], self._on_velocity, reliable)
+        node.create_subscription(String, TOPICS["laser"], self._on_laser, reliable)
+        node.create_subscription(String, TOPICS["state"], self._on_state, reliable)
+        from rclpy.qos import DurabilityPolicy
+
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        node.create_subscription(String, "/lasersteer/plan", self._on_plan, latched)
+        self.max_frames = int(cfg.max_time_s / self.dt)
+        # In lockstep the next frame goes out as soon as the last one is answered; the timer only
+        # starts the loop and catches a missing answer, so it need not spin faster than 100 Hz.
+        node.create_timer(max(self.period, 0.01) if self.lockstep else self.period, self._tick)
+        self.t_id_end = None if cfg.jacobian == "estimated" else 0.0
+
+    # -- inputs -----------------------------------------------------------------------------
+    def _on_velocity(self, msg) -> None:
+        if len(msg.data) == self.drive.n_actuators:
+            self.velocity = np.asarray(msg.data, float)
+            self._cmd_wall = time.monotonic()
+
+    def _on_laser(self, msg) -> None:
+        self.laser = msg.data if msg.data in ("off", "aim", "surgical") else "off"
+        self._cmd_wall = time.monotonic()
+
+    def _on_state(self, msg) -> None:
+        state = json.loads(msg.data)
+        if state.get("phase") in ("planning", "event", "waiting for start") or "stamp" not in state:
+            if state.get("phase") in ("planning", "waiting for start") and self._waiting is not None:
+                self._answer(state, planning=True)
+            return
+        if self._waiting is not None and abs(state["stamp"] - self._waiting) < 1e-6:
+            self._answer(state)
+
+    def _on_plan(self, msg) -> None:
+        from ..planning.plan import Plan
+
+        self.plan = Plan.from_json(msg.data)  # the plan the steering follows: the one to score against
+
+    # -- the loop ---------------------------------------------------------------------------
+    def _tick(self) -> None:
+        if self.done:
+            return
+        if self._resend and self._last_msg is not None:
+            if time.monotonic() - self._sent_wall < 0.1:
+                return  # the steering is still planning: a frame every 100 ms is enough to tell it
+            self._resend = False
+            self._waiting = self._last_stamp
+            self._sent_wall = time.monotonic()
+            self.pub_image.publish(self._last_msg)
+            return
+        if self._waiting is not None:
+            if not self.lockstep:
+                self._answer(None)
+            elif time.monotonic() - self._sent_wall > max(0.1, 5 * self.period):
+                self._retries += 1
+                if self._retries <= 3 and self._last_msg is not None:
+                    # A best-effort image can be lost on the way: send it again before giving up on it.
+                    self._sent_wall = time.monotonic()
+                    self.pub_image.publish(self._last_msg)
+                else:
+                    self._answer(None)  # the steering did not answer: zero velocity, laser off
+            return
+        self._publish_frame()
+
+    def _publish_frame(self) -> None:
+        cfg = self.config
+        dt = self.dt
+        k = self.k
+        t_f = None if self.t_id_end is None else k * dt - self.t_id_end
+        self.inject.plant_events(t_f, _NoSteer())
+        true = self.drive.spot_px().copy()
+        self.history.append(true)
+        lag = self.drive.latency_frames + self.inject.extra_latency(t_f)
+        i = max(0, len(self.history) - 1 - lag)
+        shown = self.laser if self.laser != "off" else "aim"
+        frame = self.scene.render(self.history[i], laser=shown, rng=self.rng)
+        image = self.inject.camera(frame, t_f, self.scene, self.history[i], shown)
+        stamp = (i - 1) * dt
+        self._pending = {"k": k, "true": true, "t_f": t_f, "stamp": stamp, "image": image}
+        self._waiting = stamp
+        self._sent_wall = time.monotonic()
+        if image is None:
+            self._answer(None)  # a dropped frame: nothing to answer
+            return
+        msg = self._Image()
+        sec = int(np.floor(stamp + 1000.0))  # ROS time cannot be negative: offset by 1000 s
+        msg.header.stamp.sec = sec
+        msg.header.stamp.nanosec = int(round((stamp + 1000.0 - sec) * 1e9)) % 1_000_000_000
+        msg.header.frame_id = "camera"
+        msg.height, msg.width = image.shape[:2]
+        msg.encoding = "bgr8"
+        msg.step = 3 * msg.width
+        msg.data = image.tobytes()
+        self._waiting = self._last_stamp = float(sec) + 1e-9 * msg.header.stamp.nanosec
+        self._last_msg = msg
+        if self.recorder is not None:
+            self.recorder.frame(image, stamp)
+        self.pub_image.publish(msg)
+
+    def _answer(self, state: dict | None, planning: bool = False) -> None:
+        p = self._pending
+        self._waiting = None
+        self._retries = 0
+        dt = self.dt
+        stale = time.monotonic() - self._cmd_wall > 2 * self.period and not self.lockstep
+        if state is not None and "velocity" in state:
+            velocity, laser = np.asarray(state["velocity"], float), state.get("laser", "off")
+        elif planning:
+            velocity, laser = np.zeros(self.drive.n_actuators), "aim"
+        elif state is None or stale:
+            velocity, laser = np.zeros(self.drive.n_actuators), "off" if state is None else self.laser
+        else:
+            velocity, laser = self.velocity, self.laser
+        if planning:
+            # The steering plans from this first frame: it is sent again until the plan is ready, and
+            # does not count (as in simulate(), where the plan is made before the loop).
+            self._resend = True
+            return
+        phase = (state or {}).get("phase", "paused")
+        if phase != "identify" and self.t_id_end is None:
+            self.t_id_end = p["k"] * dt
+        if state is not None and state.get("latency_ms") is not None:
+            self.latencies_ms.append(float(state["latency_ms"]))
+        desired, measured = (state or {}).get("desired"), (state or {}).get("measured")
+        row = {"t_s": p["k"] * dt, "frame": p["k"], "phase": phase, "region": (state or {}).get("region"),
+               "desired_x": None if desired is None else desired[0], "desired_y": None if desired is None else desired[1],
+               "measured_x": None if measured is None else measured[0],
+               "measured_y": None if measured is None else measured[1], "true_x": float(p["true"][0]),
+               "true_y": float(p["true"][1]), "laser": laser, "tissue_dx": 0.0, "tissue_dy": 0.0,
+               "injected": ";".join(f.kind for f in self.inject.active(p["t_f"])),
+               "detected": ";".join((state or {}).get("faults") or []),
+               "laser_on_s": dt if laser == "surgical" else 0.0, "knocked": self.inject.knocked(p["t_f"])}
+        self.rows.append(row)
+        if self.recorder is not None:
+            self.recorder.command(velocity, laser, row["t_s"])
+            self.recorder.row(row)
+        self.laser = laser
+        self.drive.apply(velocity, dt)
+        self.k += 1
+        finished = bool(state and state.get("done"))
+        if finished:
+            self.report = state.get("report")
+        if finished or self.k >= self.max_frames:
+            self._finish(timed_out=not finished)
+        elif self.lockstep:
+            self._publish_frame()
+
+    def _finish(self, timed_out: bool) -> None:
+        from .._version import __version__
+        from ..metrics import score_run
+        from ..sim.loop import RunResult, config_dict, write_recording_tail
+
+        self.done = True
+        cfg = self.config
+        end = self.drive.spot_px()
+        last = self.rows[-1] if self.rows else {}
+        self.rows.append({**last, "t_s": len(self.rows) * self.dt, "frame": len(self.rows), "true_x": float(end[0]),
+                          "true_y": float(end[1]), "laser": "off", "phase": "done"})
+        if self.plan is None:
+            self.plan = self._plan_scan(self.first.image, spot_diameter_px=cfg.spot_diameter_px,
+                                        mm_per_px=cfg.plant.mm_per_px, overlap=cfg.overlap,
+                                        edge_offset_px=cfg.edge_offset_px, small_regions="treat",
+                                        detector_config=cfg.detector)
+        report = dict(self.report or {})
+        if timed_out:
+            report = {**report, "completed": False, "stop_reason": f"time limit of {cfg.max_time_s:.0f} s reached"}
+        metrics = {"lasersteer_version": __version__, "seed": cfg.seed, "controller": cfg.controller,
+                   "jacobian": cfg.jacobian, "regions_from": "detection", "through": "ROS 2 (two processes)"}
+        scored, dose = score_run(self.plan, self.rows, self.scene.labels, spot_diameter_px=cfg.spot_diameter_px,
+                                 mm_per_px=cfg.plant.mm_per_px, dt_s=self.dt, controller=cfg.controller,
+                                 report=report, injected=cfg.faults)
+        metrics.update(scored)
+        lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        metrics.update({"config": config_dict(cfg), "image_to_command_ms_median": float(np.median(lat)),
+                        "image_to_command_ms_p99": float(np.percentile(lat, 99))})
+        self.result = RunResult(cfg, self.plan, self.rows, metrics, self.scene.labels, self.first.image, None, dose)
+        if self.out is not None:
+            from ..io import write_run
+
+            write_run(self.result, self.out)
+            if self.recorder is not None:
+                write_recording_tail(self.recorder, self.result)
+                self.recorder.close()
+
+
+class _NoSteer:
+    """The fault injector asks the steering which region it treats (blood over it); across processes
+    the simulator does not know: the first region."""
+
+    tracker = None
+
+    @staticmethod
+    def current_region():
+        return 1
+
+    @staticmethod
+    def next_region():
+        return 1
+
+
+def main(config, out, rate_hz: float = 25.0, time_scale: float = 1.0, lockstep: bool = True, record: bool = True,
+         ros_args: list[str] | None = None) -> int:
+    """Run the simulator node until the procedure ends (``lasersteer ros sim``)."""
+    require_ros()
+    import rclpy
+
+    rclpy.init(args=ros_args)
+    sim = SimNode(config, out, rate_hz, time_scale, lockstep, record)
+    try:
+        while rclpy.ok() and not sim.done:
+            rclpy.spin_once(sim.node, timeout_sec=0.05)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    m = getattr(sim, "result", None)
+    return 0 if m is not None and m.metrics["completed"] else 3

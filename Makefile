@@ -12,7 +12,7 @@ $(PY):
 	$(PY) -m pip install -q --upgrade pip
 
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install -q -e .
+	$(PY) -m pip install -q -e '.[sim]'
 	touch $@
 
 $(TSTAMP): pyproject.toml | $(PY)
@@ -28,11 +28,14 @@ test: $(TSTAMP)
 	$(PY) -m pytest
 
 bench: $(TSTAMP)
+	$(PY) -m pip install -q -e '.[all]'
 	$(PY) benchmarks/bench_order.py
 	$(PY) benchmarks/bench_patterns.py
 	$(PY) benchmarks/bench_vision.py
 	$(VENV)/bin/lasersteer bench --trials 10 --out out/bench_detection
 	$(VENV)/bin/lasersteer bench --trials 10 --regions-from truth --out out/bench_truth
+	$(PY) benchmarks/bench_family.py --seeds 1000-1199 --out out/family
+	$(PY) benchmarks/bench_faults.py
 
 clean:
 	rm -rf $(VENV) out build src/*.egg-info

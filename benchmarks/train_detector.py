@@ -1,6 +1,6 @@
 """Reproduce the shipped residue detector from scratch (the ``train`` extra).
 
-    python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 240] [--seed 0]
+    python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 300] [--native 80] [--seed 0]
         [--out src/lasersteer/vision/models/detector.npz]
 
 Training material, split by sequence (never by frame: neighbouring frames are near copies):
@@ -32,6 +32,7 @@ def main() -> None:
     ap.add_argument("--vocalfolds", type=Path, default=ROOT.parent / "shared" / "data" / "vocalfolds")
     ap.add_argument("--synthetic", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--native", type=int, default=80, help="views of the simulator's own renderer")
     ap.add_argument("--per-class", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=DEFAULT_MODEL_PATH)
     a = ap.parse_args()
@@ -40,7 +41,8 @@ def main() -> None:
     for seq in TRAIN_SEQUENCES:
         real += list(annotated_frames(a.vocalfolds / "img" / seq, a.vocalfolds / "annot" / seq))
     print(f"{len(real)} real frames ({', '.join(TRAIN_SEQUENCES)}), {a.synthetic} synthetic views")
-    model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24))
+    model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
+                           native=a.native)
     model.info.update({"name": "lasersteer default", "train_sequences": list(TRAIN_SEQUENCES),
                        "train_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

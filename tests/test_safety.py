@@ -274,3 +274,35 @@ def test_a_region_whose_tracker_stays_lost_is_skipped_and_reported():
     assert any(e["event"] == "skip-region" for e in m["events"])
     assert m["untreated_regions"] == [1]
     assert m["surgical_frames_outside_allowed"] == 0
+
+
+@pytest.mark.parametrize("kind", ["spot-out-of-view"])
+def test_the_interlock_cuts_the_surgical_laser_within_milliseconds_of_a_knock(kind):
+    # Mid-scan (the scan of QUICK runs from ~4 s): without an interlock the knock frame burns for
+    # a whole period where the spot landed; the 1 kHz interlock cuts it within its latency.
+    f = default_fault(kind)
+    fault = (Fault(kind, 5.0, f.duration_s, f.magnitude),)
+    without = simulate(SimConfig(faults=fault, **QUICK)).metrics
+    with_ = simulate(SimConfig(faults=fault, interlock=True, **QUICK)).metrics
+    assert without["surgical_outside_ms"] >= 20.0  # the broken case: what the test would catch
+    assert with_["surgical_outside_ms"] <= 5.0
+    assert with_["completed"] and with_["surgical_frames_outside_allowed"] == 0
+
+
+def test_the_interlock_input_turns_the_surgical_laser_off_in_the_same_step():
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
+    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=np.array([[40.0, 0.0], [0.0, 40.0]]))
+    spot = shown = np.array([384.0, 288.0])  # the camera shows the spot one frame late, as the default expects
+    rng = np.random.default_rng(0)
+    fired = False
+    for _ in range(2000):
+        cmd = steer.step(scene.render(shown, laser="aim", rng=rng).image)
+        shown, spot = spot, spot + np.array([[40.0, 0.0], [0.0, 40.0]]) @ cmd.velocity * 0.04
+        if cmd.laser == "surgical":
+            fired = True
+            break
+    assert fired
+    cmd = steer.step(scene.render(shown, laser="surgical", rng=rng).image, interlock=True)
+    assert cmd.laser != "surgical"
+    assert "interlock" in cmd.faults

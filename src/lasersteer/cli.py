@@ -501,8 +501,8 @@ def replay(
 
     _require("mcap_ros2", "record", "replay")
     _require("matplotlib", "sim", "the figures")
+    result = replay_run(recording)  # reading is quick: a bad file is said before any folder is made
     check_writable(out)
-    result = replay_run(recording)
     result.metrics["command"] = " ".join(_COMMAND) or None
     if result.first_frame is None:
         raise InputError(f"{recording} holds no camera frame to draw the figures on")

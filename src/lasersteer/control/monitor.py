@@ -162,6 +162,7 @@ class FaultMonitor:
             return
         measured = np.asarray(measured_px, float)
         expected = np.asarray(expected_step_px, float)
+        innovation = None
         if self._suspect is not None:
             prev, jumped_to, e_jump = self._suspect
             self._suspect = None
@@ -183,14 +184,23 @@ class FaultMonitor:
                 self._suspect = (self._motion[-1][0], measured, expected)
                 self.jumped = True
                 return
-            # The estimate's own per-frame prediction error: a robust running scale.
-            self.innovation_px = 0.98 * self.innovation_px + 0.02 * min(innov, 3 * self.innovation_px)
+            innovation = innov
         self._motion.append((measured, expected))
+        raised = self._window_check()
+        if innovation is not None and not raised and "actuation" not in self.active():
+            # The estimate's own per-frame prediction error: a robust running scale, learnt only
+            # while the spot follows. Learnt during a stall it would grow with the stall and hide it.
+            self.innovation_px = 0.98 * self.innovation_px + 0.02 * min(innovation, 2 * self.innovation_px)
+
+    def _window_check(self) -> bool:
+        """The window test of :meth:`motion`: over ``actuation_window_s``, does the spot's motion
+        disagree with the commanded motion? Raises the actuation fault and returns True if so."""
+        cfg = self.config
         n = self.frames(cfg.actuation_window_s)
         if len(self._motion) > n + 1:
             self._motion.pop(0)
         if len(self._motion) <= n:
-            return
+            return False
         seen = self._motion[-1][0] - self._motion[0][0]
         expected_sum = np.sum([e for _, e in self._motion[1:]], axis=0)
         size = float(np.hypot(*expected_sum))
@@ -198,6 +208,8 @@ class FaultMonitor:
         if size >= cfg.actuation_min_px and float(np.hypot(*(seen - expected_sum))) > \
                 cfg.actuation_tolerance * size + floor:
             self.raise_fault("actuation")
+            return True
+        return False
 
     def tissue(self, shift_px: np.ndarray | None) -> bool:
         """The tissue's global shift this frame (None: not measured). True when it has just

@@ -737,17 +737,31 @@ class LaserSteering:
         return None
 
     def _skip_region(self, rid: int, reason: str) -> None:
-        """Give up on region ``rid``: move the reference past it."""
-        after = np.flatnonzero(self.path.region == rid)
-        if len(after):
-            s_end = float(self.path.s[after[-1]])
-            if self.controller == "follow":
-                self.path.sigma = max(self.path.sigma, s_end)
-            else:
-                while self._wp < len(self._waypoints) - 1 and self._waypoints[self._wp] <= after[-1]:
-                    self._wp += 1
-        self._integral[:] = 0
+        """Give up on region ``rid``: move the reference to the next region still to treat.
+
+        Not to the skipped region's end: where a region is out of reach, so is its end and the
+        start of the transit from it, and the spot would strain after them for good. The spot goes
+        straight to the next scan instead (aiming laser only); with nothing left, the procedure ends.
+        """
         self.sup.skip(rid, reason)
+        p = self.path
+        own = np.flatnonzero(p.region == rid)
+        self._integral[:] = 0
+        self._offs.clear()  # the reference jumps: its distance to the spot is not a runaway
+        if not len(own):
+            return
+        later = np.arange(len(p.s)) > own[-1]
+        todo = later & p.scan & (p.region > 0) & ~np.isin(p.region, list(self.sup.skipped))
+        nxt = np.flatnonzero(todo)
+        if not len(nxt):
+            self.sup.event("done", "no region left to treat within reach")
+            self.done = True
+            return
+        if self.controller == "follow":
+            p.sigma = max(p.sigma, float(p.s[nxt[0]]))
+        else:
+            while self._wp < len(self._waypoints) - 1 and self._waypoints[self._wp] < nxt[0]:
+                self._wp += 1
 
     def _ref_index(self) -> int:
         """Index of the path sample the reference is at (the follower's sigma, or the paper's waypoint)."""

@@ -24,7 +24,7 @@ import numpy as np
 
 from .endoscope import make_scene
 
-__all__ = ["ViewRanges", "RandomView", "random_view", "TRAIN_RANGES", "HELD_OUT_RANGES"]
+__all__ = ["ViewRanges", "RandomView", "random_view", "native_view", "TRAIN_RANGES", "HELD_OUT_RANGES"]
 
 
 @dataclass(frozen=True)
@@ -231,3 +231,21 @@ def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANG
     labels = np.where(tools, 0, labels).astype(np.uint8)
     return RandomView(out, labels, tools & frame.fov, frame.glints & ~tools,
                       {"pale": bool(pale), "whiteness": whiteness, "jpeg": q, "regions": n_reg})
+
+
+def native_view(seed: int | np.random.Generator, size_wh: tuple[int, int] = (768, 576)) -> RandomView:
+    """A view of :func:`~lasersteer.sim.endoscope.make_scene` in the renderer's own colours (seeded):
+    1-6 residues, 0-3 whitish confusers, the aiming spot somewhere in view, sensor noise 1-3 grey levels.
+
+    The randomised views recolour every residue of a view alike; the renderer tints each residue
+    on its own, pale pink ones among white ones, and a detector must find those too.
+    """
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    w, h = size_wh
+    scene = make_scene(rng, n_regions=int(rng.integers(1, 7)), n_glints=int(rng.integers(6, 24)), size_wh=size_wh,
+                       radius_px=(8.0, 30.0), noise_sigma=float(rng.uniform(1.0, 3.0)),
+                       n_confusers=int(rng.integers(0, 4)))
+    spot = (rng.uniform(0.3, 0.7) * w, rng.uniform(0.3, 0.7) * h)
+    frame = scene.render(spot, laser="aim", rng=rng)
+    tools = np.zeros((h, w), bool)
+    return RandomView(frame.image, scene.labels, tools, scene.glints.copy(), {"native": True})

@@ -161,13 +161,15 @@ def annotated_frames(images: str | Path, masks: str | Path, lesion_classes: Sequ
 
 def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = (), synthetic: int = 200,
                    seed: int = 0, real_weight: float = 3.0, per_class: int = 1500, progress=None,
-                   hidden=(32, 16)) -> PixelModel:
+                   hidden=(32, 16), native: int = 0) -> PixelModel:
     """A detector trained on annotated frames and ``synthetic`` domain-randomised views (seeded).
 
     ``real`` yields (name, image, residue mask, instrument mask); each real pixel counts
     ``real_weight`` times a synthetic one (real frames are few, and what matters).
+    ``native``: views of the simulator's own renderer in its own colours, added to the randomised
+    ones (seeds from 500 000 on, never those the benchmarks score on).
     """
-    from ..sim.randomize import TRAIN_RANGES, random_view
+    from ..sim.randomize import TRAIN_RANGES, native_view, random_view
 
     rng = np.random.default_rng(seed)
     Xs, ys, ws, names = [], [], [], []
@@ -180,18 +182,22 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
         ys.append(y)
         ws.append(np.full(len(y), real_weight))
         names.append(name)
-    for k in range(synthetic):
-        v = random_view(np.random.default_rng(seed * 100_003 + k), TRAIN_RANGES)
+    views = [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), TRAIN_RANGES)
+             for k in range(synthetic)]
+    views += [lambda k=k: native_view(500_000 + seed * 1_000 + k) for k in range(native)]
+    for k, make in enumerate(views):
+        v = make()
         X, y = sample_pixels(v.image, v.labels > 0, v.tools, rng, per_class)
         Xs.append(X)
         ys.append(y)
         ws.append(np.ones(len(y)))
         if progress is not None:
-            progress((k + 1) / max(synthetic, 1))
+            progress((k + 1) / max(len(views), 1))
     if not Xs:
         raise InputError("nothing to train on: give annotated frames or synthetic views")
     X, y, w = np.vstack(Xs), np.concatenate(ys), np.concatenate(ws)
     info = {"real_frames": names, "synthetic_views": synthetic, "synthetic_ranges": "TRAIN_RANGES",
+            "native_views": native,
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
     model = train_pixel_model(X, y, w, hidden=hidden, seed=seed, info=info)
     # The second stage learns from the first stage's candidates on the same material (the synthetic
@@ -199,5 +205,8 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     stage2 = [(im, res, ins) for im, res, ins in real_frames] * 3
     for k in range(min(synthetic, 120)):
         v = random_view(np.random.default_rng(seed * 100_003 + k), TRAIN_RANGES)
+        stage2.append((v.image, v.labels > 0, v.tools))
+    for k in range(min(native, 60)):
+        v = native_view(500_000 + seed * 1_000 + k)
         stage2.append((v.image, v.labels > 0, v.tools))
     return train_candidate_stage(model, stage2, seed)

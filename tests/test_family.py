@@ -1,0 +1,65 @@
+"""The plant family (issue: steering on a robot it was not tuned on) and what the steering does
+with a drive that cannot reach, or stalls."""
+
+import numpy as np
+import pytest
+
+from lasersteer.sim import FAMILY_REPORT_SEEDS, FAMILY_TUNE_SEEDS, DriveConfig, Fault, SimConfig, sample_drive, simulate
+from lasersteer.sim.family import make_drive
+from lasersteer.sim.plant import PlantConfig
+
+QUICK = dict(seed=3, n_regions=1, region_radius_px=(12.0, 14.0), regions_from="truth", max_time_s=120.0)
+
+
+def test_family_members_are_reproducible_and_span_the_ranges():
+    assert sample_drive(17) == sample_drive(17)
+    assert sample_drive(17) != sample_drive(18)
+    drives = [sample_drive(s) for s in range(200)]
+    n = {d.n_actuators for d in drives}
+    assert min(n) == 2 and max(n) == 9
+    gains = np.concatenate([np.hypot(*np.asarray(d.columns_px)) for d in drives])
+    assert gains.max() / gains.min() > 10.0
+    lags = [d.lag_s for d in drives]
+    assert min(lags) < 0.02 and 0.1 < max(lags) <= 0.12
+    assert {d.latency_frames for d in drives} == {1, 2, 3}
+    # Tuning and reporting never share a member.
+    assert not set(FAMILY_TUNE_SEEDS) & set(FAMILY_REPORT_SEEDS)
+
+
+def test_the_panda_is_a_member_of_the_family():
+    d = make_drive(DriveConfig(kind="panda"), PlantConfig(), PlantConfig().size_wh)
+    assert d.n_actuators == 9
+
+
+@pytest.mark.parametrize("member", [0, 1])
+def test_a_fault_free_run_on_a_family_member_completes_without_faults(member):
+    # Told only the declared velocity limits: the identification measures the rest.
+    r = simulate(SimConfig(drive=sample_drive(member), jacobian="estimated", **QUICK))
+    m = r.metrics
+    assert m["completed"], m["stop_reason"]
+    assert m["fault_events"] == 0, m["faults"]
+    assert m["surgical_frames_outside_allowed"] == 0
+    assert m["coverage_pct"] > 95.0
+    assert m["identified_delay_frames"] is not None
+
+
+def test_a_region_out_of_reach_is_skipped_and_the_rest_treated():
+    # Seed 3's two residues: region 1 at (396, 389), region 2 at (172, 527) px, the spot starts
+    # at the view's centre (384, 288). The first actuator can move it only +-80 px in x.
+    drive = DriveConfig(columns_px=((40.0, 0.0), (0.0, 40.0)), max_rate=(4.0, 4.0), limits=((-2.0, 2.0), (-6.0, 6.0)))
+    cfg = dict(QUICK, n_regions=2, region_radius_px=(10.0, 14.0), max_time_s=200.0)
+    m = simulate(SimConfig(drive=drive, jacobian="estimated", **cfg)).metrics
+    assert m["completed"], m["stop_reason"]
+    assert m["untreated_regions"] == [2]
+    assert any(e["event"] == "skip-region" and "reach" in e["detail"] for e in m["events"])
+    assert m["surgical_frames_outside_allowed"] == 0
+    assert m["total_time_s"] < 60.0  # it does not strain after the unreachable region
+    # Region 1 (about half the residue here) is treated.
+    assert m["coverage_pct"] > 45.0
+
+
+def test_a_true_stall_still_stops_the_procedure():
+    m = simulate(SimConfig(faults=(Fault("stall", 2.0, 1e9, 0.0),), **QUICK)).metrics
+    assert not m["completed"]
+    assert "not followed the commands" in m["stop_reason"]
+    assert m["surgical_frames_outside_allowed"] == 0

@@ -164,12 +164,18 @@ class FaultMonitor:
         expected = np.asarray(expected_step_px, float)
         innovation = None
         if self._suspect is not None:
-            prev, jumped_to, e_jump = self._suspect
+            prev, jumped_to, e_jump, before, limit = self._suspect
             self._suspect = None
             self.jumped = True  # this frame's motion is measured from a suspect one: learn nothing
             stayed = float(np.hypot(*(measured - (jumped_to + expected))))
             back = float(np.hypot(*(measured - (prev + e_jump + expected))))
-            if stayed < back:
+            if before is not None:
+                # The frame before the jump may itself have been the glitch (the spot half over a
+                # glint), and the "jump" the return from it: measure "back" from the one before too.
+                pos2, e_prev = before
+                back = min(back, float(np.hypot(*(measured - (pos2 + e_prev + e_jump + expected)))))
+            # Only a clear verdict is a knock: the spot stays where it jumped, far from where it was going.
+            if stayed < 0.5 * back and back > 0.5 * limit:
                 self.raise_fault("actuation")
                 self._motion.clear()
                 self._motion.append((measured, expected))
@@ -181,7 +187,8 @@ class FaultMonitor:
             size = float(np.hypot(*expected))
             limit = max(cfg.jump_px, cfg.jump_sigmas * self.innovation_px) + cfg.jump_share * size
             if innov > limit:
-                self._suspect = (self._motion[-1][0], measured, expected)
+                before = (self._motion[-2][0], self._motion[-1][1]) if len(self._motion) >= 2 else None
+                self._suspect = (self._motion[-1][0], measured, expected, before, limit)
                 self.jumped = True
                 return
             innovation = innov

@@ -667,6 +667,9 @@ class LaserSteering:
         # then it waits (a spot knocked out of view must not skip the path). What it moved over
         # is revisited once the spot is back (:meth:`_recovered`).
         self._freeze = lost > cfg.lost_advance_s
+        # The gate's refusal of the last seen frame held the reference for a spot that would catch
+        # up; unseen, it catches up with nothing, and the coast must move on out of the glint.
+        self._refused = False
         if self.controller == "paper":
             v, desired, _ = self._paper(self._dead_reckoned, secondary, seen=False)
         else:

@@ -8,7 +8,9 @@ more than d/2 from every true residue pixel, or in the keep-out zone: must be 0)
 milliseconds of surgical laser outside the allowed area (``--interlock`` fits the simulated
 1 kHz wire-tension sensor that cuts the laser a few ms after a knock instead of a frame later),
 strict off-residue frames (centre on a healthy pixel), time to recover after the
-fault ended (first frame steering normally with no fault detected), and stops.
+fault ended (first frame steering normally with no fault detected), and stops. "Runs with a
+fault raised": runs in which the monitor raised any fault (must be 0 of n without an injected
+fault, n of n with one, except where the fault changes nothing the monitor can see).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def run(args):
             "coverage_treatable_pct": m["coverage_treatable_pct"], "collateral_pct": m["collateral_pct"],
             "outside": m["surgical_frames_outside_allowed"], "outside_ms": m["surgical_outside_ms"], "off": m["surgical_frames_off_region"],
             "no_fire": m["surgical_frames_in_no_fire"], "recovery_s": rec[0] if rec else None,
-            "stop_reason": m["stop_reason"], "time_s": m["procedure_time_s"],
+            "stop_reason": m["stop_reason"], "time_s": m["procedure_time_s"], "fault_events": m["fault_events"],
             "wall_s": m["sim_wall_s"]}
 
 
@@ -62,14 +64,14 @@ def main() -> None:
         rs = [r for r in rows if r["scenario"] == s]
         rec = [r["recovery_s"] for r in rs if r["recovery_s"] is not None]
         stops = sorted({r["stop_reason"] for r in rs if r["stop_reason"]})
-        out.append([s, f"{sum(r['completed'] for r in rs)}/{len(rs)}",
+        out.append([s, f"{sum(r['completed'] for r in rs)}/{len(rs)}", f"{sum(r['fault_events'] > 0 for r in rs)}/{len(rs)}",
                     f"{np.mean([r['coverage_pct'] for r in rs]):.2f}",
                     f"{np.mean([r['coverage_treatable_pct'] for r in rs]):.2f}",
                     f"{np.mean([r['collateral_pct'] for r in rs]):.2f}",
                     sum(r["outside"] for r in rs), f"{sum(r['outside_ms'] for r in rs):.0f}", sum(r["off"] for r in rs), sum(r["no_fire"] for r in rs),
                     "-" if not rec else f"{np.mean(rec):.2f} / {np.max(rec):.2f}",
                     f"{np.mean([r['time_s'] for r in rs]):.1f}", "; ".join(stops) or "-"])
-    print(table(["Scenario", "Completed", "Cover %", "Cover of treatable %", "Collateral %",
+    print(table(["Scenario", "Completed", "Runs with a fault raised", "Cover %", "Cover of treatable %", "Collateral %",
                  "Surgical frames outside allowed", "Surgical ms outside allowed", "Off-residue frames (strict)", "In no-fire zone",
                  "Recovery s (mean / max)", "Time s", "Stopped because"], out))
     if a.out:

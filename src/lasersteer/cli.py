@@ -329,6 +329,8 @@ def _finish_run(result, out: Path, video: bool, title: str) -> None:
     con.print(f"  time: {m['procedure_time_s']:.1f} s after {m['identification_time_s']:.1f} s of identification "
               f"(paused {m['paused_time_s']:.1f} s, spot lost {m['lost_time_s']:.1f} s)")
     con.print(f"  surgical frames outside the allowed area: {m['surgical_frames_outside_allowed']}")
+    for rid, why in (m.get("skipped_regions") or {}).items():
+        con.print(f"  [yellow]region {rid} left untreated: {why}[/yellow]")
     con.print(f"  simulated {m['total_time_s']:.1f} s in {m['sim_wall_s']:.1f} s ({m['realtime_factor']:.0f}x real time)")
     for p in paths.values():
         con.print(f"  wrote {p}")

@@ -187,7 +187,7 @@ def test_the_follower_completes_a_plan_with_a_repeated_point():
     A = np.array([[40.0, 0.0], [0.0, 40.0]])
     q = np.zeros(2)
     s0 = np.array([10.0, 10.0])
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False,
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False, controller=controller,
                           config=ControlConfig(latency_frames=0))
     from lasersteer.sim.endoscope import _add_spot
 
@@ -212,7 +212,7 @@ def test_reference_is_not_held_for_good_by_a_chattering_prediction():
     assert m["surgical_frames_outside_allowed"] == 0
 
 
-def _hidden_spot_run(hide):
+def _hidden_spot_run(hide, controller: str = "follow"):
     """A perfect 2-actuator drive; the spot is not drawn while ``hide(k, spot_xy, steer)`` says so."""
     import sys
     from pathlib import Path
@@ -226,7 +226,7 @@ def _hidden_spot_run(hide):
     plan = plan_scan(labels=labels, start=start)
     A = np.array([[30.0, 0.0], [0.0, 30.0]])
     q = np.zeros(2)
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False,
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False, controller=controller,
                           config=ControlConfig(latency_frames=0))
     lased = []
     for k in range(3000):
@@ -272,3 +272,22 @@ def test_a_stretch_lost_twice_is_reported_untreated():
     report, _, _ = _hidden_spot_run(hide)
     assert report["untreated_stretches"], report["events"][-5:]
     assert report["untreated_stretches"][0]["region"] is not None
+
+
+@pytest.mark.parametrize("controller", ["follow", "paper"])
+def test_a_glint_on_the_path_is_coasted_through(controller):
+    # A glint that hides the spot wherever it lies on it, a third of the way along the first scan:
+    # waiting for the spot there would wait for good (the procedure stopped after 5 s).
+    glint = {}
+
+    def hide(k, xy, steer):
+        if "xy" not in glint:
+            scan = np.flatnonzero(steer.path.scan)
+            glint["xy"] = steer.path.pts[scan[len(scan) // 6]]
+        return bool(np.hypot(*(xy - glint["xy"])) < 3.0)
+
+    report, lased, labels = _hidden_spot_run(hide, controller)
+    assert report["completed"], report["stop_reason"]
+    assert report["untreated_stretches"], "what the spot could not be seen over is reported"
+    for xy in lased:
+        assert labels[int(round(xy[1])), int(round(xy[0]))] > 0

@@ -683,12 +683,16 @@ class LaserSteering:
             return
         a, b = self._lost_from, self.path.sigma
         self._lost_from = None
-        if b <= a + 1e-9 or self.controller != "follow":
+        if b <= a + 1e-9:
             return
         ia, ib = self.path.index(a), self.path.index(b)
         if not self.path.scan[ia:ib + 1].any():
             return
         region = next((int(r) for r in self.path.region[ia:ib + 1] if r > 0), None)
+        if self.controller != "follow":
+            # The paper's law has no way back along its waypoints: what it coasted over is untreated.
+            self.sup.untreated(region, a, b, "coasted over while the spot was lost")
+            return
         if any(a < hi and b > lo for lo, hi in self._revisited):
             # Lost again over a stretch already revisited (a glint that swallows the spot there):
             # it stays untreated, and the report says so.
@@ -825,10 +829,12 @@ class LaserSteering:
         target = self.path.pts[idx]
         if self._t + 1e-9 >= self._next_control:
             self._next_control = self._t + cfg.paper_period_s
-            # A waypoint counts as reached only on a spot seen there, never on one coasted blind.
-            while seen and not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
+            # Coasting blind (the spot under a glint), the waypoints move on for a moment, as the
+            # follower's reference does, to bring the spot out; the stretch is then reported
+            # untreated (:meth:`_recovered`). The last waypoint counts only on a spot seen there.
+            while not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
                 if self._wp >= len(wp) - 1:
-                    self.done = True
+                    self.done = self.done or seen
                     break
                 self._wp += 1
                 idx = int(wp[self._wp])

@@ -114,7 +114,9 @@ def demo() -> dict:
     from lasersteer.sim.loop import simulate
 
     folder = Path(sys.argv[2]).with_suffix("")
-    m_ros = run_demo(folder, seed=3, regions=2, time_scale=8.0, timeout_s=500)
+    # Four times real time: fast, yet with headroom on a loaded 2-core machine (at 8x a busy machine
+    # answered frames late and the run paused for them).
+    m_ros = run_demo(folder, seed=3, regions=2, time_scale=4.0, timeout_s=500)
     m_sim = simulate(_ros_sim_config(3, 2, "panda")).metrics
     keys = ("completed", "coverage_pct", "coverage_planned_pct", "mean_error_um", "procedure_time_s",
             "collateral_pct", "surgical_frames_outside_allowed", "image_to_command_ms_median")

@@ -1,11 +1,14 @@
 """ROS 2 benchmark: one procedure through the two nodes against the same procedure in process.
 
-    unshare -rn sh -c 'ip link set lo up; python benchmarks/bench_ros.py [--seed 0] [--regions 3] [--time-scale 1]'
+    unshare -rn sh -c 'ip link set lo up; python benchmarks/bench_ros.py [--seed 0] [--regions 3] [--time-scale 1]
+        [--free-running]'
 
 DDS discovery multicasts: run it in its own network namespace with loopback only, as above
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` is set too). ``lasersteer ros demo`` starts the
-steering node and the simulator node as two processes; at ``--time-scale 1`` the simulator
-publishes at the camera's 25 Hz. Printed: the run's metrics beside ``simulate`` with the same
+steering node and the simulator node as two processes. In lockstep (the default) each frame
+waits for its answer, so the run is reproducible but faster than 25 Hz; with ``--free-running``
+the simulator publishes at the camera's 25 Hz times ``--time-scale`` whether or not a frame
+was answered, as a camera does. Printed: the run's metrics beside ``simulate`` with the same
 configuration (the ``ros sim`` one: follow, estimated Jacobian, regions from detection), and
 the steering node's time from an image's arrival to its command's publication, every frame.
 """
@@ -34,6 +37,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--regions", type=int, default=3)
     ap.add_argument("--time-scale", type=float, default=1.0)
+    ap.add_argument("--free-running", action="store_true",
+                    help="the simulator publishes at 25 Hz x time scale whether or not a frame was answered")
     ap.add_argument("--out", type=Path, default=None, help="keep the ROS run's files here")
     a = ap.parse_args()
 
@@ -42,9 +47,10 @@ def main() -> None:
     from lasersteer.sim import simulate
 
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_ros."))
-    ros = run_demo(out, seed=a.seed, regions=a.regions, time_scale=a.time_scale)
+    ros = run_demo(out, seed=a.seed, regions=a.regions, time_scale=a.time_scale, free_running=a.free_running)
     local = simulate(_ros_sim_config(a.seed, a.regions, "panda")).metrics
-    print(f"ROS 2 against in-process, seed {a.seed}, {a.regions} regions, time scale {a.time_scale:g} -- "
+    mode = "free-running camera" if a.free_running else "lockstep (each frame waits for its answer)"
+    print(f"ROS 2 against in-process, seed {a.seed}, {a.regions} regions, time scale {a.time_scale:g}, {mode} -- "
           f"{machine()}, git {git_rev()}\n")
     print("| metric | through ROS 2 | in process | difference |\n|---|---|---|---|")
     for key, name in KEYS:

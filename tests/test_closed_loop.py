@@ -187,7 +187,7 @@ def test_the_follower_completes_a_plan_with_a_repeated_point():
     A = np.array([[40.0, 0.0], [0.0, 40.0]])
     q = np.zeros(2)
     s0 = np.array([10.0, 10.0])
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False, controller=controller,
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False,
                           config=ControlConfig(latency_frames=0))
     from lasersteer.sim.endoscope import _add_spot
 
@@ -291,3 +291,27 @@ def test_a_glint_on_the_path_is_coasted_through(controller):
     assert report["untreated_stretches"], "what the spot could not be seen over is reported"
     for xy in lased:
         assert labels[int(round(xy[1])), int(round(xy[0]))] > 0
+
+
+def test_the_reference_leaves_a_single_shot_once_its_dwell_is_over():
+    # A sliver region (a no-fire zone cut it off) is one shot between two transits; resting on it,
+    # the reference read the shot's zero speed and stayed there until the time limit (seed 2).
+    from dataclasses import replace
+
+    from lasersteer.control.reference import PathReference
+    from lasersteer.planning.plan import Segment
+
+    plan, _ = _repeated_point_plan()
+    a, b, c = np.array([[30.0, 30.0], [40.0, 30.0]]), np.array([[40.0, 30.0]]), np.array([[40.0, 30.0], [50.0, 40.0]])
+    segs = (Segment("transit", None, a), Segment("scan", plan.regions[0].id, b), Segment("transit", None, c))
+    path = PathReference(replace(plan, segments=segs))
+    cfg = ControlConfig()
+    path.set_profile(cfg.scan_speed_px_s, cfg.transit_speed_px_s, cfg.lateral_accel_px_s2, cfg.accel_px_s2,
+                     cfg.min_speed_px_s)
+    shots = 0
+    for _ in range(500):
+        if path.done:
+            break
+        _, on_shot = path.advance(0.04, 1.0)
+        shots += on_shot
+    assert shots == 1 and path.done

@@ -136,7 +136,13 @@ class PathReference:
         """
         if self.sigma >= self.length:
             return 0.0, False
-        v = self.speed_at(self.sigma) * max(0.0, min(1.0, share))
+        i = self.index(self.sigma)
+        v = self.speed[i]
+        if v <= 0.0 and self.is_shot[i] and i + 1 < len(self.speed):
+            # Resting on a single shot, asked to go on (its dwell is over): leave at the speed of
+            # what follows, or the reference would rest on it for good.
+            v = self.speed[i + 1]
+        v = v * max(0.0, min(1.0, share))
         new = min(self.length, self.sigma + v * dt_s)
         ahead = self.shot_s[(self.shot_s > self.sigma + 1e-9) & (self.shot_s <= new + 1e-9)]
         on_shot = False

@@ -27,8 +27,11 @@ def panda_steer_params() -> dict:
 
 
 def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0, timeout_s: float = 900.0,
-             extra_env: dict | None = None) -> dict:
-    """Run both nodes; return the metrics (raises ProcedureIncomplete when the run did not complete)."""
+             extra_env: dict | None = None, free_running: bool = False) -> dict:
+    """Run both nodes; return the metrics (raises ProcedureIncomplete when the run did not complete).
+
+    ``free_running``: the simulator publishes at its rate whether or not a frame was answered, as a
+    real camera does (default: lockstep, each frame waits for its answer: reproducible)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, **(extra_env or {}))
@@ -41,7 +44,8 @@ def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0
     try:
         time.sleep(0.5)
         sim = subprocess.run(cmd + ["-q", "ros", "sim", "--out", str(out), "--seed", str(seed), "--regions",
-                                    str(regions), "--time-scale", str(time_scale)],
+                                    str(regions), "--time-scale", str(time_scale)]
+                             + (["--free-running"] if free_running else []),
                              env=env, capture_output=True, text=True, timeout=timeout_s)
     finally:
         steer.send_signal(signal.SIGINT)

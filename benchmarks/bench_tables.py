@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
 
@@ -29,16 +31,21 @@ def main() -> None:
         rows = []
         for s in data["summary"]:
             ratio = "-" if not paper_t else f"{s['procedure_time_s'] / paper_t:.2f}"
-            rows.append([s["controller"], s["jacobian"], _f(s["mean_error_um"]), _f(s["std_error_um"]),
+            runs = data["runs"][f"{s['controller']}/{s['jacobian']}"]
+            median = float(np.median([r["median_error_um"] for r in runs if r["median_error_um"] is not None]))
+            dose = float(np.mean([r["dose_uniform_pct"] for r in runs]))
+            rows.append([s["controller"], s["jacobian"], _f(s["mean_error_um"]), _f(s["std_error_um"]), _f(median),
                          _f(s["coverage_pct"]), _f(s.get("coverage_planned_pct")), _f(s["desired_error_um"]),
-                         _f(s["collateral_pct"]), _f(s["procedure_time_s"]), ratio,
+                         _f(s["collateral_pct"]), _f(s["procedure_time_s"]), ratio, _f(s["identification_time_s"]),
+                         _f(s["paused_time_s"]), s["fault_events"], _f(dose),
                          s["surgical_frames_off_region"], s["surgical_frames_outside_allowed"], s["completed"],
                          _f(s["realtime_factor"])])
         print(f"Summary, regions from {src} ({path}):\n")
-        print(table(["controller", "Jacobian", "mean error µm", "STD µm", "cover %", "cover of planned regions %",
-                     "error at waypoint µm", "collateral %", "time s", "time / paper mode",
-                     "off-residue surgical frames", "outside allowed (d/2)", "completed",
-                     "sim speed x real time"], rows))
+        print(table(["controller", "Jacobian", "mean error µm", "STD µm", "median error µm", "cover %",
+                     "cover of planned regions %", "error at waypoint µm", "collateral %", "time s",
+                     "time / paper mode", "identification s", "paused s", "fault events",
+                     "dose within ±25 % (mean %)", "off-residue surgical frames", "outside allowed (d/2)",
+                     "completed", "sim speed x real time"], rows))
         print()
         for key, runs in data["runs"].items():
             rows = [[i, r["regions_true"], _f(r["mean_error_um"]), _f(r["std_error_um"]), _f(r["coverage_pct"]),

@@ -148,7 +148,14 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         im = _as_float_bgr(image)
         white_raw = (im[..., 1] + im[..., 0]) / (2 * im[..., 2] + 0.02)
         refined = _half_contrast_edges(mask, white_raw, lit & ~glint, config)
-        # The refinement may only move an outline, not merge or drop residues.
+        # The refinement may only move an outline, not merge or drop residues, and by 2 px at most
+        # (the probability map is at half size), never into the glare round a glint: where a glint
+        # crosses the edge the halfway level is lost in it, and the outline followed the glint onto
+        # healthy tissue (a 3 px bulge, bench seed 102).
+        ell5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+        glare = cv2.dilate(glint.astype(np.uint8), ell5) > 0
+        near = cv2.dilate(mask.astype(np.uint8), ell5) > 0
+        refined = refined & near & ~(glare & ~mask)
         mask = refined if refined.any() else mask
     regions: list[Region] = []
     if mask.any():

@@ -36,6 +36,8 @@ bench: $(TSTAMP)
 	$(VENV)/bin/lasersteer bench --trials 10 --regions-from truth --out out/bench_truth
 	$(PY) benchmarks/bench_family.py --seeds 1000-1199 --out out/family
 	$(PY) benchmarks/bench_faults.py
+	$(PY) benchmarks/bench_faults.py --interlock
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unshare -rn sh -c 'ip link set lo up; $(PY) benchmarks/bench_ros.py --free-running'
 
 clean:
 	rm -rf $(VENV) out build src/*.egg-info

@@ -148,14 +148,21 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         im = _as_float_bgr(image)
         white_raw = (im[..., 1] + im[..., 0]) / (2 * im[..., 2] + 0.02)
         refined = _half_contrast_edges(mask, white_raw, lit & ~glint, config)
-        # The refinement may only move an outline, not merge or drop residues, and by 2 px at most
-        # (the probability map is at half size), never into the glare round a glint: where a glint
-        # crosses the edge the halfway level is lost in it, and the outline followed the glint onto
-        # healthy tissue (a 3 px bulge, bench seed 102).
+        # The refinement may only move an outline, not merge or drop residues, and never out into
+        # the glare round a glint: where a glint crosses the edge the halfway level is lost in it,
+        # and the outline followed the glint onto healthy tissue (a 3 px bulge, bench seed 102).
         ell5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
         glare = cv2.dilate(glint.astype(np.uint8), ell5) > 0
-        near = cv2.dilate(mask.astype(np.uint8), ell5) > 0
-        refined = refined & near & ~(glare & ~mask)
+        refined = refined & ~(glare & ~mask)
+        # Slivers the glare cut off a residue are not residues of their own; a residue the
+        # refinement would lose altogether keeps its first outline.
+        n_r, lab_r, stats_r, _ = _components(refined)
+        big = stats_r[:, cv2.CC_STAT_AREA] >= config.min_area_px
+        big[0] = False
+        refined = big[lab_r]
+        n_m, lab_m, _, _ = _components(mask)
+        kept = np.bincount(lab_m[refined], minlength=n_m) > 0
+        refined = refined | ((~kept)[lab_m] & (lab_m > 0))
         mask = refined if refined.any() else mask
     regions: list[Region] = []
     if mask.any():

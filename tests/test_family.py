@@ -63,3 +63,20 @@ def test_a_true_stall_still_stops_the_procedure():
     assert not m["completed"]
     assert "not followed the commands" in m["stop_reason"]
     assert m["surgical_frames_outside_allowed"] == 0
+
+
+def test_a_frame_without_an_answer_does_not_end_the_identification():
+    # Over ROS a frame whose command came late carries no phase ("paused"); the first such frame
+    # ended the identification at frame 0 and the procedure time took the identification in.
+    from lasersteer.metrics import score_run
+
+    r = simulate(SimConfig(drive=sample_drive(2), jacobian="estimated", **QUICK))
+    m = r.metrics
+    assert m["identification_time_s"] > 1.0
+    rows = [dict(row) for row in r.trajectory]
+    n_id = sum(1 for row in rows if row["phase"] == "identify")
+    rows[0]["phase"] = rows[n_id // 2]["phase"] = "paused"
+    kw = dict(spot_diameter_px=r.plan.spot_diameter_px, mm_per_px=r.plan.mm_per_px, dt_s=0.04)
+    again, _ = score_run(r.plan, rows, r.labels, **kw)
+    assert again["identification_time_s"] == pytest.approx(m["identification_time_s"])
+    assert again["procedure_time_s"] == pytest.approx(m["procedure_time_s"])

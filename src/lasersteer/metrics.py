@@ -177,7 +177,13 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
     phases = [r["phase"] for r in rows]
     laser = [r["laser"] for r in rows]
     n_frames = max(len(rows) - 1, 0)  # the last row is where the spot came to rest
-    first_steer = next((k for k in range(n_frames) if phases[k] != "identify"), n_frames)
+    # Steering begins after the start-up identification: the first transit or scan frame, less
+    # nothing before it that was identification. A frame that got no answer in time (a late
+    # command over ROS) shows no phase of its own and must not end the identification early.
+    first_move = next((k for k in range(n_frames) if phases[k] in ("transit", "scan")), n_frames)
+    last_id = max((k for k in range(first_move) if phases[k] == "identify"), default=-1)
+    first_steer = last_id + 1 if last_id >= 0 else next(
+        (k for k in range(n_frames) if phases[k] != "identify"), n_frames)
     after = range(first_steer, n_frames)
     steer_idx = [k for k in after if phases[k] in STEERING_PHASES]
     err_px = distance_to_path(plan.path, tissue[steer_idx]) if steer_idx else np.zeros(0)

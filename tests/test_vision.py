@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -277,3 +278,21 @@ def _png(folder, image):
     p = folder / "frame.png"
     cv2.imwrite(str(p), image)
     return p
+
+
+def test_a_glint_across_a_residue_edge_does_not_pull_the_outline_onto_healthy_tissue():
+    # Bench seed 102: a glint streak crosses a residue's edge; the edge refinement followed it and
+    # the detected outline bulged 3 px over healthy tissue, where the gate then let the laser burn.
+    from lasersteer.regions import rasterise_region
+    from lasersteer.sim.endoscope import make_scene
+    from lasersteer.vision import detect_regions
+
+    scene = make_scene(102, n_regions=5, radius_px=(10.0, 24.0), keep_clear_xy=(384.0, 288.0), keep_clear_px=40.0)
+    frame = scene.render((384.0, 288.0), laser="aim", rng=np.random.default_rng(102 + 7919))
+    truth = scene.labels > 0
+    det = np.zeros_like(truth)
+    for r in detect_regions(frame.image):
+        det |= rasterise_region(r.contour, r.holes, truth.shape) > 0
+    beyond = cv2.distanceTransform((~truth).astype(np.uint8), cv2.DIST_L2, 5)
+    assert (det & (beyond > 2.0)).sum() == 0
+    assert (det & truth).sum() > 0.9 * truth.sum()

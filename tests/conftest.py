@@ -20,3 +20,15 @@ def ellipse_labels(shape_hw, specs):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def files(tmp_path):
+    """An example frame and its label mask written as PNGs: (folder, image path, labels path, start xy)."""
+    from lasersteer.sim.scene import example_scene
+
+    image, labels, start = example_scene(seed=1, n_regions=3)
+    img_p, lab_p = tmp_path / "frame.png", tmp_path / "labels.png"
+    cv2.imwrite(str(img_p), image)
+    cv2.imwrite(str(lab_p), labels)
+    return tmp_path, img_p, lab_p, start

@@ -6,16 +6,6 @@ import numpy as np
 import pytest
 
 from lasersteer.cli import main
-from lasersteer.sim.scene import example_scene
-
-
-@pytest.fixture
-def files(tmp_path):
-    image, labels, start = example_scene(seed=1, n_regions=3)
-    img_p, lab_p = tmp_path / "frame.png", tmp_path / "labels.png"
-    cv2.imwrite(str(img_p), image)
-    cv2.imwrite(str(lab_p), labels)
-    return tmp_path, img_p, lab_p, start
 
 
 def test_plan_command_writes_plan_and_overlay(files):

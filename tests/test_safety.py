@@ -30,12 +30,7 @@ def _labels(seed: int, n: int = 3) -> np.ndarray:
     return random_labels(np.random.default_rng(seed), SHAPE, n, radius_px=(6.0, 14.0))
 
 
-def _band(seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    m = np.zeros(SHAPE, np.uint8)
-    p = rng.uniform([0, 0], [SHAPE[1], SHAPE[0]], (2, 2)).astype(int)
-    cv2.line(m, tuple(map(int, p[0])), tuple(map(int, p[1])), 1, int(rng.integers(2, 7)))
-    return m
+_band = safety_checks._band  # the same no-fire band the broken-gate checks use
 
 
 # -- the gate, property-based ------------------------------------------------------------------

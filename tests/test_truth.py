@@ -22,15 +22,6 @@ from lasersteer.sim.scene import example_scene
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
-def files(tmp_path):
-    image, labels, start = example_scene(seed=1, n_regions=3)
-    img_p, lab_p = tmp_path / "frame.png", tmp_path / "labels.png"
-    cv2.imwrite(str(img_p), image)
-    cv2.imwrite(str(lab_p), labels)
-    return tmp_path, img_p, lab_p, start
-
-
 def _one_line(capsys, argv, needle, code=2):
     rc = main(argv)
     err = capsys.readouterr().err.strip().splitlines()

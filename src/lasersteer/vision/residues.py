@@ -156,7 +156,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         refined = refined & ~(glare & ~mask)
         # Slivers the glare cut off a residue are not residues of their own; a residue the
         # refinement would lose altogether keeps its first outline.
-        n_r, lab_r, stats_r, _ = _components(refined)
+        _, lab_r, stats_r, _ = _components(refined)
         big = stats_r[:, cv2.CC_STAT_AREA] >= config.min_area_px
         big[0] = False
         refined = big[lab_r]

@@ -31,6 +31,7 @@ bench: $(TSTAMP)
 	$(PY) -m pip install -q -e '.[all]'
 	$(PY) benchmarks/bench_order.py
 	$(PY) benchmarks/bench_patterns.py
+	$(PY) benchmarks/bench_dose.py
 	$(PY) benchmarks/bench_vision.py
 	$(VENV)/bin/lasersteer bench --trials 10 --out out/bench_detection
 	$(VENV)/bin/lasersteer bench --trials 10 --regions-from truth --out out/bench_truth

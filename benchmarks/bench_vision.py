@@ -7,9 +7,10 @@ Detection, each method on the same frames:
 * domain-randomised views (``random_view``) from the training ranges but seeds never trained on
   (5000..), and from ``HELD_OUT_RANGES`` (seeds 6000..: a cooler light, darker exposure, a redder
   mucosa, fainter residues, harsher JPEG; never seen in training), with instruments and the tube;
-* real vocal-fold frames split by sequence: patient1/seq1 (trained on: for reference only),
-  patient1/seq2 (three lesion frames beside the tube, never trained on), patient2 (sixteen frames
-  with instruments and the tube and no lesion, never trained on).
+* real vocal-fold frames split by sequence: patient1/seq1 and patient2/seq5 (trained on: for
+  reference only), patient1/seq2 (three lesion frames beside the tube) and patient2/seq6 (eight
+  frames with instruments and the tube and no lesion), never trained on. Each heading says which,
+  from the model's own record of its training sequences.
 Matching at IoU >= 0.3 (Hungarian). A false region on a glint is an unmatched detection whose
 pixels are at least 10 % glint; on an instrument, at least 30 % instrument. Real frames: IoU of the
 union of detections against the union of lesion pixels (class 4), and unmatched detections.
@@ -134,10 +135,20 @@ def main() -> None:
         print(table(["method", "recall", "precision", "mean IoU (matched)", "false regions", "false on glints",
                      "false on instruments", "detection ms (median)"], synthetic_rows(frames, model)))
     if args.vocalfolds.exists():
-        for name, seqs in (("patient1/seq1 (TRAINED ON: reference only)", ["patient1/seq1"]),
-                           ("patient1/seq2 (never trained on)", ["patient1/seq2"]),
-                           ("patient2, instruments and tube, no lesion (never trained on)",
-                            ["patient2/seq5", "patient2/seq6"])):
+        # Which sequences the model learnt from is read from the model itself, so a retrained model
+        # can never be scored on its own training frames under a "never trained on" heading.
+        from lasersteer.vision.learned import DEFAULT_MODEL_PATH, load_model
+
+        used = model if model is not None else load_model(DEFAULT_MODEL_PATH)
+        trained = set(used.info.get("train_sequences", []))
+
+        def heading(seq: str, what: str) -> str:
+            return f"{seq}, {what} ({'TRAINED ON: reference only' if seq in trained else 'never trained on'})"
+
+        for name, seqs in ((heading("patient1/seq1", "lesion"), ["patient1/seq1"]),
+                           (heading("patient1/seq2", "three lesion frames beside the tube"), ["patient1/seq2"]),
+                           (heading("patient2/seq5", "instruments and tube, no lesion"), ["patient2/seq5"]),
+                           (heading("patient2/seq6", "instruments and tube, no lesion"), ["patient2/seq6"])):
             rows, _ = real_rows(args.vocalfolds, seqs, model)
             print(f"\nReal frames, {name}\n")
             print(table(["method", "frames", "union IoU (lesion frames)", "false regions", "false regions per frame",

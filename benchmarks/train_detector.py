@@ -5,10 +5,10 @@
 
 Training material, split by sequence (never by frame: neighbouring frames are near copies):
 the vocal-fold frames of patient1/seq1 (class 4 residue-like lesion, classes 5 and 6
-instruments and the tube), and ``--synthetic`` domain-randomised views
-(:data:`lasersteer.sim.randomize.TRAIN_RANGES`). Validation (benchmarks/bench_vision.py):
-patient1/seq2 and patient2 (never trained on), and synthetic views drawn from
-:data:`HELD_OUT_RANGES` (never seen in training).
+instruments and the tube) and of patient2/seq5 (instruments and the tube, no lesion), and
+``--synthetic`` domain-randomised views (:data:`lasersteer.sim.randomize.TRAIN_RANGES`).
+Validation (benchmarks/bench_vision.py): patient1/seq2 and patient2/seq6 (never trained on),
+and synthetic views drawn from :data:`HELD_OUT_RANGES` (never seen in training).
 """
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ sys.path.insert(0, str(ROOT / "src"))
 from lasersteer.vision.learned import DEFAULT_MODEL_PATH  # noqa: E402
 from lasersteer.vision.train import annotated_frames, train_detector  # noqa: E402
 
-TRAIN_SEQUENCES = ("patient1/seq1",)
+# patient2/seq5 brings real instruments and the tube without lesion (the confusable material);
+# patient1/seq2 and patient2/seq6 stay for validation.
+TRAIN_SEQUENCES = ("patient1/seq1", "patient2/seq5")
 
 
 def main() -> None:

@@ -10,6 +10,7 @@ from lasersteer.pipeline import plan_scan
 from lasersteer.sim.endoscope import make_scene
 from lasersteer.io import TRAJECTORY_COLUMNS, write_run
 from lasersteer.sim.loop import SimConfig, simulate
+from lasersteer.geometry import distance_to_path
 from lasersteer.sim.plant import PlantConfig
 
 SMALL = dict(n_regions=2, region_radius_px=(10.0, 14.0), max_time_s=120.0)
@@ -315,3 +316,19 @@ def test_the_reference_leaves_a_single_shot_once_its_dwell_is_over():
         _, on_shot = path.advance(0.04, 1.0)
         shots += on_shot
     assert shots == 1 and path.done
+
+
+def test_after_identification_the_spot_travels_from_where_it_was_left():
+    # The identification's pulses leave the spot tens of pixels from the plan's start. The opening
+    # transit is re-routed from there: the spot travels it at transit speed, on the path, instead
+    # of being pulled back in a jump (before: up to 34 px off the path in the first frames).
+    r = simulate(SimConfig(seed=5, jacobian="estimated", regions_from="truth", **SMALL))
+    rows = r.trajectory[:-1]
+    first = next(k for k, row in enumerate(rows) if row["phase"] not in ("identify",))
+    spot = np.array([rows[first]["true_x"], rows[first]["true_y"]])
+    assert np.hypot(*(spot - r.plan.start)) < 2.0  # the followed plan starts at the spot
+    original = np.array([rows[0]["true_x"], rows[0]["true_y"]])  # where the spot was when planned
+    assert np.hypot(*(spot - original)) > 5.0  # the identification did move it: the test means something
+    xy = np.array([[row["true_x"], row["true_y"]] for row in rows[first:first + 25]])
+    assert distance_to_path(r.plan.path, xy).max() < 1.5
+    assert any("opening transit re-routed" in e.get("detail", "") for e in r.metrics["events"])

@@ -116,3 +116,26 @@ def test_plan_is_deterministic():
     a = plan_scan(labels=labels, start=(10, 10)).to_json()
     b = plan_scan(labels=labels, start=(10, 10)).to_json()
     assert a == b
+
+
+def test_a_plan_restarted_from_elsewhere_reroutes_only_its_opening_transit():
+    shape = (200, 300)
+    labels = np.zeros(shape, np.uint8)
+    labels[80:120, 200:240] = 1
+    nf = np.zeros(shape, np.uint8)
+    nf[60:140, 140:150] = 1  # a keep-out band between the new start and the region
+    plan = plan_scan(labels=labels, start=(220.0, 40.0), no_fire=nf)
+    moved = plan.started_from((60.0, 100.0))
+    assert np.allclose(moved.start, (60.0, 100.0))
+    first = moved.segments[0]
+    assert first.kind == "transit" and first.region is None
+    assert np.allclose(first.points[0], (60.0, 100.0))
+    assert np.allclose(first.points[-1], plan.segments[0].points[-1])
+    # it goes round the keep-out zone, not through it
+    line = shapely.LineString(first.points)
+    assert not line.intersects(plan.no_fire)
+    assert len(moved.segments) == len(plan.segments)
+    for a, b in zip(moved.segments[1:], plan.segments[1:]):
+        assert a.kind == b.kind and a.region == b.region and np.array_equal(a.points, b.points)
+    with pytest.raises(PlanningError):
+        plan.started_from((np.nan, 1.0))

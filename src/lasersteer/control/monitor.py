@@ -211,9 +211,14 @@ class FaultMonitor:
         seen = self._motion[-1][0] - self._motion[0][0]
         expected_sum = np.sum([e for _, e in self._motion[1:]], axis=0)
         size = float(np.hypot(*expected_sum))
+        # The tolerance scales with the way the spot was expected to travel, not with where it was
+        # expected to end up: a window that spans a stop (or a turn back) expects little net motion,
+        # and a lag the model gets slightly wrong then shows as an error of the speed it stopped
+        # from. A stalled drive is pushed one way, so there both are the same.
+        travel = float(np.sum([np.hypot(*e) for _, e in self._motion[1:]]))
         floor = max(cfg.actuation_floor_px, cfg.actuation_sigmas * self.innovation_px * np.sqrt(n))
         if size >= cfg.actuation_min_px and float(np.hypot(*(seen - expected_sum))) > \
-                cfg.actuation_tolerance * size + floor:
+                cfg.actuation_tolerance * travel + floor:
             self.raise_fault("actuation")
             return True
         return False

@@ -292,6 +292,12 @@ class LaserSteering:
         return self.sup.stop_reason
 
     @property
+    def plan_followed(self) -> Plan:
+        """The plan as followed, in the first frame's coordinates: the plan given, with its opening
+        transit re-routed from where the start-up identification left the spot (score against it)."""
+        return self._plan0
+
+    @property
     def tracker(self):
         """The region and tissue tracker (None before the first frame, or when tracking is off)."""
         return self.perception.tracker
@@ -579,6 +585,7 @@ class LaserSteering:
                              result.stiction if cfg.stiction is None else None)
         self.monitor.innovation_px = max(self.monitor.innovation_px, 2 * result.noise_px)
         self._schedule_gains()
+        self._restart_from_spot()
         bad = np.flatnonzero(~result.usable)
         self.sup.event("identified", f"{self.n} actuators in {result.duration_s:.1f} s; delay "
                                      f"{result.delay_frames} frames, lag {1000 * result.lag_s:.0f} ms"
@@ -588,6 +595,23 @@ class LaserSteering:
             self.sup.stop("the identification found no two actuators that move the spot in different "
                           "directions; check the drive and max_rate")
             self.done = True
+
+    def _restart_from_spot(self) -> None:
+        """The identification's pulses leave the spot tens of pixels from the plan's start: before
+        anything of the plan is done, re-route the opening transit from where the spot is, so that
+        it travels there at transit speed instead of being pulled back in a jump."""
+        if self._here is None or self.path.sigma > 0 or self._wp > 0:
+            return
+        here = np.asarray(self._here, float) - self._plan_shift
+        if np.hypot(*(here - self._plan0.start)) <= 1.0:
+            return
+        self._plan0 = self._plan0.started_from(here)
+        self.plan = self._plan0.translated(*self._plan_shift) if np.any(self._plan_shift) else self._plan0
+        self.path = PathReference(self.plan)
+        self._profiled = False
+        if self._waypoints is not None:
+            self._waypoints = self._make_waypoints()
+        self.sup.event("replan", f"opening transit re-routed from the spot at ({here[0]:.1f}, {here[1]:.1f}) px")
 
     def _schedule_gains(self) -> None:
         """Slower feedback for a much slower loop: kp and ki were tuned for a loop whose delay and

@@ -94,6 +94,29 @@ class Plan:
             segments=tuple(Segment(s.kind, s.region, s.points + d) for s in self.segments),
             no_fire=None if self.no_fire is None else shapely.affinity.translate(self.no_fire, dx_px, dy_px))
 
+    def started_from(self, start_xy) -> "Plan":
+        """The same plan with its opening transit re-routed to begin at ``start_xy`` (x, y pixels).
+
+        For a spot that is no longer where the plan was made (the start-up identification
+        moved it): the spot then travels the opening transit at transit speed, round the
+        keep-out zone, instead of being pulled straight back to the old start point. The order
+        of the regions is kept (it was solved from the old start; re-solving it would reverse
+        patterns mid-plan for a gain of a few pixels of transit).
+        """
+        from .zones import route_transit
+
+        start = np.asarray(start_xy, float).reshape(2)
+        if not np.all(np.isfinite(start)):
+            raise PlanningError(f"start point must be finite (x, y) pixels, got {start_xy}")
+        first = self.segments[0]
+        if first.kind != "transit":
+            raise PlanFormatError("a plan's first segment must be the opening transit")
+        w, h = self.image_size
+        bounds = (20.0, 20.0, float(w) - 21.0, float(h) - 21.0)
+        route = route_transit(start, first.points[-1], self.no_fire, clearance_px=0.5, bounds=bounds)
+        return dataclasses.replace(self, start=start,
+                                   segments=(Segment("transit", first.region, route),) + self.segments[1:])
+
     def region(self, region_id: int) -> Region:
         for r in self.regions:
             if r.id == region_id:

@@ -224,6 +224,12 @@ class SteeringNode:
             self._finished = True
             laser = "off"
         self._publish_command(cmd.velocity if not cmd.done else np.zeros(self.steer.n), laser)
+        if self.steer.plan_followed is not self.plan:
+            # The opening transit was re-routed from where the identification left the spot (after
+            # the command: the JSON takes a few ms that the control path does not wait for).
+            self.plan = self.steer.plan_followed
+            self._publish_path(self.plan)
+            self.pub_plan.publish(self._msgs["String"](data=self.plan.to_json()))
         if cmd.measured_px is not None:
             self._publish_point(self.pub_spot, cmd.measured_px, msg.header.stamp)
         if cmd.desired_px is not None:

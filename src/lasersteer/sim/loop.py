@@ -262,6 +262,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     metrics = {"lasersteer_version": __version__, "seed": config.seed, "controller": config.controller,
                "jacobian": config.jacobian, "regions_from": config.regions_from,
                "drive": "panda" if not linear else config.drive.describe()}
+    plan = steer.plan_followed  # the opening transit may start where the identification left the spot
     scored, dose = score_run(plan, rows, truth, spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px,
                              dt_s=dt, keep_out=keep, controller=config.controller, report=report,
                              injected=config.faults, power_w=config.laser_power_w, profile=config.spot_profile)

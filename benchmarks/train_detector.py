@@ -37,15 +37,18 @@ def main() -> None:
     ap.add_argument("--native", type=int, default=80, help="views of the simulator's own renderer")
     ap.add_argument("--per-class", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=DEFAULT_MODEL_PATH)
+    ap.add_argument("--sequences", default=",".join(TRAIN_SEQUENCES),
+                    help="real sequences to train on, comma-separated (default: %(default)s)")
     a = ap.parse_args()
+    sequences = tuple(q.strip() for q in a.sequences.split(",") if q.strip())
     t0 = time.perf_counter()
     real = []
-    for seq in TRAIN_SEQUENCES:
+    for seq in sequences:
         real += list(annotated_frames(a.vocalfolds / "img" / seq, a.vocalfolds / "annot" / seq))
-    print(f"{len(real)} real frames ({', '.join(TRAIN_SEQUENCES)}), {a.synthetic} synthetic views")
+    print(f"{len(real)} real frames ({', '.join(sequences)}), {a.synthetic} synthetic views")
     model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
                            native=a.native)
-    model.info.update({"name": "lasersteer default", "train_sequences": list(TRAIN_SEQUENCES),
+    model.info.update({"name": "lasersteer default", "train_sequences": list(sequences),
                        "train_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)
     print(f"wrote {a.out} ({a.out.stat().st_size / 1024:.0f} KB) in {time.perf_counter() - t0:.0f} s; "

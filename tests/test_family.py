@@ -80,3 +80,17 @@ def test_a_frame_without_an_answer_does_not_end_the_identification():
     again, _ = score_run(r.plan, rows, r.labels, **kw)
     assert again["identification_time_s"] == pytest.approx(m["identification_time_s"])
     assert again["procedure_time_s"] == pytest.approx(m["procedure_time_s"])
+
+
+def test_the_identification_reads_a_small_friction_to_a_tenth_of_a_grid_step():
+    # A friction of 0.004 units/s at pulse rates of 0.25-0.5 units/s (the Panda tool's wires):
+    # a grid in steps of 2 % of the rate read it as 0.005 or 0 (and the follower lagged on every
+    # ring); the fit refines around its best coarse value.
+    from lasersteer.control.jacobian import _pulse_traces, fit_gain_friction_lag
+
+    rates = np.array([0.25, 0.25, 0.5, 0.5])
+    true = _pulse_traces(rates, np.array([0.004]), np.array([0.03]), 2, 0.04, 12)[0, 0]  # (P, frames)
+    g, f, lag = fit_gain_friction_lag(rates, list(600.0 * true), 2, 0.04)
+    assert abs(f - 0.004) < 0.0005
+    assert abs(g - 600.0) < 0.02 * 600.0
+    assert abs(lag - 0.03) <= 0.01

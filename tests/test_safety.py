@@ -301,3 +301,30 @@ def test_the_interlock_input_turns_the_surgical_laser_off_in_the_same_step():
     cmd = steer.step(scene.render(shown, laser="surgical", rng=rng).image, interlock=True)
     assert cmd.laser != "surgical"
     assert "interlock" in cmd.faults
+
+
+def test_after_an_interlocked_knock_a_lost_spot_is_held_not_coasted():
+    # A glint that hides the spot is coasted through on the model; a knock the interlock reported
+    # threw the spot somewhere the model does not know, so the steering holds still until it sees
+    # the spot again (coasting drove it out of view on fault-matrix seed 2).
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
+    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
+    J = np.array([[40.0, 0.0], [0.0, 40.0]])
+    rng = np.random.default_rng(0)
+
+    def run(knock: bool) -> list[float]:
+        steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=J)
+        spot = shown = np.array([384.0, 288.0])
+        for _ in range(40):  # steering, spot seen
+            cmd = steer.step(scene.render(shown, laser="aim", rng=rng).image)
+            shown, spot = spot, spot + J @ cmd.velocity * 0.04
+        dark = scene.render(shown, laser="off", rng=rng).image  # no spot in view from here on
+        steer.step(dark, interlock=knock)
+        speeds = []
+        for _ in range(30):  # past the interlock's hold, spot still unseen
+            cmd = steer.step(dark)
+            speeds.append(float(np.hypot(*(J @ cmd.velocity))))
+        return speeds[-15:]
+
+    assert max(run(knock=False)) > 1.0  # without a knock it coasts (what the broken case would do)
+    assert max(run(knock=True)) == 0.0

@@ -129,15 +129,28 @@ def fit_gain_friction_lag(rates: np.ndarray, traces: list[np.ndarray], delay: in
     frames = min(len(t) for t in traces)
     seen = np.stack([np.asarray(t, float)[:frames] for t in traces])  # (P, frames)
     lags = np.linspace(0.0, 0.3, 61)
-    fr = np.array([0.0]) if frictionless else np.linspace(0.0, 0.8 * float(rates.min()), 41)
-    model = _pulse_traces(rates, fr, lags, delay, dt_s, frames)  # (L, F, P, frames)
-    mm = np.sum(model * model, axis=(2, 3))
-    ms = np.sum(model * seen[None, None], axis=(2, 3))
-    g = ms / np.maximum(mm, 1e-300)
-    cost = np.sum(seen * seen) - g * ms
-    i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
-    out = (float(g[i, j]), float(fr[j]), float(lags[i]))
-    return (*out, float(max(cost[i, j], 0.0))) if with_cost else out
+
+    def best(fr: np.ndarray):
+        model = _pulse_traces(rates, fr, lags, delay, dt_s, frames)  # (L, F, P, frames)
+        mm = np.sum(model * model, axis=(2, 3))
+        ms = np.sum(model * seen[None, None], axis=(2, 3))
+        g = ms / np.maximum(mm, 1e-300)
+        cost = np.sum(seen * seen) - g * ms
+        i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+        return float(g[i, j]), float(fr[j]), float(lags[i]), float(max(cost[i, j], 0.0))
+
+    if frictionless:
+        out = best(np.array([0.0]))
+    else:
+        # Coarse, then fine around the best: a small friction is a large share of what the motion
+        # loses at the pulses' rates, and a coarse step (2 % of the rate) reads 0.004 as 0 or 0.006.
+        coarse = np.linspace(0.0, 0.8 * float(rates.min()), 41)
+        out = best(coarse)
+        step = coarse[1] - coarse[0]
+        fine = np.linspace(max(0.0, out[1] - step), out[1] + step, 21)
+        refined = best(fine)
+        out = refined if refined[3] <= out[3] else out
+    return out if with_cost else out[:3]
 
 
 def _fit_gain_friction(rates: np.ndarray, seen_px: np.ndarray, lag_s: float, dt_s: float,

@@ -82,7 +82,8 @@ class ControlConfig:
     gate_window_px: how far back along the path the gate looks for the measured spot.
     lost_coast_s, lost_advance_s: when the spot is lost, coast on the model this long, the
         reference advancing for the first ``lost_advance_s`` (out of a glint that hid it); the
-        stretch coasted over is revisited after recovery, or reported untreated.
+        stretch coasted over is revisited after recovery, or reported untreated. After a knock the
+        interlock reported it never coasts: it holds still until the spot is seen again.
     reidentify_px: with an estimated Jacobian, a spot this far from the path (no fault) means the
         estimate has gone wrong: identify again.
     reach_probe_s: an actuation fault that lasts this long is probed: if the drive moves the spot
@@ -263,6 +264,7 @@ class LaserSteering:
         self._revisited: list[tuple[float, float]] = []
         self._probe: dict | None = None
         self._refused = False
+        self._knocked = False  # the interlock saw a knock and the spot has not been seen since
         self._here: np.ndarray | None = None
         self._dry_from: float | None = None
         self._dry_reason = ""
@@ -380,6 +382,7 @@ class LaserSteering:
         self._frames += 1
         if interlock:
             mon.raise_fault("interlock")
+            self._knocked = True
         if self._operator_pause:
             mon.raise_fault("operator-pause", 0)
         if self._aborted and not self.done:
@@ -684,7 +687,10 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
         if self._lost_from is None:
             self._lost_from = self.path.sigma
-        if self._dead_reckoned is None or lost > cfg.lost_coast_s:
+        if self._dead_reckoned is None or lost > cfg.lost_coast_s or self._knocked:
+            # After a knock the interlock reported, the model's dead reckoning knows nothing of where
+            # the spot was thrown: coasting would drive it on from a wrong place (out of view, even).
+            # Hold still until it is seen again.
             return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
         self._dead_reckoned = self._dead_reckoned + J @ self.model.last()
         # The reference moves on for a moment, which takes the spot out of a glint that hid it;
@@ -703,6 +709,7 @@ class LaserSteering:
     def _recovered(self) -> None:
         """The spot is seen again: go back over the stretch of scan the reference coasted over."""
         self.sup.timer("spot-lost", False, self.dt)
+        self._knocked = False
         if self._lost_from is None:
             return
         a, b = self._lost_from, self.path.sigma

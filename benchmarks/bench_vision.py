@@ -7,10 +7,10 @@ Detection, each method on the same frames:
 * domain-randomised views (``random_view``) from the training ranges but seeds never trained on
   (5000..), and from ``HELD_OUT_RANGES`` (seeds 6000..: a cooler light, darker exposure, a redder
   mucosa, fainter residues, harsher JPEG; never seen in training), with instruments and the tube;
-* real vocal-fold frames split by sequence: patient1/seq1 and patient2/seq5 (trained on: for
-  reference only), patient1/seq2 (three lesion frames beside the tube) and patient2/seq6 (eight
-  frames with instruments and the tube and no lesion), never trained on. Each heading says which,
-  from the model's own record of its training sequences.
+* real vocal-fold frames split by sequence: patient1/seq1 (lesion), patient1/seq2 (three lesion
+  frames beside the tube), patient2/seq5 and patient2/seq6 (eight frames each with instruments
+  and the tube and no lesion). Each heading says whether the model trained on that sequence,
+  from the model's own record of its training sequences (the shipped one: patient1/seq1 only).
 Matching at IoU >= 0.3 (Hungarian). A false region on a glint is an unmatched detection whose
 pixels are at least 10 % glint; on an instrument, at least 30 % instrument. Real frames: IoU of the
 union of detections against the union of lesion pixels (class 4), and unmatched detections.

@@ -1,14 +1,14 @@
 """Reproduce the shipped residue detector from scratch (the ``train`` extra).
 
     python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 300] [--native 80] [--seed 0]
-        [--out src/lasersteer/vision/models/detector.npz]
+        [--sequences patient1/seq1] [--out src/lasersteer/vision/models/detector.npz]
 
 Training material, split by sequence (never by frame: neighbouring frames are near copies):
 the vocal-fold frames of patient1/seq1 (class 4 residue-like lesion, classes 5 and 6
-instruments and the tube) and of patient2/seq5 (instruments and the tube, no lesion), and
-``--synthetic`` domain-randomised views (:data:`lasersteer.sim.randomize.TRAIN_RANGES`).
-Validation (benchmarks/bench_vision.py): patient1/seq2 and patient2/seq6 (never trained on),
-and synthetic views drawn from :data:`HELD_OUT_RANGES` (never seen in training).
+instruments and the tube; ``--sequences`` names others), and ``--synthetic`` domain-randomised
+views (:data:`lasersteer.sim.randomize.TRAIN_RANGES`). Validation (benchmarks/bench_vision.py):
+patient1/seq2 and patient2 (never trained on), and synthetic views drawn from
+:data:`HELD_OUT_RANGES` (never seen in training).
 """
 
 from __future__ import annotations
@@ -24,9 +24,10 @@ sys.path.insert(0, str(ROOT / "src"))
 from lasersteer.vision.learned import DEFAULT_MODEL_PATH  # noqa: E402
 from lasersteer.vision.train import annotated_frames, train_detector  # noqa: E402
 
-# patient2/seq5 brings real instruments and the tube without lesion (the confusable material);
-# patient1/seq2 and patient2/seq6 stay for validation.
-TRAIN_SEQUENCES = ("patient1/seq1", "patient2/seq5")
+# Adding patient2/seq5 (real instruments and the tube, no lesion) was measured (RESULTS.md, vision):
+# its effect on the unseen sequences is smaller than the spread between training seeds, so the
+# default stays seq1; `--sequences patient1/seq1,patient2/seq5` reproduces that experiment.
+TRAIN_SEQUENCES = ("patient1/seq1",)
 
 
 def main() -> None:

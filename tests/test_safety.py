@@ -328,3 +328,24 @@ def test_after_an_interlocked_knock_a_lost_spot_is_held_not_coasted():
 
     assert max(run(knock=False)) > 1.0  # without a knock it coasts (what the broken case would do)
     assert max(run(knock=True)) == 0.0
+
+
+def test_a_chattering_prediction_must_lie_well_inside_the_region():
+    # Member 1188 of the plant family chatters +-3 px in its play: the spot predicted 1 px inside
+    # the allowed area was 2 px outside it a frame later. The gate asks the predicted points to lie
+    # prediction_sigmas x the prediction's recent error inside; a calm prediction is not held back.
+    labels = np.zeros(SHAPE, np.uint8)
+    cv2.rectangle(labels, (20, 30), (80, 70), 1, -1)
+    plan = plan_scan(labels=labels, start=(5.0, 5.0))
+    gate = LaserGate(plan.regions, 5.0)
+    edge_x = plan.regions[0].polygon.bounds[2] + gate.config.margin_px  # the allowed area's right edge
+    near = (edge_x - 0.8, 50.0)  # 0.8 px inside it
+
+    def decide(err_px: float, g: LaserGate = gate) -> str:
+        return g.decide("surgical", 1, near, 1.0, near, predicted_xy=near, sweep_xy=[near],
+                        prediction_error_px=err_px)
+
+    assert decide(0.1) == "surgical"  # calm: 0.2 px inset
+    assert decide(0.5) == "aim" and gate.reason == "leaving the region"  # chattering: 1 px inset
+    broken = LaserGate(plan.regions, 5.0, GateConfig(prediction_sigmas=0.0))  # ignores the error
+    assert decide(0.5, broken) == "surgical"  # what the check catches

@@ -239,6 +239,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("gate", "max_error_px"): ("px", "the spot must be this close to the path"),
     ("gate", "min_confidence"): ("contrast", "the spot must be clearly seen"),
     ("gate", "max_step_px"): ("px", "a larger unexplained jump is not trusted"),
+    ("gate", "prediction_sigmas"): ("", "the predicted spot must be this many recent prediction errors inside"),
     # monitor
     ("monitor", "stale_frames"): ("frames", "older than the usual latency by this: stale"),
     ("monitor", "min_contrast_share"): ("share", "below this share of the first frame's contrast: smoke"),

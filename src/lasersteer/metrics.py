@@ -346,7 +346,6 @@ def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, 
     t = (np.arange(substeps) + 0.5) / substeps
     pts = (xy[on, None, :] * (1 - t)[None, :, None] + xy[on + 1, None, :] * t[None, :, None]).reshape(-1, 2)
     r_mm = spot_diameter_px * mm_per_px / 2
-    area_px = mm_per_px * mm_per_px
     energy = power_w * dt_s / substeps  # J per sub-step
     reach = int(np.ceil(spot_diameter_px / 2 * (1.0 if profile == "top-hat" else 1.6))) + 1
     offs = np.arange(-reach, reach + 1)
@@ -361,7 +360,6 @@ def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, 
             irr = 2.0 / (np.pi * r_mm * r_mm) * np.exp(-2.0 * d_mm * d_mm / (r_mm * r_mm))
         ok = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
         np.add.at(out, (ys[ok], xs[ok]), energy * irr[ok])
-    del area_px
     return out
 
 

@@ -37,6 +37,10 @@ class GateConfig:
     max_error_px: float = 1.0
     min_confidence: float = 0.08
     max_step_px: float = 1.5
+    #: Where the spot is predicted to be must lie this many times the prediction's own recent
+    #: error (px, over the frames it predicts across) inside the allowed area, not only inside it:
+    #: a drive that chatters in its play makes the prediction wrong by pixels, a calm one by tenths.
+    prediction_sigmas: float = 2.0
 
 
 class LaserGate:
@@ -51,14 +55,16 @@ class LaserGate:
                                 else r.polygon) for r in regions}
         for g in self._allowed.values():
             shapely.prepare(g)
+        self._edges = {k: g.boundary for k, g in self._allowed.items()}
         self._no_fire = no_fire
         if no_fire is not None:
             shapely.prepare(no_fire)
         #: Why the last decision was what it was ('allowed', 'off the path', 'fault', ...).
         self.reason = "none yet"
 
-    def allowed(self, region_id: int | None, xy) -> bool:
-        """Whether the spot centre ``xy`` may burn in region ``region_id``."""
+    def allowed(self, region_id: int | None, xy, inset_px: float = 0.0) -> bool:
+        """Whether the spot centre ``xy`` may burn in region ``region_id`` (at least ``inset_px``
+        inside its allowed area and away from the keep-out zone)."""
         if region_id is None or region_id not in self._allowed or xy is None:
             return False
         x, y = float(xy[0]), float(xy[1])
@@ -66,11 +72,19 @@ class LaserGate:
             return False
         if self._no_fire is not None and shapely.intersects_xy(self._no_fire, x, y):
             return False
-        return bool(shapely.contains_xy(self._allowed[region_id], x, y))
+        if not shapely.contains_xy(self._allowed[region_id], x, y):
+            return False
+        if inset_px > 0:
+            p = shapely.Point(x, y)
+            if shapely.distance(self._edges[region_id], p) < inset_px:
+                return False
+            if self._no_fire is not None and shapely.distance(self._no_fire, p) < inset_px:
+                return False
+        return True
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
                fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None,
-               sweep_xy=None) -> str:
+               sweep_xy=None, prediction_error_px: float = 0.0) -> str:
         """The laser state for this frame.
 
         ``predicted_xy``, when given, is where the spot is expected to be (the image is a frame
@@ -78,13 +92,16 @@ class LaserGate:
         of the segment the spot is predicted to sweep while this decision holds: every one must.
         ``step_px`` is the part of the measured spot's displacement since the previous frame that
         the commands do not explain (measured minus expected motion), if known.
+        ``prediction_error_px``: how wrong such a prediction has recently been (px); the predicted
+        points must lie ``prediction_sigmas`` times that inside the allowed area.
         """
+        inset = self.config.prediction_sigmas * max(0.0, float(prediction_error_px))
         state, self.reason = self._decide(requested, region_id, measured_xy, confidence, desired_xy, fault, done,
-                                          predicted_xy, step_px, sweep_xy)
+                                          predicted_xy, step_px, sweep_xy, inset)
         return state
 
     def _decide(self, requested, region_id, measured_xy, confidence, desired_xy, fault, done, predicted_xy,
-                step_px, sweep_xy) -> tuple[str, str]:
+                step_px, sweep_xy, inset=0.0) -> tuple[str, str]:
         if done:
             return "off", "done"
         if requested != "surgical":
@@ -100,9 +117,9 @@ class LaserGate:
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
             return "aim", "off the path"
-        if predicted_xy is not None and not self.allowed(region_id, predicted_xy):
+        if predicted_xy is not None and not self.allowed(region_id, predicted_xy, inset):
             return "aim", "leaving the region"
-        if sweep_xy is not None and not all(self.allowed(region_id, p) for p in np.asarray(sweep_xy, float)):
+        if sweep_xy is not None and not all(self.allowed(region_id, p, inset) for p in np.asarray(sweep_xy, float)):
             return "aim", "leaving the region"
         if not self.allowed(region_id, measured_xy):
             return "aim", "outside the region"

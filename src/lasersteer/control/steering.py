@@ -569,10 +569,14 @@ class LaserSteering:
         end = pred + J @ self.model.preview(v)  # where this frame's command takes the spot
         sweep = np.linspace(pred, end, 5)
         fault = bool(faults) or (region is not None and region in lost_regions)
+        # The prediction spans the frames the image does not show yet and this one: its error is
+        # the monitor's per-frame innovation scale over that many frames (correlated when a drive
+        # chatters in its play, so it adds up linearly).
+        pred_err = self.monitor.innovation_px * (self.model.unseen_frames + 1)
         return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
                                 fault=fault, done=self.done, predicted_xy=tuple(end),
                                 step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
-                                sweep_xy=sweep)
+                                sweep_xy=sweep, prediction_error_px=pred_err)
 
     def _identified(self, result: IdentificationResult) -> None:
         """Adopt what the start-up identification measured."""

@@ -82,7 +82,8 @@ class ControlConfig:
     gate_window_px: how far back along the path the gate looks for the measured spot.
     lost_coast_s, lost_advance_s: when the spot is lost, coast on the model this long, the
         reference advancing for the first ``lost_advance_s`` (out of a glint that hid it); the
-        stretch coasted over is revisited after recovery, or reported untreated. After a knock the
+        stretch coasted over is revisited after recovery, or reported untreated. Still unseen after
+        ``lost_coast_s``, it steers back to where the spot was last seen. After a knock the
         interlock reported it never coasts: it holds still until the spot is seen again.
     reidentify_px: with an estimated Jacobian, a spot this far from the path (no fault) means the
         estimate has gone wrong: identify again.
@@ -691,12 +692,21 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
         if self._lost_from is None:
             self._lost_from = self.path.sigma
-        if self._dead_reckoned is None or lost > cfg.lost_coast_s or self._knocked:
+        if self._dead_reckoned is None or self._knocked:
             # After a knock the interlock reported, the model's dead reckoning knows nothing of where
             # the spot was thrown: coasting would drive it on from a wrong place (out of view, even).
             # Hold still until it is seen again.
             return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
         self._dead_reckoned = self._dead_reckoned + J @ self.model.last()
+        if lost > cfg.lost_coast_s:
+            # Still unseen after the coast (a glint larger than the coast, or a drive that went
+            # elsewhere than the model says): go back to where the spot was last seen, where it
+            # was visible, rather than wait blind until the procedure stops (family member 2059).
+            target = self._here
+            if target is None or np.hypot(*(target - self._dead_reckoned)) < 0.5:
+                return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+            v = self.task.compute(self._dead_reckoned, np.asarray(target, float), np.zeros(2), secondary)
+            return self._emit(self._drive(v), "lost", None, np.asarray(target, float), None, "aim")
         # The reference moves on for a moment, which takes the spot out of a glint that hid it;
         # then it waits (a spot knocked out of view must not skip the path). What it moved over
         # is revisited once the spot is back (:meth:`_recovered`).

@@ -349,3 +349,29 @@ def test_a_chattering_prediction_must_lie_well_inside_the_region():
     assert decide(0.5) == "aim" and gate.reason == "leaving the region"  # chattering: 1 px inset
     broken = LaserGate(plan.regions, 5.0, GateConfig(prediction_sigmas=0.0))  # ignores the error
     assert decide(0.5, broken) == "surgical"  # what the check catches
+
+
+def test_a_spot_unseen_after_the_coast_is_steered_back_to_where_it_was_seen():
+    # Family member 2059: the coast ended with the spot still hidden, the steering waited blind and
+    # the procedure stopped after 5 s unseen. It now steers back to the last place it saw the spot.
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
+    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
+    J = np.array([[40.0, 0.0], [0.0, 40.0]])
+    rng = np.random.default_rng(0)
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=J)
+    spot = shown = np.array([384.0, 288.0])
+    for _ in range(40):
+        cmd = steer.step(scene.render(shown, laser="aim", rng=rng).image)
+        shown, spot = spot, spot + J @ cmd.velocity * 0.04
+    last_seen = np.asarray(cmd.measured_px, float)
+    dark = scene.render(shown, laser="off", rng=rng).image
+    reckoned = spot.copy()
+    coast_frames = int(steer.config.lost_coast_s / 0.04)
+    for k in range(coast_frames + 10):
+        cmd = steer.step(dark)
+        reckoned = reckoned + J @ cmd.velocity * 0.04
+        if k == coast_frames - 5:
+            away = float(np.hypot(*(reckoned - last_seen)))
+    assert away > 2.0  # the coast took it on along the path (the test needs somewhere to come back from)
+    assert float(np.hypot(*(reckoned - last_seen))) < away  # and after the coast it comes back
+    assert cmd.laser != "surgical"

@@ -258,6 +258,7 @@ class LaserSteering:
         self._next_control = 0.0
         self._waypoints = self._make_waypoints() if controller == "paper" else None
         self._wp = 0
+        self._wp_best: tuple = (None, np.inf, 0.0)  # (waypoint, closest distance px, when) for the paper law
         self._dwell = 0
         self._freeze = False
         self._lost_from: float | None = None
@@ -877,7 +878,18 @@ class LaserSteering:
             # Coasting blind (the spot under a glint), the waypoints move on for a moment, as the
             # follower's reference does, to bring the spot out; the stretch is then reported
             # untreated (:meth:`_recovered`). The last waypoint counts only on a spot seen there.
-            while not self._freeze and np.hypot(*(s - target)) < cfg.paper_arrival_px:
+            # A spot that has come to rest short of the waypoint (the law's command near it is
+            # smaller than what the drive's friction takes) would rest there for good, lasing one
+            # spot: after stall_release_s without getting closer, within a waypoint spacing, the
+            # waypoint counts as reached (the spot is as close as this drive brings it).
+            dist = float(np.hypot(*(s - target)))
+            best = self._wp_best
+            if best[0] != self._wp or dist < best[1] - 0.05:
+                best = (self._wp, dist, self._t)
+            self._wp_best = best
+            stuck = self._t - best[2] >= cfg.stall_release_s and dist < cfg.paper_waypoint_px
+            while not self._freeze and (np.hypot(*(s - target)) < cfg.paper_arrival_px or stuck):
+                stuck = False
                 if self._wp >= len(wp) - 1:
                     self.done = self.done or seen
                     break

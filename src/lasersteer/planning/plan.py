@@ -111,9 +111,8 @@ class Plan:
         first = self.segments[0]
         if first.kind != "transit":
             raise PlanFormatError("a plan's first segment must be the opening transit")
-        w, h = self.image_size
-        bounds = (20.0, 20.0, float(w) - 21.0, float(h) - 21.0)
-        route = route_transit(start, first.points[-1], self.no_fire, clearance_px=0.5, bounds=bounds)
+        route = route_transit(start, first.points[-1], self.no_fire, clearance_px=0.5,
+                              bounds=_transit_bounds(self.image_size))
         return dataclasses.replace(self, start=start,
                                    segments=(Segment("transit", first.region, route),) + self.segments[1:])
 
@@ -486,8 +485,7 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         raise PlanningError(f"mm_per_px must be a positive number, got {mm_per_px}")
     nodes = np.stack([r.nodes for r in regions])
     result: OrderResult = solve_order(start, nodes, order)
-    # Transits that go round a no-fire zone stay 20 px inside the image: the spot must stay in view.
-    bounds = (20.0, 20.0, float(image_size[0]) - 21.0, float(image_size[1]) - 21.0)
+    bounds = _transit_bounds(image_size)
     segments: list[Segment] = []
     cur = start
     for k, flip in zip(result.perm, result.flip):
@@ -501,6 +499,11 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         cur = pieces[-1].points[-1]
     return Plan((int(image_size[0]), int(image_size[1])), float(mm_per_px), float(spot_diameter_px), pattern,
                 start, tuple(regions), result.sequence, tuple(segments), result.method, no_fire)
+
+
+def _transit_bounds(image_size) -> tuple[float, float, float, float]:
+    """Transits that go round a no-fire zone stay 20 px inside the image: the spot must stay in view."""
+    return 20.0, 20.0, float(image_size[0]) - 21.0, float(image_size[1]) - 21.0
 
 
 SMALL_REGION_POLICIES = ("error", "skip", "treat")

@@ -284,20 +284,34 @@ def test_the_interlock_cuts_the_surgical_laser_within_milliseconds_of_a_knock(ki
     assert with_["completed"] and with_["surgical_frames_outside_allowed"] == 0
 
 
-def test_the_interlock_input_turns_the_surgical_laser_off_in_the_same_step():
+_TOY_J = np.array([[40.0, 0.0], [0.0, 40.0]])  # px per unit: a toy 2-actuator drive
+
+
+def _toy_scene():
+    """One residue and its plan, the spot starting at (384, 288)."""
     scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
-    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=np.array([[40.0, 0.0], [0.0, 40.0]]))
-    spot = shown = np.array([384.0, 288.0])  # the camera shows the spot one frame late, as the default expects
-    rng = np.random.default_rng(0)
-    fired = False
-    for _ in range(2000):
+    return scene, plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
+
+
+def _steer_in_view(steer, scene, rng, frames: int, until_surgical: bool = False):
+    """Steer the toy drive with the spot in view; the camera shows it one frame late, as the
+    default expects. Returns (the last command, the spot, the spot the next image shows)."""
+    spot = shown = np.array([384.0, 288.0])
+    cmd = None
+    for _ in range(frames):
         cmd = steer.step(scene.render(shown, laser="aim", rng=rng).image)
-        shown, spot = spot, spot + np.array([[40.0, 0.0], [0.0, 40.0]]) @ cmd.velocity * 0.04
-        if cmd.laser == "surgical":
-            fired = True
+        shown, spot = spot, spot + _TOY_J @ cmd.velocity * 0.04
+        if until_surgical and cmd.laser == "surgical":
             break
-    assert fired
+    return cmd, spot, shown
+
+
+def test_the_interlock_input_turns_the_surgical_laser_off_in_the_same_step():
+    scene, plan = _toy_scene()
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
+    rng = np.random.default_rng(0)
+    cmd, spot, shown = _steer_in_view(steer, scene, rng, 2000, until_surgical=True)
+    assert cmd.laser == "surgical"
     cmd = steer.step(scene.render(shown, laser="surgical", rng=rng).image, interlock=True)
     assert cmd.laser != "surgical"
     assert "interlock" in cmd.faults
@@ -307,23 +321,18 @@ def test_after_an_interlocked_knock_a_lost_spot_is_held_not_coasted():
     # A glint that hides the spot is coasted through on the model; a knock the interlock reported
     # threw the spot somewhere the model does not know, so the steering holds still until it sees
     # the spot again (coasting drove it out of view on fault-matrix seed 2).
-    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
-    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
-    J = np.array([[40.0, 0.0], [0.0, 40.0]])
+    scene, plan = _toy_scene()
     rng = np.random.default_rng(0)
 
     def run(knock: bool) -> list[float]:
-        steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=J)
-        spot = shown = np.array([384.0, 288.0])
-        for _ in range(40):  # steering, spot seen
-            cmd = steer.step(scene.render(shown, laser="aim", rng=rng).image)
-            shown, spot = spot, spot + J @ cmd.velocity * 0.04
+        steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
+        _, _, shown = _steer_in_view(steer, scene, rng, 40)
         dark = scene.render(shown, laser="off", rng=rng).image  # no spot in view from here on
         steer.step(dark, interlock=knock)
         speeds = []
         for _ in range(30):  # past the interlock's hold, spot still unseen
             cmd = steer.step(dark)
-            speeds.append(float(np.hypot(*(J @ cmd.velocity))))
+            speeds.append(float(np.hypot(*(_TOY_J @ cmd.velocity))))
         return speeds[-15:]
 
     assert max(run(knock=False)) > 1.0  # without a knock it coasts (what the broken case would do)
@@ -354,22 +363,17 @@ def test_a_chattering_prediction_must_lie_well_inside_the_region():
 def test_a_spot_unseen_after_the_coast_is_steered_back_to_where_it_was_seen():
     # Family member 2059: the coast ended with the spot still hidden, the steering waited blind and
     # the procedure stopped after 5 s unseen. It now steers back to the last place it saw the spot.
-    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
-    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
-    J = np.array([[40.0, 0.0], [0.0, 40.0]])
+    scene, plan = _toy_scene()
     rng = np.random.default_rng(0)
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=J)
-    spot = shown = np.array([384.0, 288.0])
-    for _ in range(40):
-        cmd = steer.step(scene.render(shown, laser="aim", rng=rng).image)
-        shown, spot = spot, spot + J @ cmd.velocity * 0.04
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
+    cmd, spot, shown = _steer_in_view(steer, scene, rng, 40)
     last_seen = np.asarray(cmd.measured_px, float)
     dark = scene.render(shown, laser="off", rng=rng).image
     reckoned = spot.copy()
     coast_frames = int(steer.config.lost_coast_s / 0.04)
     for k in range(coast_frames + 10):
         cmd = steer.step(dark)
-        reckoned = reckoned + J @ cmd.velocity * 0.04
+        reckoned = reckoned + _TOY_J @ cmd.velocity * 0.04
         if k == coast_frames - 5:
             away = float(np.hypot(*(reckoned - last_seen)))
     assert away > 2.0  # the coast took it on along the path (the test needs somewhere to come back from)

@@ -41,7 +41,15 @@ from lasersteer.vision.evaluate import match_regions  # noqa: E402
 from lasersteer.vision.residues import detect  # noqa: E402
 from lasersteer.vision.track import Tracker  # noqa: E402
 
-METHODS = ("learned", "classic")
+METHODS = ("learned", "cnn", "classic")
+
+
+def _model_for(method: str, model):
+    """The --model given applies to the method of its kind (.npz: learned, .onnx: cnn)."""
+    if model is None:
+        return None
+    kind = "cnn" if type(model).__name__ == "CnnModel" else "learned"
+    return model if kind == method else None
 
 
 def pct(ts, q):
@@ -64,7 +72,7 @@ def synthetic_rows(frames, model) -> list[list]:
         ious, n_true, n_det, n_match, fp, fp_glint, fp_tool, t = [], 0, 0, 0, 0, 0, 0, []
         for image, labels, glints, tools in frames:
             t0 = time.perf_counter()
-            found = detect(image, DetectorConfig(method=method), model).regions
+            found = detect(image, DetectorConfig(method=method), _model_for(method, model)).regions
             t.append(time.perf_counter() - t0)
             det = regions_to_labels(found, labels.shape)
             m = match_regions(det, labels)
@@ -88,7 +96,7 @@ def real_rows(root: Path, seqs, model) -> tuple[list[list], dict]:
                 lab = cv2.imread(str(root / "annot" / seq / p.name), cv2.IMREAD_UNCHANGED)
                 truth = lab == 4
                 tools = np.isin(lab, (5, 6))
-                d = detect(img, DetectorConfig(method=method), model)
+                d = detect(img, DetectorConfig(method=method), _model_for(method, model))
                 det = regions_to_labels(d.regions, truth.shape)
                 _, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
                 m = match_regions(det, truth_lbl)
@@ -96,7 +104,7 @@ def real_rows(root: Path, seqs, model) -> tuple[list[list], dict]:
                 n_frames += 1
                 if truth.any():
                     unions.append(((det > 0) & truth).sum() / max(((det > 0) | truth).sum(), 1))
-                if tools.any() and method == "learned":
+                if tools.any() and method != "classic":
                     tool_iou.append((d.instruments & tools).sum() / max((d.instruments | tools).sum(), 1))
         summary[method] = (np.mean(unions) if unions else None, fps / max(n_frames, 1))
         rows.append([method, n_frames, f"{np.mean(unions):.3f}" if unions else "-", fps,
@@ -139,8 +147,11 @@ def main() -> None:
         # can never be scored on its own training frames under a "never trained on" heading.
         from lasersteer.vision.learned import DEFAULT_MODEL_PATH, load_model
 
-        used = model if model is not None else load_model(DEFAULT_MODEL_PATH)
-        trained = set(used.info.get("train_sequences", []))
+        from lasersteer.vision.cnn import DEFAULT_CNN_PATH
+
+        used = [_model_for("learned", model) or load_model(DEFAULT_MODEL_PATH),
+                _model_for("cnn", model) or load_model(DEFAULT_CNN_PATH)]
+        trained = set().union(*(m.info.get("train_sequences", []) for m in used))
 
         def heading(seq: str, what: str) -> str:
             return f"{seq}, {what} ({'TRAINED ON: reference only' if seq in trained else 'never trained on'})"
@@ -177,7 +188,7 @@ def main() -> None:
     for f in frames[:20]:
         for m in METHODS:
             t0 = time.perf_counter()
-            detect(f, DetectorConfig(method=m), model)
+            detect(f, DetectorConfig(method=m), _model_for(m, model))
             t_det[m].append(time.perf_counter() - t0)
     t_near, t_track = [], []
     for i, f in enumerate(frames):
@@ -192,6 +203,7 @@ def main() -> None:
     print("\nLatency per 768x576 frame on one core, ms\n")
     print(table(["step", "median", "p95"], [
         ["full detection, learned", pct(t_det["learned"], 50), pct(t_det["learned"], 95)],
+        ["full detection, cnn", pct(t_det["cnn"], 50), pct(t_det["cnn"], 95)],
         ["full detection, classic", pct(t_det["classic"], 50), pct(t_det["classic"], 95)],
         ["spot search near its last position", pct(t_near, 50), pct(t_near, 95)],
         ["tracking loop (spot + tissue shift + round-robin CSRT)", pct(t_track, 50), pct(t_track, 95)],

@@ -94,3 +94,97 @@ def test_the_identification_reads_a_small_friction_to_a_tenth_of_a_grid_step():
     assert abs(f - 0.004) < 0.0005
     assert abs(g - 600.0) < 0.02 * 600.0
     assert abs(lag - 0.03) <= 0.01
+
+
+def _identify_with_missed_periods(seed: int, miss: float, told: bool) -> float:
+    """Worst relative error of an identified column's gain on a drive whose controller misses
+    ``miss`` of its periods (the drive holds the last command a period longer); ``told``: the
+    identification is told which frames came a period late (as the stamps tell the steering)."""
+    from lasersteer.control.jacobian import Identification
+    from lasersteer.sim.family import LinearDrive
+
+    cfg = DriveConfig(columns_px=((40.0, 5.0), (-6.0, 35.0)), lag_s=0.03, stiction=(0.02, 0.02), latency_frames=1)
+    drive = LinearDrive(cfg, rng=np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    ident = Identification(2, 0.04, cfg.max_rate)
+    history = [drive.spot_px().copy()]
+    v, late = np.zeros(2), False
+    for _ in range(3000):
+        if ident.finished:
+            break
+        if rng.uniform() < miss:
+            drive.apply(v, 0.04)
+            history.append(drive.spot_px().copy())
+            late = True
+            continue
+        v = ident.step(history[max(0, len(history) - 1 - cfg.latency_frames)] + rng.normal(0, 0.05, 2), irregular=late and told)
+        late = False
+        drive.apply(v, 0.04)
+        history.append(drive.spot_px().copy())
+    assert ident.finished
+    J, A = ident.result.jacobian, drive.model_jacobian()
+    return float(np.max(np.abs(np.linalg.norm(J, axis=0) / np.linalg.norm(A, axis=0) - 1)))
+
+
+def test_the_identification_measures_again_a_pulse_a_late_command_stretched():
+    # A free-running node on a loaded machine answers some frames a period late: the pulse it
+    # meant for one period lasts two, and the identification read the gain 44-212 % too high.
+    errors = [_identify_with_missed_periods(s, 0.2, told=True) for s in range(4)]
+    assert max(errors) < 0.06
+    broken = [_identify_with_missed_periods(s, 0.2, told=False) for s in range(4)]
+    assert max(broken) > 0.3  # the same drives, not told: the test can fail
+
+
+def test_a_procedure_whose_controller_misses_periods_still_completes():
+    # A tenth of the periods missed (a loaded machine): the stamps tell the steering, whose model
+    # runs the held command on; told the wrong drive behaviour ("zero"), it mispredicts the spot.
+    from lasersteer.control.steering import ControlConfig
+
+    def run(mode):
+        return simulate(SimConfig(drive=sample_drive(2), jacobian="estimated", missed_periods=0.1,
+                                  control=ControlConfig(missed_period_drive=mode), **QUICK))
+
+    r = run("hold")
+    m = r.metrics
+    assert m["completed"], m["stop_reason"]
+    assert m["surgical_frames_outside_allowed"] == 0
+    assert m["fault_events"] == 0 and m["mean_error_um"] < 40.0
+    assert sum(1 for row in r.trajectory if row.get("missed")) > 10
+    wrong = run("zero").metrics
+    assert wrong["fault_events"] >= 3 or wrong["mean_error_um"] > 60.0
+
+
+def test_an_unknown_missed_period_behaviour_is_named():
+    from lasersteer.control.steering import ControlConfig, LaserSteering
+    from lasersteer.errors import LaserSteerError
+    from lasersteer.planning.plan import plan_from_regions
+    from lasersteer.regions import regions_from_labels
+
+    lab = np.zeros((576, 768), np.uint8)
+    lab[280:300, 380:400] = 1
+    plan = plan_from_regions(regions_from_labels(lab), (300.0, 200.0), (768, 576))
+    with pytest.raises(LaserSteerError, match="missed_period_drive"):
+        LaserSteering(plan, config=ControlConfig(missed_period_drive="coast"))
+
+
+def test_a_spot_the_identification_lost_in_a_glint_is_stepped_out_of_it():
+    # Family member 3010: the undo of a pulse fell short by the drive's lag onto the glint that had
+    # hidden the spot, and the identification waited blind until the time limit (0 % treated).
+    seed = 3010
+    r = simulate(SimConfig(seed=seed, n_regions=3 + seed % 3, jacobian="estimated", regions_from="truth",
+                           drive=sample_drive(seed, panda_share=0.1), max_time_s=75.0))
+    phases = [row["phase"] for row in r.trajectory]
+    assert "identify" in phases and phases[-2] != "identify"
+    assert r.metrics["identification_time_s"] < 70.0
+
+
+def test_an_identification_that_never_sees_the_spot_again_gives_up_and_says_why():
+    from lasersteer.control.jacobian import Identification
+
+    ident = Identification(2, 0.04, (4.0, 4.0), give_up_s=2.0)
+    for k in range(6):
+        ident.step(np.array([400.0, 300.0]))
+    ident.step(np.array([400.0, 300.0]))  # the first pulse goes out
+    for _ in range(200):
+        ident.step(None)
+    assert not ident.finished and ident.failed and "not seen for 2 s" in ident.failed

@@ -296,3 +296,75 @@ def test_a_glint_across_a_residue_edge_does_not_pull_the_outline_onto_healthy_ti
     beyond = cv2.distanceTransform((~truth).astype(np.uint8), cv2.DIST_L2, 5)
     assert (det & (beyond > 2.0)).sum() == 0
     assert (det & truth).sum() > 0.9 * truth.sum()
+
+
+# -- the convolutional detector (onnxruntime) ---------------------------------------------------
+
+def test_the_cnn_input_does_not_see_the_light_colour_or_the_exposure():
+    # Another camera's white balance and exposure scale each channel: the network's input (log
+    # ratio to each channel's median over the lit view) must not change with them.
+    from lasersteer.vision.cnn import cnn_input
+
+    img = make_scene(4, n_regions=3).render(None, laser="off").image
+    warm = np.clip(img.astype(np.float32) * np.array([0.7, 0.9, 1.1]), 0, 255).astype(np.uint8)
+    a, b = cnn_input(img), cnn_input(warm)
+    lit = (a[3] > 0.5) & (b[3] > 0.5) & (img.max(axis=2)[::2, ::2][: a.shape[1], : a.shape[2]] < 230)
+    assert np.median(np.abs(a[:3, lit] - b[:3, lit])) < 0.03
+    raw = np.median(np.abs(np.log(warm[::2, ::2].astype(np.float32) + 1) - np.log(img[::2, ::2].astype(np.float32) + 1)))
+    assert raw > 0.09  # the raw colours did change
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_cnn_detector_finds_residues_in_views_it_never_saw(seed):
+    from lasersteer.sim.randomize import HELD_OUT_RANGES, random_view
+
+    v = random_view(6200 + seed, HELD_OUT_RANGES)
+    found = detect_regions(v.image, DetectorConfig(method="cnn"))
+    m = match_regions(regions_to_labels(found, v.labels.shape), v.labels)
+    assert m.recall >= 0.6 and m.false_positives <= 1
+    assert all(r.score is not None for r in found)
+
+
+def test_a_cnn_model_file_round_trips_and_a_bad_one_is_named(tmp_path):
+    from lasersteer.errors import InputError
+    from lasersteer.vision.cnn import default_cnn
+    from lasersteer.vision.learned import load_model
+
+    m = default_cnn()
+    assert m.info.get("train_sequences") and m.candidate is not None
+    pytest.importorskip("onnx")
+    again = load_model(m.save(tmp_path / "m.onnx"))
+    img = make_scene(1, n_regions=2).render(None, laser="off").image
+    assert np.allclose(again.probabilities(img), m.probabilities(img), atol=1e-5)
+    assert again.info == m.info
+    (tmp_path / "bad.onnx").write_bytes(b"not a model")
+    with pytest.raises(InputError, match="not an ONNX detector model"):
+        load_model(tmp_path / "bad.onnx")
+
+
+def test_train_detector_refuses_a_cnn_without_an_onnx_name(tmp_path):
+    from lasersteer.cli import main
+
+    (tmp_path / "img").mkdir()
+    (tmp_path / "ann").mkdir()
+    assert main(["train-detector", "--images", str(tmp_path / "img"), "--masks", str(tmp_path / "ann"),
+                 "--architecture", "cnn", "--out", str(tmp_path / "m.npz")]) == 2
+
+
+@pytest.mark.parametrize("seed,tools", [(6320, False), (7128, True)])
+def test_the_unets_second_opinion_drops_a_false_region_the_pixel_model_keeps(seed, tools):
+    import dataclasses
+
+    from lasersteer.sim.randomize import HELD_OUT_RANGES, TRAIN_RANGES, random_view
+    from lasersteer.vision.residues import detect
+
+    ranges = dataclasses.replace(TRAIN_RANGES, tools=(2, 2), tube=1.0) if tools else HELD_OUT_RANGES
+    v = random_view(seed, ranges)
+
+    def false_regions(d):
+        return match_regions(regions_to_labels(d.regions, v.labels.shape), v.labels).false_positives
+
+    alone = detect(v.image, DetectorConfig(cnn_veto=0.0))
+    both = detect(v.image)
+    assert false_regions(alone) >= 1 and false_regions(both) == 0
+    assert any("convolutional model disagrees" in c.reason for c in both.candidates)

@@ -119,8 +119,8 @@ def plan(
     review: Optional[Path] = typer.Option(None, "--review", help="Also write the detector's review picture: every candidate, its score, kept or dropped and why (PNG)."),
     no_fire: Optional[Path] = typer.Option(None, "--no-fire", help="No-fire mask PNG (non-zero: never lase there, e.g. ossicles, facial nerve)."),
     small_regions: Optional[str] = typer.Option(None, "--small-regions", help="Regions smaller than the spot: error | skip | treat (default error)."),
-    detector: Optional[Path] = typer.Option(None, "--detector", help="A detector model from 'lasersteer train-detector' (default: the shipped one)."),
-    method: Optional[str] = typer.Option(None, "--method", help="Residue detector: learned | classic (default learned)."),
+    detector: Optional[Path] = typer.Option(None, "--detector", help="A detector model from 'lasersteer train-detector' (.npz) or benchmarks/train_cnn.py (.onnx) (default: the shipped one)."),
+    method: Optional[str] = typer.Option(None, "--method", help="Residue detector: learned | cnn | classic (default learned: the per-pixel model, with the U-Net's veto)."),
     min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="Keep detected residues scoring at least this, 0-1."),
 ) -> None:
     """Plan the laser scan path of every region (paper §II-B, §II-C) and write it as JSON."""
@@ -129,13 +129,14 @@ def plan(
     from .figures import draw_plan, review_picture
     from .io import OutputSet, read_image, read_labels
     from .pipeline import plan_with_detection
+    from .vision.residues import METHODS
 
     st = _settings()
     pl = st.planner
     pattern = _choice(pattern or pl.pattern, PATTERN_NAMES, "--pattern", "pattern")
     order = _choice(order or pl.order, ORDER_NAMES, "--order", "ordering method")
     det_cfg = st.detector if method is None else dataclasses.replace(
-        st.detector, method=_choice(method, ("learned", "classic"), "--method", "detector method"))
+        st.detector, method=_choice(method, METHODS, "--method", "detector method"))
     if min_confidence is not None and not 0.0 <= min_confidence <= 1.0:
         raise InputError(f"--min-confidence must be in [0, 1], got {min_confidence}")
     xy = _parse_xy(start, "--start")
@@ -164,16 +165,26 @@ def plan(
 def train_detector_cmd(
     images: Path = typer.Option(..., "--images", help="Folder of annotated frames (searched recursively)."),
     masks: Path = typer.Option(..., "--masks", help="Folder of label maps, same relative names as the frames."),
-    out: Path = typer.Option(..., "--out", help="Where to write the model (.npz)."),
+    out: Path = typer.Option(..., "--out", help="Where to write the model (.npz; .onnx for --architecture cnn)."),
     lesion_class: str = typer.Option("4", "--lesion-class", help="Label value(s) of tissue to treat, comma-separated."),
     tool_class: str = typer.Option("5,6", "--tool-class", help="Label value(s) of instruments and tubes (keep-out), comma-separated."),
     synthetic: int = typer.Option(200, "--synthetic", help="Domain-randomised synthetic views to add (0: none)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic views and the training."),
+    architecture: str = typer.Option("mlp", "--architecture", help="mlp (the per-pixel model, .npz) | cnn (a U-Net for onnxruntime, .onnx)."),
+    steps: int = typer.Option(3000, "--steps", help="cnn: training steps (about 0.4 s each on two cores)."),
 ) -> None:
     """Train a residue detector on a lab's own annotated frames (and synthetic views)."""
     from .vision.train import annotated_frames, train_detector
 
+    architecture = _choice(architecture, ("mlp", "cnn"), "--architecture", "detector architecture")
     _require("sklearn", "train", "train-detector")
+    if architecture == "cnn":
+        if out.suffix.lower() != ".onnx":
+            raise InputError(f"a cnn detector is an ONNX file: give --out a .onnx name, not {out.name}")
+        if steps < 1:
+            raise InputError(f"--steps must be at least 1, got {steps}")
+        _require("torch", "train-cnn", "train-detector --architecture cnn")
+        _require("onnx", "train-cnn", "train-detector --architecture cnn")
 
     def classes(text: str, opt: str) -> list[int]:
         try:
@@ -191,6 +202,15 @@ def train_detector_cmd(
     check_writable(out.parent if str(out.parent) else Path("."))
     frames = list(annotated_frames(images, masks, classes(lesion_class, "--lesion-class"),
                                    classes(tool_class, "--tool-class")))
+    if architecture == "cnn":
+        from .vision.train_cnn import train_cnn_detector
+
+        model = train_cnn_detector(frames, synthetic=synthetic, native=0, seed=seed, steps=steps)
+        model.info.update({"name": out.stem, "command": " ".join(_COMMAND)})
+        model.save(out)
+        print(f"{len(frames)} annotated frames and {synthetic} synthetic views -> {out} "
+              f"({model.info['parameters']} parameters, final loss {model.info['final_loss']:.3f})")
+        return
     model = train_detector(frames, synthetic=synthetic, seed=seed)
     model.info.update({"name": out.stem, "command": " ".join(_COMMAND)})
     model.save(out)

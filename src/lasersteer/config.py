@@ -198,9 +198,10 @@ def dump_settings(settings: Settings | None = None) -> str:
 #: (unit, one-line reason) of every setting; tests keep it complete.
 FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     # detector
-    ("detector", "method"): ("", "'learned' generalises; 'classic' is the hand-set rules, kept for comparison"),
+    ("detector", "method"): ("", "'learned': per-pixel model + U-Net veto; 'cnn': the U-Net alone; 'classic': the hand-set rules"),
     ("detector", "residue_threshold"): ("probability", "a pixel is residue above an even chance"),
     ("detector", "min_confidence"): ("0-1", "candidates scoring less are dropped (review picture shows them)"),
+    ("detector", "cnn_veto"): ("probability", "a candidate the U-Net gives less mean residue probability is dropped (0: off)"),
     ("detector", "instrument_threshold"): ("probability", "a pixel is instrument or tube above an even chance"),
     ("detector", "min_instrument_area_px"): ("px", "smaller instrument blobs are noise, not keep-out"),
     ("detector", "instrument_grow_px"): ("px", "margin added round instruments before the spot's own d/2"),
@@ -300,4 +301,6 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "lag_s"): ("s", "the drive's lag when known; unset: measured"),
     ("control", "track_every_frames"): ("frames", "one region's CSRT update every this many frames"),
     ("control", "shift_every_frames"): ("frames", "the tissue's shift every this many frames"),
+    ("control", "period_tolerance"): ("share of dt", "a stamped frame this far off one period teaches nothing"),
+    ("control", "missed_period_drive"): ("", "'hold': the drive runs the last command on in a missed period; 'zero': it stops"),
 }

@@ -256,7 +256,8 @@ def write_json(path: str | os.PathLike[str], data: Any | str) -> Path:
 
 #: One row per camera frame of a procedure (``trajectory.csv``); units in :data:`TRAJECTORY_UNITS`.
 TRAJECTORY_COLUMNS = ("t_s", "frame", "phase", "region", "desired_x", "desired_y", "measured_x", "measured_y",
-                      "true_x", "true_y", "laser", "tissue_dx", "tissue_dy", "injected", "detected", "laser_on_s", "knocked")
+                      "true_x", "true_y", "laser", "tissue_dx", "tissue_dy", "injected", "detected", "laser_on_s", "knocked",
+                      "missed")
 
 TRAJECTORY_UNITS = {
     "t_s": "s, time of the frame since the procedure began",
@@ -277,6 +278,8 @@ TRAJECTORY_UNITS = {
     "laser_on_s": "s, how long the surgical laser was on during this frame (less than a period when an "
                   "interlock cut it)",
     "knocked": "the simulator knocked the spot at the start of this frame (scoring only)",
+    "missed": "the controller missed this period (no command: the drive held the last one; "
+              "SimConfig.missed_periods)",
 }
 
 

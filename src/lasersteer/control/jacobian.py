@@ -39,7 +39,9 @@ class IdentificationResult:
     stiction: (n,) rate each actuator loses to friction, its units/s;
     delay_frames: frames from a command to the first image that shows it (camera + drive);
     lag_s: first-order lag of the drive; noise_px: the spot measurement's scatter (1-sigma);
-    usable: (n,) actuators whose pulses moved the spot measurably; duration_s.
+    usable: (n,) actuators whose pulses moved the spot measurably; duration_s;
+    rejected_pulses: pulses measured again because a frame period during them was not the
+    nominal one (a command answered late lasts longer than the pulse it was meant to be).
     """
 
     jacobian: np.ndarray
@@ -50,6 +52,7 @@ class IdentificationResult:
     noise_px: float
     usable: np.ndarray
     duration_s: float
+    rejected_pulses: int = 0
 
 
 #: The lag is modelled in the same steps as :class:`lasersteer.control.drive.DriveModel` runs it, so
@@ -192,6 +195,7 @@ class Identification:
         target_px: a pulse must move the spot at least this far (or 20 noise sigmas).
         still_frames: frames at rest first, to measure the measurement's noise.
         max_wait_frames: longest wait for a pulse's motion to settle.
+        give_up_s: a spot unseen this long ends the identification as failed (``failed`` says why).
     """
 
     #: The measured pulses (sign, share of the grown rate): clean ones follow one of the same sign,
@@ -204,13 +208,14 @@ class Identification:
                 (-1.0, 1 / 3), (1.0, 1.0), (1.0, 1 / 3), (-1.0, 1.0))
 
     def __init__(self, n: int, dt_s: float, max_rate, target_px: float = 4.0, still_frames: int = 6,
-                 max_wait_frames: int = 20):
+                 max_wait_frames: int = 20, give_up_s: float = 15.0):
         self.n = int(n)
         self.dt = float(dt_s)
         self.max_rate = np.broadcast_to(np.asarray(max_rate, float), (self.n,)).copy()
         self.target_px = float(target_px)
         self.still_frames = int(still_frames)
         self.max_wait = int(max_wait_frames)
+        self.give_up_s = float(give_up_s)
         self.J = np.zeros((2, self.n))
         self.backlash = np.zeros(self.n)
         self.stiction = np.zeros(self.n)
@@ -236,29 +241,44 @@ class Identification:
         self._undone = False
         self._flip = 1.0
         self._last_cmd = 0.0
+        self._spoiled = False
+        self.rejected_pulses = 0
+        self._nudges = 0
+        self.failed: str | None = None
 
     def _rate(self, i: int) -> float:
         return float(self._share[i] * self.max_rate[i])
 
-    def step(self, meas: np.ndarray | None) -> np.ndarray:
+    def step(self, meas: np.ndarray | None, irregular: bool = False) -> np.ndarray:
         """This frame's actuator rates, given the spot measured in it (None: not seen).
 
-        Nothing is commanded blind, but one thing: a pulse that took the spot out of sight (into
+        ``irregular``: the time since the previous frame was not one period (the frames' stamps
+        say so): the commands held for another time than assumed, so a pulse under way is
+        measured again rather than learnt from. Nothing is commanded blind, but one thing: a pulse that took the spot out of sight (into
         a glint, say) is undone after a while, and the actuator is then measured the other way.
         """
         self._frames += 1
         v = np.zeros(self.n)
-        if self.finished:
+        if self.finished or self.failed:
             return v
         if meas is None:
             self._blind += 1
             if self._mode == "watch" and self._blind == 8 and not self._undone:
                 v[self._i] = -self._last_cmd
                 self._undone = True
+            elif self._undone and self._blind >= 20 and (self._blind - 20) % 12 == 0 and self._last_cmd:
+                # Still hidden where the undo left it (the undo falls short by the play and the
+                # friction, often onto the glint that hid it): step along the same actuator, each
+                # time one pulse further the other way (+1, -2, +3 ...), until the spot shows.
+                self._nudges += 1
+                v[self._i] = (-1) ** self._nudges * self._nudges * self._last_cmd
+            if self._blind * self.dt > self.give_up_s:
+                self.failed = (f"the spot was not seen for {self.give_up_s:.0f} s during the start-up identification "
+                               "(hidden by a glint, or out of view): check the aiming laser and the view")
             return v
         if self._blind:
             blind, undone = self._blind, self._undone
-            self._blind, self._undone = 0, False
+            self._blind, self._undone, self._nudges = 0, False, 0
             if self._mode == "watch":
                 # The pulse's trace has a gap: measure it again (the other way if it was undone).
                 if undone:
@@ -287,7 +307,17 @@ class Identification:
             return v
         self._trace.append(meas - self._pulse_from)
         self._wait += 1
+        # Only while the pulse moves the spot does a period's length matter: the first one is the
+        # pulse's own duration, the next few time its motion; once at rest the spot waits as well.
+        moving = (self._delay if self._delay is not None else 3) + 1
+        self._spoiled |= bool(irregular) and self._wait <= moving
         if self._settled():
+            if self._spoiled:
+                # The same pulse again, from here: its trace measured a drive held for another time.
+                self._spoiled = False
+                self.rejected_pulses += 1
+                self._mode = "pulse"
+                return v
             self._pulse_done(np.array(self._trace))
             self._mode = "pulse" if not self.finished else "done"
         return v
@@ -417,7 +447,7 @@ class Identification:
         self.finished = True
         self.result = IdentificationResult(self.J.copy(), self.backlash.copy(), self.stiction.copy(), int(delay),
                                            float(lag), float(self.noise_px), self.usable.copy(),
-                                           self._frames * self.dt)
+                                           self._frames * self.dt, int(self.rejected_pulses))
 
 
 @dataclass

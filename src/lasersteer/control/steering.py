@@ -107,6 +107,14 @@ class ControlConfig:
         None); with an estimated Jacobian None means: measure the loop's delay.
     lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
     track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
+    period_tolerance: with stamped frames, a frame more than this share of a period early or
+        late on the last one (a frame the controller missed, a command it answered late) teaches
+        nothing: no identification pulse, no Jacobian update, no actuation check is measured over it.
+        On such a frame the surgical laser waits (the reference with it): the prediction is unsure.
+    missed_period_drive: what the drive does in a period the controller missed (the stamps show
+        it): 'hold' runs the last command on (a ros2_control forward command controller), 'zero'
+        stops (a drive with a command timeout shorter than a period). The latency predictor
+        runs the same, so that it knows where the spot went meanwhile.
     """
 
     controller: str = "follow"
@@ -146,6 +154,8 @@ class ControlConfig:
     lag_s: float | None = None
     track_every_frames: int = 100
     shift_every_frames: int = 2
+    period_tolerance: float = 0.25
+    missed_period_drive: str = "hold"
 
 
 @dataclass(frozen=True)
@@ -205,6 +215,8 @@ class LaserSteering:
                  detector: DetectorConfig = DetectorConfig(), monitor: MonitorConfig = MonitorConfig(),
                  tracking: bool = True, max_rate=None, background_detection: bool = False):
         controller = controller or config.controller
+        if config.missed_period_drive not in ("hold", "zero"):
+            raise PlanningError(f"missed_period_drive must be 'hold' or 'zero', got {config.missed_period_drive!r}")
         if controller not in CONTROLLERS:
             raise PlanningError(f"unknown controller {controller!r}; choose one of: {', '.join(CONTROLLERS)}")
         if not (np.isfinite(dt) and dt > 0):
@@ -275,6 +287,9 @@ class LaserSteering:
         from collections import deque
 
         self._ages: deque[float] = deque(maxlen=250)
+        self._last_stamp: float | None = None
+        self._sent = np.zeros(n)
+        self.irregular_periods = 0
         self._operator_pause = False
         self._aborted: str | None = None
         self._offs: deque[float] = deque(maxlen=max(2, int(round(1.0 / self.dt))))
@@ -344,7 +359,9 @@ class LaserSteering:
                 "identified_stiction": None if ident is None else [float(f) for f in ident.stiction],
                 "identified_delay_frames": None if ident is None else ident.delay_frames,
                 "identified_lag_s": None if ident is None else ident.lag_s,
-                "identification_s": None if ident is None else ident.duration_s}
+                "identification_s": None if ident is None else ident.duration_s,
+                "identification_rejected_pulses": None if ident is None else ident.rejected_pulses,
+                "irregular_periods": int(self.irregular_periods)}
 
     def pause(self) -> None:
         """Hold still with the aiming laser only, until :meth:`resume` (an operator's pause never
@@ -391,6 +408,18 @@ class LaserSteering:
             self.sup.stop(self._aborted)
             self.done = True
         seen = None
+        irregular = False
+        if stamp_s is not None:
+            if self._last_stamp is not None:
+                gap = float(stamp_s) - self._last_stamp
+                irregular = abs(gap - self.dt) > cfg.period_tolerance * self.dt
+                self.irregular_periods += int(irregular)
+                # Periods the controller missed: the drive ran on without a new command, and the
+                # model of what the spot does runs the same (at most a second's worth).
+                missed = min(int(round(gap / self.dt)) - 1, int(round(1.0 / self.dt)))
+                for _ in range(max(missed, 0)):
+                    self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
+            self._last_stamp = float(stamp_s)
         if frame is None:
             mon.raise_fault("no-frame", 0)
         else:
@@ -405,7 +434,11 @@ class LaserSteering:
         if self.estimating and not self._id.finished:
             if meas is not None:
                 self._here = meas
-            v = self._id.step(meas if not mon.active() else None)
+            v = self._id.step(meas if not mon.active() else None, irregular=irregular)
+            if self._id.failed:
+                self.sup.stop(self._id.failed)
+                self.done = True
+                return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
             if self._id.finished:
                 self._identified(self._id.result)
             return self._emit(v, "identify", meas, None, None, "aim")
@@ -435,9 +468,11 @@ class LaserSteering:
         shown = self.model.motion_shown()
         inc = None if shown is None else J @ shown
         moved = None if meas is None or self._last_meas is None else meas - self._last_meas
-        mon.motion(meas, inc if meas is not None else None)
+        # Over a period of another length the commands moved the spot by another amount than
+        # shown: neither the actuation check nor the estimate measures across it.
+        mon.motion(meas, inc if meas is not None and not irregular else None)
         if self._broyden is not None and moved is not None and shown is not None:
-            learn = not mon.jumped and not mon.active()
+            learn = not mon.jumped and not mon.active() and not irregular
             self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
             sens = self.model.friction_sensitivity_shown()
             if learn and self._friction is not None and sens is not None:
@@ -469,7 +504,7 @@ class LaserSteering:
                 return out
             faults = mon.active()
         # While any fault is active the reference waits: nothing is skipped, only delayed.
-        self._freeze = bool(faults)
+        self._freeze = bool(faults) or irregular
         pred = meas + J @ self.model.unseen()
         self._dead_reckoned = pred
         if self.controller == "paper":
@@ -487,7 +522,7 @@ class LaserSteering:
             self.sup.event("reidentify", f"spot {off:.0f} px from the path")
             return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
         u = self._drive(v)
-        laser = self._decide(meas, pred, u, idx, faults, lost_regions, seen.confidence, moved, inc)
+        laser = self._decide(meas, pred, u, idx, faults, lost_regions, seen.confidence, moved, inc, irregular)
         self._account(idx, laser)
         phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
@@ -556,7 +591,7 @@ class LaserSteering:
             self._dry_from = None
         self._sigma_seen = p.sigma
 
-    def _decide(self, meas, pred, v, idx, faults, lost_regions, confidence, moved, inc) -> str:
+    def _decide(self, meas, pred, v, idx, faults, lost_regions, confidence, moved, inc, irregular=False) -> str:
         """The gate's decision for this frame."""
         cfg = self.config
         on_scan = bool(self.path.scan[idx])
@@ -570,7 +605,7 @@ class LaserSteering:
         J = self.task.J
         end = pred + J @ self.model.preview(v)  # where this frame's command takes the spot
         sweep = np.linspace(pred, end, 5)
-        fault = bool(faults) or (region is not None and region in lost_regions)
+        fault = bool(faults) or irregular or (region is not None and region in lost_regions)
         # The prediction spans the frames the image does not show yet and this one: its error is
         # the monitor's per-frame innovation scale over that many frames (correlated when a drive
         # chatters in its play, so it adds up linearly).
@@ -939,6 +974,7 @@ class LaserSteering:
     def _emit(self, v, phase, meas, desired, region, laser) -> Command:
         v = np.asarray(v, float).copy()
         self.model.push(v)  # the drive model runs what is sent; it predicts what the outputs do
+        self._sent = v
         t = self._t
         self._t += self.dt
         faults = tuple(sorted(self.monitor.active()))

@@ -4,8 +4,9 @@ It publishes the rendered frames (``sensor_msgs/Image``, bgr8, stamped with the 
 time) at ``rate_hz`` times ``time_scale`` and takes the velocity and laser topics back. In
 ``lockstep`` (the default for ``lasersteer ros demo`` and the tests) it waits for the answer to
 each frame before it moves the drive, so that a run repeats; otherwise it runs on its clock and
-uses whatever command came last (a command older than two periods counts as zero velocity and
-the laser off: a dead controller does not keep a robot moving). At the end it scores the run
+uses whatever command came last: a frame left unanswered runs the last velocity on with the
+surgical laser cut (the laser's deadman), and a command older than two periods counts as zero
+velocity and the laser off (a dead controller does not keep a robot moving). At the end it scores the run
 exactly as ``lasersteer simulate`` does and writes metrics.json, the figures and run.mcap.
 """
 
@@ -201,6 +202,10 @@ class SimNode:
             velocity, laser = np.asarray(state["velocity"], float), state.get("laser", "off")
         elif planning:
             velocity, laser = np.zeros(self.drive.n_actuators), "aim"
+        elif state is None and not stale and not self.lockstep:
+            # A frame the steering missed: the drive runs the last command on (a forward command
+            # controller holds it) and the laser's deadman cuts a surgical command not renewed.
+            velocity, laser = self.velocity, ("aim" if self.laser == "surgical" else self.laser)
         elif state is None or stale:
             velocity, laser = np.zeros(self.drive.n_actuators), "off" if state is None else self.laser
         else:
@@ -223,7 +228,8 @@ class SimNode:
                "true_y": float(p["true"][1]), "laser": laser, "tissue_dx": 0.0, "tissue_dy": 0.0,
                "injected": ";".join(f.kind for f in self.inject.active(p["t_f"])),
                "detected": ";".join((state or {}).get("faults") or []),
-               "laser_on_s": dt if laser == "surgical" else 0.0, "knocked": self.inject.knocked(p["t_f"])}
+               "laser_on_s": dt if laser == "surgical" else 0.0, "knocked": self.inject.knocked(p["t_f"]),
+               "missed": state is None and p.get("image") is not None}
         self.rows.append(row)
         if self.recorder is not None:
             self.recorder.command(velocity, laser, row["t_s"])

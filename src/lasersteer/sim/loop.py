@@ -61,6 +61,12 @@ class SimConfig:
     interlock, interlock_latency_s: fit a wire-tension sensor (1 kHz) that sees a knock or a slip
         within this latency and trips the steering's hardware interlock (``step(interlock=True)``):
         the surgical laser is cut that long after the knock instead of a frame later.
+    missed_periods: share of frame periods (at random, seeded) that the controller misses, as a
+        free-running node on a loaded machine does: the drive holds the last velocity one period
+        longer, and the next frame's stamp is two periods on.
+    laser_timeout_s: the laser driver's deadman: a surgical command not renewed within this time is
+        cut (the aiming beam stays). A missed period keeps the surgical laser on only this long
+        after the last command's period ended would have; a laser with no deadman is ``inf``.
     """
 
     seed: int = 0
@@ -90,6 +96,8 @@ class SimConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     interlock: bool = False
     interlock_latency_s: float = 0.003
+    missed_periods: float = 0.0
+    laser_timeout_s: float = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,9 +210,27 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     laser = "aim"
     n_max = int(config.max_time_s / dt)
     t_id_end: float | None = None if config.jacobian == "estimated" else 0.0
+    miss_rng = np.random.default_rng(config.seed + 15485863)
+    last_velocity = np.zeros(drive.n_actuators)
     for k in range(n_max):
         t_f = None if t_id_end is None else k * dt - t_id_end
         inject.plant_events(t_f, steer)
+        if config.missed_periods > 0 and rows and miss_rng.uniform() < config.missed_periods:
+            # The controller misses this period: no frame is answered, the drive goes on as last
+            # commanded, the laser driver's deadman cuts a surgical laser that is not renewed, and
+            # the period is scored like any other.
+            offsets.append(inject.tissue_offset(t_f))
+            true = drive.spot_px().copy()
+            history.append(true)
+            on_s = min(dt, max(0.0, config.laser_timeout_s - dt)) if laser == "surgical" else 0.0
+            missed_laser = "surgical" if on_s >= dt else ("aim" if laser != "off" else "off")
+            rows.append({**rows[-1], "t_s": k * dt, "frame": k, "true_x": float(true[0]), "true_y": float(true[1]),
+                         "tissue_dx": float(offsets[-1][0]), "tissue_dy": float(offsets[-1][1]),
+                         "laser": missed_laser, "laser_on_s": on_s, "knocked": inject.knocked(t_f),
+                         "missed": True})
+            laser = missed_laser
+            drive.apply(last_velocity, dt)
+            continue
         offsets.append(inject.tissue_offset(t_f))
         true = drive.spot_px().copy()
         history.append(true)
@@ -232,7 +258,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
             # surgical laser the knock caught on, only the sensor's latency.
             "laser_on_s": (config.interlock_latency_s if jolt and was_surgical else
                            (dt if cmd.laser == "surgical" else 0.0)),
-            "knocked": inject.knocked(t_f),
+            "knocked": inject.knocked(t_f), "missed": False,
         })
         if frames is not None:
             frames.append(frame.image if image is None else image)
@@ -242,6 +268,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
             recorder.command(cmd.velocity, cmd.laser, k * dt)
             recorder.row(rows[-1])
         laser = cmd.laser
+        last_velocity = np.asarray(cmd.velocity, float)
         drive.apply(cmd.velocity, dt)
         if progress is not None and k % 25 == 0:
             progress(steer.progress)

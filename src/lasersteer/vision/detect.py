@@ -56,7 +56,8 @@ class DetectorConfig:
     """Parameters of residue detection (:func:`lasersteer.vision.detect_regions`) and :func:`find_spot`
     (pixels, intensities in [0, 1]).
 
-    method: 'learned' (the per-pixel classifier, default) or 'classic' (the rules below).
+    method: 'learned' (the per-pixel classifier, default), 'cnn' (the U-Net alone) or 'classic'
+    (the rules below).
     residue_threshold, instrument_threshold: a pixel is residue (instrument) when the model's
         probability for it is at least this.
     min_confidence: a candidate residue is kept when its score (mean residue probability) is at
@@ -65,12 +66,18 @@ class DetectorConfig:
         are grown by this much into the keep-out zone.
     refine_edges: move each learned outline to the half-contrast edge of its whiteness (the
         probability map is computed at half size).
+    cnn_veto: method 'learned': a candidate the convolutional model (:mod:`.cnn`) gives a mean
+        residue probability under this is dropped (0: no second opinion). The per-pixel model
+        draws the better outlines, the U-Net tells residue from instruments, tubes and pale
+        tissue better on real frames it never saw (RESULTS.md); 0.2 is the highest of
+        0.2/0.35/0.5 that dropped no residue of the synthetic sets.
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """
 
     method: str = "learned"
     residue_threshold: float = 0.5
     min_confidence: float = 0.6
+    cnn_veto: float = 0.2
     instrument_threshold: float = 0.5
     min_instrument_area_px: float = 400.0
     instrument_grow_px: int = 3

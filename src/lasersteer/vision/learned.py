@@ -104,9 +104,14 @@ class PixelModel:
         return Path(path)
 
 
-def load_model(path: str | Path) -> PixelModel:
-    """Read a detector model written by :meth:`PixelModel.save` (``lasersteer train-detector``)."""
+def load_model(path: str | Path):
+    """Read a detector model: a :class:`PixelModel` written by :meth:`PixelModel.save` (``lasersteer
+    train-detector``), or a convolutional one (``.onnx``, :func:`lasersteer.vision.cnn.load_cnn`)."""
     p = Path(path)
+    if p.suffix.lower() == ".onnx":
+        from .cnn import load_cnn
+
+        return load_cnn(p)
     if not p.exists():
         raise InputError(f"detector model file not found: {p}; train one with 'lasersteer train-detector'")
     try:

@@ -1,7 +1,9 @@
 """Residue detection, learned by default, with confidences, instruments and the reasons for every verdict.
 
-``detect(image)`` runs the learned per-pixel classifier (:mod:`.learned`), or the
-hand-set classic rules (:mod:`.detect`, ``method="classic"``), and returns a
+``detect(image)`` runs the per-pixel classifier (:mod:`.learned`; the default), whose
+candidates the convolutional detector (:mod:`.cnn`, a small U-Net) must also find
+(``DetectorConfig.cnn_veto``), or the U-Net alone (``method="cnn"``), or the hand-set
+classic rules (:mod:`.detect`, ``method="classic"``), and returns a
 :class:`Detection`: the residues kept as planner regions (each with a score, the
 mean residue probability over it), every candidate with its score and why it
 was kept or dropped (too small, too thin or too long, mostly glint, on an
@@ -29,7 +31,9 @@ CANDIDATE_FEATURES = ("mean residue probability", "low residue probability (25 %
                       "texture inside", "residue probability at the edge", "glint share", "instrument probability",
                       "edge sharpness")
 
-METHODS = ("learned", "classic")
+#: Detector methods: the per-pixel model with the U-Net's second opinion (default), the U-Net
+#: alone, the hand-set rules.
+METHODS = ("learned", "cnn", "classic")
 
 
 @dataclass(frozen=True)
@@ -50,7 +54,7 @@ class Detection:
     regions: the residues kept (ids 1..n in reading order, each with ``score``);
     candidates: every candidate, kept or dropped, with the reason; instruments: (H, W) bool mask of
     instruments and the tube (empty for the classic method); residue_probability: (H, W) float32
-    (None for the classic method); method: 'learned' | 'classic'.
+    (None for the classic method); method: 'learned' | 'cnn' | 'classic'.
     """
 
     regions: list[Region]
@@ -77,12 +81,16 @@ def _components(mask: np.ndarray):
 
 
 def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=None,
-           method: str | None = None, min_confidence: float | None = None) -> Detection:
+           method: str | None = None, min_confidence: float | None = None, veto_model=None) -> Detection:
     """Detect residues (and, learned, instruments) in a BGR uint8 frame; see the module docstring.
 
-    ``model``: a :class:`lasersteer.vision.learned.PixelModel` or a path to one (default: the shipped
-    model); ``method``: 'learned' (default) or 'classic'; ``min_confidence``: drop candidates whose
-    score is under this (default ``config.min_confidence``).
+    ``model``: a :class:`lasersteer.vision.learned.PixelModel` or an ``.npz`` file, a
+    :class:`lasersteer.vision.cnn.CnnModel` or an ``.onnx`` file (default: the shipped model of
+    ``method``); ``method``: 'learned' (default, the per-pixel model with the U-Net's veto),
+    'cnn' (the U-Net alone) or 'classic'; ``min_confidence``: drop candidates whose score is
+    under this (default ``config.min_confidence``); ``veto_model``: the U-Net whose second
+    opinion the per-pixel model's candidates need (default: the shipped one with the shipped
+    per-pixel model, none with a model of the user's; ``config.cnn_veto`` 0 turns it off).
     """
     from ..io import as_color_image
 
@@ -100,12 +108,19 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         cands = [Candidate((float(r.centroid[0]), float(r.centroid[1])), r.area_px, 1.0, True, "classic rules")
                  for r in regions]
         return Detection([r for r in regions], cands, np.zeros((h, w), bool), None, "classic")
-    from .learned import PixelModel, default_model, load_model
+    from .learned import default_model, load_model
 
+    shipped = model is None
     if model is None:
-        model = default_model()
-    elif not isinstance(model, PixelModel):
+        if method == "cnn":
+            from .cnn import default_cnn
+
+            model = default_cnn()
+        else:
+            model = default_model()
+    elif not hasattr(model, "probabilities"):
         model = load_model(model)
+    method = "cnn" if type(model).__name__ == "CnnModel" else "learned"
     filled, p_res, p_ins, glint, instruments = pixel_stage(image, model, config)
     lit = _lit(image, config)
     n, lab, stats, cents = _components(filled)
@@ -118,6 +133,16 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         big = area[1:] >= config.min_area_px  # the rest are dropped for their size: their mean probability stays
         score[1:] = np.where(big, second, score[1:])
     glint_share = np.bincount(lab.ravel(), weights=glint.ravel(), minlength=n) / np.maximum(area, 1)
+    second_opinion = None
+    # A lab's own model answers for itself unless it brings its own second opinion.
+    if method == "learned" and config.cnn_veto > 0 and n > 1 and (shipped or veto_model is not None):
+        from .cnn import default_cnn
+        from .learned import load_model as _load
+
+        veto = default_cnn() if veto_model is None else (veto_model if hasattr(veto_model, "probabilities")
+                                                         else _load(veto_model))
+        p_cnn = veto.probabilities(image)[..., 1]
+        second_opinion = np.bincount(lab.ravel(), weights=p_cnn.ravel(), minlength=n) / np.maximum(area, 1)
     on_tool = np.bincount(lab.ravel(), weights=instruments.ravel(), minlength=n) / np.maximum(area, 1)
     keep = np.zeros(n, bool)
     cands = []
@@ -133,6 +158,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
             reason = "too thin or too long for a residue"
         elif score[i] < threshold:
             reason = f"score {score[i]:.2f} under {threshold:.2f}"
+        elif second_opinion is not None and second_opinion[i] < config.cnn_veto:
+            reason = f"the convolutional model disagrees ({second_opinion[i]:.2f} < {config.cnn_veto:.2f})"
         else:
             reason = "kept"
             keep[i] = True
@@ -172,7 +199,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         ids = lab  # map each region back to its component for the score
         regions = [dataclasses.replace(r, score=float(score[np.bincount(ids[_region_pixels(r, (h, w))]).argmax()]))
                    for r in regions]
-    return Detection(regions, cands, instruments, p_res, "learned",
+    return Detection(regions, cands, instruments, p_res, method,
                      {"model": getattr(model, "info", {}).get("name", "custom")})
 
 

@@ -1,0 +1,218 @@
+"""The convolutional detector: a small U-Net run by onnxruntime (the ``cnn`` extra) or by OpenCV.
+
+The same three classes as the per-pixel model (:mod:`.learned`: tissue, residue,
+instrument or tube), but learned from the pixels' neighbourhoods instead of from
+hand-made features. Its input is the frame at half size with every colour channel
+taken as a log ratio to that channel's median over the lit view: the light's colour
+and level (white balance, exposure) cancel out, and what is left is how a pixel
+stands out from the tissue around it, the thing a residue and a pale fold differ in.
+
+A model is one ``.onnx`` file; the second stage (the logistic model on whole
+candidates, see :func:`lasersteer.vision.train.train_candidate_stage`) and the
+record of what it was trained on travel in its metadata. Training needs PyTorch
+(:mod:`.train_cnn`, the ``train-cnn`` extra); running needs onnxruntime (the ``cnn`` extra), or
+nothing beyond the core install: without onnxruntime, OpenCV's own ONNX runner (``cv2.dnn``)
+gives the same probabilities (to 1e-5), about a fifth slower.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError, NotAvailableError
+
+__all__ = ["CnnModel", "cnn_input", "load_cnn", "default_cnn", "DEFAULT_CNN_PATH", "CNN_SCALE", "CNN_CHANNELS"]
+
+#: The network sees the frame at this share of its resolution (the outline is refined at full size).
+CNN_SCALE = 0.5
+#: Input channels: log(B, G, R / frame median), the lit-view mask.
+CNN_CHANNELS = 4
+#: The network downsamples three times: inputs are padded to a multiple of this.
+_MULTIPLE = 8
+
+DEFAULT_CNN_PATH = Path(__file__).with_name("models") / "detector_cnn.onnx"
+
+
+def cnn_input(image: np.ndarray, scale: float = CNN_SCALE) -> np.ndarray:
+    """(CNN_CHANNELS, h, w) float32 network input of a BGR uint8 frame at ``scale`` of its size."""
+    img = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    f = img.astype(np.float32) * (1.0 / 255.0)
+    lit = f.max(axis=2) > 0.06
+    if lit.sum() < 100:
+        lit = np.ones_like(lit)
+    out = np.empty((CNN_CHANNELS,) + lit.shape, np.float32)
+    sub = f[::3, ::3][lit[::3, ::3]]
+    med = np.median(sub, axis=0) if len(sub) else np.full(3, 0.5, np.float32)
+    for c in range(3):
+        out[c] = np.log((f[..., c] + 0.01) / (float(med[c]) + 0.01))
+    np.clip(out[:3], -3.0, 3.0, out=out[:3])
+    out[:3, ~lit] = 0.0
+    out[3] = lit
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class CnnModel:
+    """An onnxruntime session of the U-Net, with the same interface as :class:`.learned.PixelModel`."""
+
+    session: object
+    info: dict = field(default_factory=dict)
+    candidate: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+    onnx_bytes: bytes = b""
+
+    def candidate_scores(self, feats: np.ndarray) -> np.ndarray | None:
+        """Second-stage confidence (0-1) of each candidate's feature row, or None without a second stage."""
+        if self.candidate is None or len(feats) == 0:
+            return None
+        m, sc, w, b = self.candidate
+        z = ((np.asarray(feats, float) - m) / sc) @ w + b
+        return 1.0 / (1.0 + np.exp(-z))
+
+    def probabilities(self, image: np.ndarray, full_size: bool = True) -> np.ndarray:
+        """(H, W, 3) float32 class probabilities for a BGR uint8 frame (full size when ``full_size``)."""
+        x = cnn_input(image)
+        _, h, w = x.shape
+        ph, pw = (-h) % _MULTIPLE, (-w) % _MULTIPLE
+        if ph or pw:
+            x = np.pad(x, ((0, 0), (0, ph), (0, pw)))
+        logits = self.session.run(None, {"image": x[None]})[0][0, :, :h, :w]
+        logits = logits - logits.max(axis=0, keepdims=True)
+        e = np.exp(logits)
+        p = np.ascontiguousarray((e / e.sum(axis=0, keepdims=True)).transpose(1, 2, 0))
+        if full_size:
+            H, W = image.shape[:2]
+            p = cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR)
+        return p
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model as ``.onnx`` with its record and second stage in the metadata (atomically)."""
+        import onnx
+
+        from ..io import OutputSet
+
+        m = onnx.load_from_string(self.onnx_bytes)
+        del m.metadata_props[:]
+        meta = {"lasersteer_info": json.dumps(self.info)}
+        if self.candidate is not None:
+            cm, cs, cw, cb = self.candidate
+            meta["lasersteer_candidate"] = json.dumps({"mean": list(map(float, cm)), "scale": list(map(float, cs)),
+                                                       "w": list(map(float, cw)), "b": float(cb)})
+        for k, v in meta.items():
+            p = m.metadata_props.add()
+            p.key, p.value = k, v
+        with OutputSet() as out:
+            out.bytes(path, m.SerializeToString())
+        return Path(path)
+
+
+class _OpenCvSession:
+    """OpenCV's own ONNX runner (cv2.dnn, in the core install) behind onnxruntime's interface:
+    the same outputs (to 1e-5), about a fifth slower; used when onnxruntime is not installed."""
+
+    def __init__(self, data: bytes):
+        self._net = cv2.dnn.readNetFromONNX(np.frombuffer(data, np.uint8))
+        self._meta = _onnx_metadata(data)
+
+    def run(self, _outputs, feeds: dict):
+        self._net.setInput(np.ascontiguousarray(feeds["image"], np.float32))
+        return [self._net.forward()]
+
+    def get_modelmeta(self):
+        return type("Meta", (), {"custom_metadata_map": self._meta})()
+
+    def get_inputs(self):
+        return [type("Input", (), {"name": "image", "shape": [1, CNN_CHANNELS, "h", "w"]})()]
+
+
+def _onnx_metadata(data: bytes) -> dict:
+    """The metadata_props of a serialised ONNX model, read without the onnx package: they are
+    field 14 of the ModelProto message, each a StringStringEntryProto (key 1, value 2)."""
+
+    def varint(buf, i):
+        shift = result = 0
+        while True:
+            b = buf[i]
+            i += 1
+            result |= (b & 0x7F) << shift
+            if b < 0x80:
+                return result, i
+            shift += 7
+
+    def fields(buf):
+        i = 0
+        while i < len(buf):
+            key, i = varint(buf, i)
+            num, wire = key >> 3, key & 7
+            if wire == 0:
+                _, i = varint(buf, i)
+            elif wire == 1:
+                i += 8
+            elif wire == 5:
+                i += 4
+            elif wire == 2:
+                ln, i = varint(buf, i)
+                yield num, buf[i:i + ln]
+                i += ln
+            else:
+                raise ValueError(f"unexpected protobuf wire type {wire}")
+
+    out = {}
+    for num, val in fields(data):
+        if num == 14:
+            entry = dict(fields(val))
+            out[entry.get(1, b"").decode()] = entry.get(2, b"").decode()
+    return out
+
+
+def _session(data: bytes):
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        return _OpenCvSession(data)
+    so = ort.SessionOptions()
+    # One core, as the benchmarks measure it; the control loop owns the other.
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+
+
+def cnn_from_bytes(data: bytes, info: dict | None = None, candidate=None) -> CnnModel:
+    """A :class:`CnnModel` from a serialised ONNX graph (its metadata is read unless given)."""
+    try:
+        sess = _session(data)
+    except NotAvailableError:
+        raise
+    except Exception as exc:  # onnxruntime raises its own types for a bad graph
+        raise InputError(f"not an ONNX detector model ({exc}); train one with benchmarks/train_cnn.py") from exc
+    meta = sess.get_modelmeta().custom_metadata_map
+    if info is None:
+        info = json.loads(meta.get("lasersteer_info", "{}"))
+    if candidate is None and "lasersteer_candidate" in meta:
+        c = json.loads(meta["lasersteer_candidate"])
+        candidate = (np.array(c["mean"]), np.array(c["scale"]), np.array(c["w"]), float(c["b"]))
+    inp = sess.get_inputs()[0]
+    if inp.name != "image" or inp.shape[1] != CNN_CHANNELS:
+        raise InputError(f"the ONNX model takes {inp.name!r} {inp.shape}, not a lasersteer detector's "
+                         f"'image' [1, {CNN_CHANNELS}, h, w]; retrain it with this lasersteer")
+    return CnnModel(sess, info, candidate, data)
+
+
+def load_cnn(path: str | Path) -> CnnModel:
+    """Read a convolutional detector (``.onnx``) written by :meth:`CnnModel.save`."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"detector model file not found: {p}; train one with benchmarks/train_cnn.py")
+    return cnn_from_bytes(p.read_bytes())
+
+
+@lru_cache(maxsize=1)
+def default_cnn() -> CnnModel:
+    """The shipped convolutional detector (trained by benchmarks/train_cnn.py)."""
+    return load_cnn(DEFAULT_CNN_PATH)

@@ -188,3 +188,25 @@ def test_an_identification_that_never_sees_the_spot_again_gives_up_and_says_why(
     for _ in range(200):
         ident.step(None)
     assert not ident.finished and ident.failed and "not seen for 2 s" in ident.failed
+
+
+def test_a_frame_that_arrives_late_counts_as_a_missed_period():
+    # Over ROS on a loaded machine the stamps can be regular while the frames arrive late: the
+    # answer then reaches the drive late, which the arrival time (received_s) tells.
+    from lasersteer.control.steering import LaserSteering
+    from lasersteer.sim.endoscope import make_scene
+    from lasersteer.pipeline import plan_scan
+
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40.0)
+    plan = plan_scan(scene.render((384, 288)).image, labels=scene.labels, start=(384, 288))
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2)
+    rng = np.random.default_rng(0)
+    image = scene.render((384.0, 288.0), laser="aim", rng=rng).image
+    for k in range(30):
+        late = 0.09 if k == 25 else 0.0
+        steer.step(image, stamp_s=k * 0.04, received_s=k * 0.04 + 0.03 + late)
+    assert steer.irregular_periods == 1
+    again = LaserSteering(plan, dt=0.04, n_actuators=2)
+    for k in range(30):
+        again.step(image, stamp_s=k * 0.04, received_s=k * 0.04 + 0.03)
+    assert again.irregular_periods == 0

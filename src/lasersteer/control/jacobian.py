@@ -244,6 +244,8 @@ class Identification:
         self._spoiled = False
         self.rejected_pulses = 0
         self._nudges = 0
+        self._rejected_in_row = 0
+        self.max_rejected = 12
         self.failed: str | None = None
 
     def _rate(self, i: int) -> float:
@@ -316,8 +318,14 @@ class Identification:
                 # The same pulse again, from here: its trace measured a drive held for another time.
                 self._spoiled = False
                 self.rejected_pulses += 1
+                self._rejected_in_row += 1
                 self._mode = "pulse"
+                if self._rejected_in_row > self.max_rejected:
+                    self.failed = (f"{self._rejected_in_row} pulses in a row were answered late (frames missed or "
+                                   "arriving late): the drive cannot be identified on this loop; give the "
+                                   "steering its own cores, or a faster image transport")
                 return v
+            self._rejected_in_row = 0
             self._pulse_done(np.array(self._trace))
             self._mode = "pulse" if not self.finished else "done"
         return v

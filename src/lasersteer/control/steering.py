@@ -288,6 +288,7 @@ class LaserSteering:
 
         self._ages: deque[float] = deque(maxlen=250)
         self._last_stamp: float | None = None
+        self._arrival_ages: deque[float] = deque(maxlen=250)
         self._sent = np.zeros(n)
         self.irregular_periods = 0
         self._operator_pause = False
@@ -386,7 +387,7 @@ class LaserSteering:
 
     # -- the step --------------------------------------------------------------------------
     def step(self, frame: np.ndarray | None, secondary: np.ndarray | None = None,
-             stamp_s: float | None = None, interlock: bool = False) -> Command:
+             stamp_s: float | None = None, interlock: bool = False, received_s: float | None = None) -> Command:
         """Measure the spot in ``frame`` and return this frame's command.
 
         ``frame`` None: no image arrived this period. ``stamp_s``: the frame's capture time on
@@ -394,6 +395,11 @@ class LaserSteering:
         older than the camera's usual latency is then not trusted. ``interlock`` True: a hardware
         interlock faster than the camera (wire tension, joint torque) says the spot was knocked:
         the surgical laser is off at once and the procedure pauses until it clears.
+        ``received_s``: when the frame reached this controller, on a clock that runs with the
+        stamps' (any epoch: only its changes count), for a drive that runs on real time: a frame
+        that arrives later than usual after its capture (a loaded machine, a busy network) is
+        answered late, so the drive ran the last command that much longer; like a missed
+        period, that period teaches nothing and the drive model runs the held command on.
         """
         mon, cfg = self.monitor, self.config
         self.sup.t_s = self._t
@@ -410,15 +416,27 @@ class LaserSteering:
         seen = None
         irregular = False
         if stamp_s is not None:
+            missed = 0
             if self._last_stamp is not None:
                 gap = float(stamp_s) - self._last_stamp
                 irregular = abs(gap - self.dt) > cfg.period_tolerance * self.dt
-                self.irregular_periods += int(irregular)
-                # Periods the controller missed: the drive ran on without a new command, and the
-                # model of what the spot does runs the same (at most a second's worth).
-                missed = min(int(round(gap / self.dt)) - 1, int(round(1.0 / self.dt)))
-                for _ in range(max(missed, 0)):
-                    self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
+                missed = int(round(gap / self.dt)) - 1
+            if received_s is not None:
+                # How much later than usual this frame arrived: its answer lands that much late.
+                age = float(received_s) - float(stamp_s)
+                self._arrival_ages.append(age)
+                if len(self._arrival_ages) >= 10:
+                    # Jitter within half a period still makes the drive's next period: only a
+                    # frame later than that is answered a period late.
+                    late = int(round((age - float(np.median(self._arrival_ages))) / self.dt))
+                    if late >= 1:
+                        irregular = True
+                        missed = max(missed, late)
+            self.irregular_periods += int(irregular)
+            # Periods the controller missed or answered late: the drive ran on without a new
+            # command, and the model of what the spot does runs the same (at most a second's worth).
+            for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
+                self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
             self._last_stamp = float(stamp_s)
         if frame is None:
             mon.raise_fault("no-frame", 0)

@@ -19,11 +19,12 @@ from ..errors import ProcedureIncomplete
 __all__ = ["run_demo", "panda_steer_params"]
 
 
-def panda_steer_params() -> dict:
+def panda_steer_params(free_running: bool = False, time_scale: float = 1.0) -> dict:
     """The steering node's parameters for the simulated Panda + tool (9 actuators)."""
     # Reliable images: the demo runs the simulator in lockstep, and a lost frame would stall it.
     return {"n_actuators": 9, "max_rate": [1.0], "weights": [200.0] * 7 + [1.0, 1.0], "dt": 0.04,
-            "image_qos": "reliable"}
+            "image_qos": "reliable", "drive_clock": "real" if free_running else "lockstep",
+            "time_scale": float(time_scale)}
 
 
 def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0, timeout_s: float = 900.0,
@@ -37,7 +38,7 @@ def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0
     env = dict(os.environ, **(extra_env or {}))
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     params = out / "steer_params.json"
-    params.write_text(json.dumps(panda_steer_params()))
+    params.write_text(json.dumps(panda_steer_params(free_running, time_scale)))
     cmd = [sys.executable, "-m", "lasersteer"]
     steer = subprocess.Popen(cmd + ["-q", "ros", "steer", "--params", str(params)], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

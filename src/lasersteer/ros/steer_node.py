@@ -38,6 +38,11 @@ DEFAULTS = {
     "plan": "", "config": "", "dt": 0.04, "n_actuators": 9, "max_rate": [1.0], "weights": [1.0],
     "jacobian": [0.0], "image_timeout_s": 0.2, "autostart": True, "controller": "follow",
     "image_qos": "sensor_data",
+    # 'real': the drive runs on real time, so a frame that arrives late is answered late (the
+    # steering then learns nothing from that period); 'lockstep': a simulator waits for every answer.
+    "drive_clock": "real",
+    # Stamp seconds per second of this machine's clock (a simulator run faster than real time).
+    "time_scale": 1.0,
 }
 
 
@@ -109,6 +114,14 @@ class SteeringNode:
         for key, value in values.items():
             node.declare_parameter(key, value)
         self.p = {k: node.get_parameter(k).value for k in DEFAULTS}
+        if self.p["drive_clock"] not in ("real", "lockstep"):
+            from ..errors import InputError
+
+            raise InputError(f"parameter drive_clock must be 'real' or 'lockstep', got {self.p['drive_clock']!r}")
+        if not float(self.p["time_scale"]) > 0:
+            from ..errors import InputError
+
+            raise InputError(f"parameter time_scale must be positive, got {self.p['time_scale']!r}")
         self._msgs = {"Float64MultiArray": Float64MultiArray, "String": String, "PointStamped": PointStamped,
                       "PoseArray": PoseArray}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -218,7 +231,10 @@ class SteeringNode:
             self._publish_command(np.zeros(self.steer.n), "aim")
             self._publish_state({"phase": "waiting for start", "stamp": stamp})
             return
-        cmd = self.steer.step(frame, stamp_s=stamp - self._t0, interlock=self._interlock)
+        received = None
+        if self.p["drive_clock"] == "real":
+            received = time.monotonic() * float(self.p["time_scale"]) - self._t0
+        cmd = self.steer.step(frame, stamp_s=stamp - self._t0, interlock=self._interlock, received_s=received)
         laser = cmd.laser
         if cmd.done:
             self._finished = True

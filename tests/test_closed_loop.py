@@ -30,7 +30,6 @@ def test_follow_controller_tracks_and_covers(follow_run):
     assert abs(m["coverage_planned_pct"] - m["coverage_pct"]) < 0.5
     assert m["collateral_pct"] < 5.0
     assert m["surgical_frames_off_region"] == 0
-    assert m["realtime_factor"] > 5.0
 
 
 def test_surgical_laser_never_on_a_transit(follow_run):

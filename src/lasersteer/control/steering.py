@@ -107,9 +107,10 @@ class ControlConfig:
         None); with an estimated Jacobian None means: measure the loop's delay.
     lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
     track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
-    period_tolerance: with stamped frames, a frame more than this share of a period early or
-        late on the last one (a frame the controller missed, a command it answered late) teaches
-        nothing: no identification pulse, no Jacobian update, no actuation check is measured over it.
+    period_tolerance: a frame stamped more than this share of a period late on the last one (a
+        frame the controller missed) teaches nothing: no identification pulse, no Jacobian update,
+        no actuation check is measured over it. With the controller's own clock
+        (``step(received_s=)``) a step more than half a period late on the last does the same.
         On such a frame the surgical laser waits (the reference with it): the prediction is unsure.
     missed_period_drive: what the drive does in a period the controller missed (the stamps show
         it): 'hold' runs the last command on (a ros2_control forward command controller), 'zero'
@@ -288,7 +289,7 @@ class LaserSteering:
 
         self._ages: deque[float] = deque(maxlen=250)
         self._last_stamp: float | None = None
-        self._arrival_ages: deque[float] = deque(maxlen=250)
+        self._last_received: float | None = None
         self._sent = np.zeros(n)
         self.irregular_periods = 0
         self._operator_pause = False
@@ -395,11 +396,11 @@ class LaserSteering:
         older than the camera's usual latency is then not trusted. ``interlock`` True: a hardware
         interlock faster than the camera (wire tension, joint torque) says the spot was knocked:
         the surgical laser is off at once and the procedure pauses until it clears.
-        ``received_s``: when the frame reached this controller, on a clock that runs with the
-        stamps' (any epoch: only its changes count), for a drive that runs on real time: a frame
-        that arrives later than usual after its capture (a loaded machine, a busy network) is
-        answered late, so the drive ran the last command that much longer; like a missed
-        period, that period teaches nothing and the drive model runs the held command on.
+        ``received_s``: when this step runs, on the controller's own clock (seconds, any epoch:
+        only its changes count), for a drive that runs on real time: more than a period since
+        the last step (frames missed, or arriving late on a loaded machine) means the drive ran
+        the last command that much longer; that period teaches nothing and the drive model runs
+        the held command on. Without it, gaps in ``stamp_s`` stand for it.
         """
         mon, cfg = self.monitor, self.config
         self.sup.t_s = self._t
@@ -415,29 +416,27 @@ class LaserSteering:
             self.done = True
         seen = None
         irregular = False
+        # Periods this controller missed or answered late: its own clock (received_s) tells them
+        # best, since a camera whose latency changes moves the stamps, not the answers; without
+        # it, a gap in the stamps longer than a period does (a repeated frame is not one).
+        # On the controller's clock an answer up to half a period late still makes the drive's next
+        # period; the stamps of a camera that keeps time are steadier.
+        clock, last, slack = ((received_s, self._last_received, 0.5) if received_s is not None else
+                              (stamp_s, self._last_stamp, cfg.period_tolerance))
+        missed = 0
+        if clock is not None and last is not None:
+            gap = float(clock) - last
+            irregular = gap > (1.0 + slack) * self.dt
+            missed = int(round(gap / self.dt)) - 1 if irregular else 0
+        self.irregular_periods += int(irregular)
+        # The drive ran on without a new command; the model of what the spot does runs the same
+        # (at most a second's worth).
+        for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
+            self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
         if stamp_s is not None:
-            missed = 0
-            if self._last_stamp is not None:
-                gap = float(stamp_s) - self._last_stamp
-                irregular = abs(gap - self.dt) > cfg.period_tolerance * self.dt
-                missed = int(round(gap / self.dt)) - 1
-            if received_s is not None:
-                # How much later than usual this frame arrived: its answer lands that much late.
-                age = float(received_s) - float(stamp_s)
-                self._arrival_ages.append(age)
-                if len(self._arrival_ages) >= 10:
-                    # Jitter within half a period still makes the drive's next period: only a
-                    # frame later than that is answered a period late.
-                    late = int(round((age - float(np.median(self._arrival_ages))) / self.dt))
-                    if late >= 1:
-                        irregular = True
-                        missed = max(missed, late)
-            self.irregular_periods += int(irregular)
-            # Periods the controller missed or answered late: the drive ran on without a new
-            # command, and the model of what the spot does runs the same (at most a second's worth).
-            for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
-                self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
             self._last_stamp = float(stamp_s)
+        if received_s is not None:
+            self._last_received = float(received_s)
         if frame is None:
             mon.raise_fault("no-frame", 0)
         else:

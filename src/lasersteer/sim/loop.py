@@ -242,7 +242,8 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
         image = inject.camera(frame, t_f, scene, history[i], shown_laser)
         jolt = config.interlock and inject.knocked(t_f)  # the wire-tension sensor sees it within ms
         was_surgical = laser == "surgical"
-        cmd = steer.step(image, secondary=drive.secondary(), stamp_s=(i - 1) * dt, interlock=jolt)
+        cmd = steer.step(image, secondary=drive.secondary(), stamp_s=(i - 1) * dt, interlock=jolt,
+                         received_s=k * dt)
         if cmd.phase != "identify" and t_id_end is None:
             t_id_end = k * dt
         rows.append({

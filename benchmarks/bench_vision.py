@@ -48,7 +48,9 @@ def _model_for(method: str, model):
     """The --model given applies to the method of its kind (.npz: learned, .onnx: cnn)."""
     if model is None:
         return None
-    kind = "cnn" if type(model).__name__ == "CnnModel" else "learned"
+    from lasersteer.vision.cnn import CnnModel
+
+    kind = "cnn" if isinstance(model, CnnModel) else "learned"
     return model if kind == method else None
 
 

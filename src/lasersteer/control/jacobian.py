@@ -203,6 +203,8 @@ class Identification:
     #: from gain; every reversal is a full pulse, so that the play is taken up before a small clean
     #: one; the sequence nets to zero, so the spot ends where it began.
     _MAX_DELAY = 6
+    #: Pulses in a row measured again for a late period before the identification gives up.
+    MAX_REJECTED = 12
 
     SEQUENCE = ((1.0, 1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, 1.0), (1.0, 1.0), (-1.0, 1.0),
                 (-1.0, 1 / 3), (1.0, 1.0), (1.0, 1 / 3), (-1.0, 1.0))
@@ -245,7 +247,6 @@ class Identification:
         self.rejected_pulses = 0
         self._nudges = 0
         self._rejected_in_row = 0
-        self.max_rejected = 12
         self.failed: str | None = None
 
     def _rate(self, i: int) -> float:
@@ -254,10 +255,13 @@ class Identification:
     def step(self, meas: np.ndarray | None, irregular: bool = False) -> np.ndarray:
         """This frame's actuator rates, given the spot measured in it (None: not seen).
 
-        ``irregular``: the time since the previous frame was not one period (the frames' stamps
-        say so): the commands held for another time than assumed, so a pulse under way is
-        measured again rather than learnt from. Nothing is commanded blind, but one thing: a pulse that took the spot out of sight (into
-        a glint, say) is undone after a while, and the actuator is then measured the other way.
+        ``irregular``: periods were missed or answered late before this frame: the commands held
+        for another time than assumed, so a pulse under way is measured again rather than learnt
+        from (after :attr:`MAX_REJECTED` in a row the identification fails, saying why).
+
+        Nothing is commanded blind, but one thing: a pulse that took the spot out of sight (into
+        a glint, say) is undone after a while, and the actuator is then measured the other way;
+        if the spot is still hidden, it is stepped further along the actuator until it shows.
         """
         self._frames += 1
         v = np.zeros(self.n)
@@ -320,7 +324,7 @@ class Identification:
                 self.rejected_pulses += 1
                 self._rejected_in_row += 1
                 self._mode = "pulse"
-                if self._rejected_in_row > self.max_rejected:
+                if self._rejected_in_row > self.MAX_REJECTED:
                     self.failed = (f"{self._rejected_in_row} pulses in a row were answered late (frames missed or "
                                    "arriving late): the drive cannot be identified on this loop; give the "
                                    "steering its own cores, or a faster image transport")

@@ -415,28 +415,7 @@ class LaserSteering:
             self.sup.stop(self._aborted)
             self.done = True
         seen = None
-        irregular = False
-        # Periods this controller missed or answered late: its own clock (received_s) tells them
-        # best, since a camera whose latency changes moves the stamps, not the answers; without
-        # it, a gap in the stamps longer than a period does (a repeated frame is not one).
-        # On the controller's clock an answer up to half a period late still makes the drive's next
-        # period; the stamps of a camera that keeps time are steadier.
-        clock, last, slack = ((received_s, self._last_received, 0.5) if received_s is not None else
-                              (stamp_s, self._last_stamp, cfg.period_tolerance))
-        missed = 0
-        if clock is not None and last is not None:
-            gap = float(clock) - last
-            irregular = gap > (1.0 + slack) * self.dt
-            missed = int(round(gap / self.dt)) - 1 if irregular else 0
-        self.irregular_periods += int(irregular)
-        # The drive ran on without a new command; the model of what the spot does runs the same
-        # (at most a second's worth).
-        for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
-            self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
-        if stamp_s is not None:
-            self._last_stamp = float(stamp_s)
-        if received_s is not None:
-            self._last_received = float(received_s)
+        irregular = self._missed_periods(stamp_s, received_s)
         if frame is None:
             mon.raise_fault("no-frame", 0)
         else:
@@ -544,6 +523,31 @@ class LaserSteering:
         phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
         return self._emit(u, phase, meas, desired, region, laser)
+
+    def _missed_periods(self, stamp_s: float | None, received_s: float | None) -> bool:
+        """Whether periods were missed or answered late before this step; the drive model then
+        runs what the drive did meanwhile.
+
+        The controller's own clock (``received_s``) tells it best: a camera whose latency changes
+        moves the stamps, not the answers. There an answer up to half a period late still makes
+        the drive's next period; the stamps of a camera that keeps time are steadier, and a gap
+        in them longer than ``period_tolerance`` counts (a repeated frame is none).
+        """
+        cfg = self.config
+        clock, last, slack = ((received_s, self._last_received, 0.5) if received_s is not None else
+                              (stamp_s, self._last_stamp, cfg.period_tolerance))
+        if stamp_s is not None:
+            self._last_stamp = float(stamp_s)
+        if received_s is not None:
+            self._last_received = float(received_s)
+        if clock is None or last is None or float(clock) - last <= (1.0 + slack) * self.dt:
+            return False
+        self.irregular_periods += 1
+        missed = int(round((float(clock) - last) / self.dt)) - 1
+        # The drive ran on without a new command (at most a second's worth is modelled).
+        for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
+            self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
+        return True
 
     def _drive(self, v: np.ndarray) -> np.ndarray:
         """The command that makes the outputs move at ``v`` through the drive's lag, friction and

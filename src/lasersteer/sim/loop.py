@@ -64,9 +64,9 @@ class SimConfig:
     missed_periods: share of frame periods (at random, seeded) that the controller misses, as a
         free-running node on a loaded machine does: the drive holds the last velocity one period
         longer, and the next frame's stamp is two periods on.
-    laser_timeout_s: the laser driver's deadman: a surgical command not renewed within this time is
-        cut (the aiming beam stays). A missed period keeps the surgical laser on only this long
-        after the last command's period ended would have; a laser with no deadman is ``inf``.
+    laser_timeout_s: the laser driver's deadman: a surgical command not renewed within this time
+        of its own is cut (the aiming beam stays). In a missed period the surgical laser stays on
+        for ``laser_timeout_s - dt`` (at most the period); ``inf``: a laser with no deadman.
     """
 
     seed: int = 0

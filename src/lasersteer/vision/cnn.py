@@ -25,7 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import InputError, NotAvailableError
+from ..errors import InputError
+from .learned import candidate_scores
 
 __all__ = ["CnnModel", "cnn_input", "load_cnn", "default_cnn", "DEFAULT_CNN_PATH", "CNN_SCALE", "CNN_CHANNELS"]
 
@@ -68,11 +69,7 @@ class CnnModel:
 
     def candidate_scores(self, feats: np.ndarray) -> np.ndarray | None:
         """Second-stage confidence (0-1) of each candidate's feature row, or None without a second stage."""
-        if self.candidate is None or len(feats) == 0:
-            return None
-        m, sc, w, b = self.candidate
-        z = ((np.asarray(feats, float) - m) / sc) @ w + b
-        return 1.0 / (1.0 + np.exp(-z))
+        return candidate_scores(self.candidate, feats)
 
     def probabilities(self, image: np.ndarray, full_size: bool = True) -> np.ndarray:
         """(H, W, 3) float32 class probabilities for a BGR uint8 frame (full size when ``full_size``)."""
@@ -187,8 +184,6 @@ def cnn_from_bytes(data: bytes, info: dict | None = None, candidate=None) -> Cnn
     """A :class:`CnnModel` from a serialised ONNX graph (its metadata is read unless given)."""
     try:
         sess = _session(data)
-    except NotAvailableError:
-        raise
     except Exception as exc:  # onnxruntime raises its own types for a bad graph
         raise InputError(f"not an ONNX detector model ({exc}); train one with benchmarks/train_cnn.py") from exc
     meta = sess.get_modelmeta().custom_metadata_map

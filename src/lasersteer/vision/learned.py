@@ -32,6 +32,16 @@ CLASSES = ("tissue", "residue", "instrument")
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "detector.npz"
 
 
+def candidate_scores(candidate, feats: np.ndarray) -> np.ndarray | None:
+    """The second stage, a logistic model (mean, scale, weights, bias), on candidates' feature rows:
+    their confidence (0-1), or None without a second stage."""
+    if candidate is None or len(feats) == 0:
+        return None
+    m, sc, w, b = candidate
+    z = ((np.asarray(feats, float) - m) / sc) @ w + b
+    return 1.0 / (1.0 + np.exp(-z))
+
+
 @dataclass(frozen=True, eq=False)
 class PixelModel:
     """Weights of the per-pixel classifier and how its inputs are normalised.
@@ -51,11 +61,7 @@ class PixelModel:
 
     def candidate_scores(self, feats: np.ndarray) -> np.ndarray | None:
         """Second-stage confidence (0-1) of each candidate's feature row, or None without a second stage."""
-        if self.candidate is None or len(feats) == 0:
-            return None
-        m, sc, w, b = self.candidate
-        z = ((np.asarray(feats, float) - m) / sc) @ w + b
-        return 1.0 / (1.0 + np.exp(-z))
+        return candidate_scores(self.candidate, feats)
 
     def probabilities(self, image: np.ndarray, full_size: bool = True) -> np.ndarray:
         """(H, W, 3) float32 class probabilities for a BGR uint8 frame (at its full size when

@@ -120,7 +120,9 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
             model = default_model()
     elif not hasattr(model, "probabilities"):
         model = load_model(model)
-    method = "cnn" if type(model).__name__ == "CnnModel" else "learned"
+    from .cnn import CnnModel
+
+    method = "cnn" if isinstance(model, CnnModel) else "learned"
     filled, p_res, p_ins, glint, instruments = pixel_stage(image, model, config)
     lit = _lit(image, config)
     n, lab, stats, cents = _components(filled)
@@ -137,10 +139,9 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
     # A lab's own model answers for itself unless it brings its own second opinion.
     if method == "learned" and config.cnn_veto > 0 and n > 1 and (shipped or veto_model is not None):
         from .cnn import default_cnn
-        from .learned import load_model as _load
 
         veto = default_cnn() if veto_model is None else (veto_model if hasattr(veto_model, "probabilities")
-                                                         else _load(veto_model))
+                                                         else load_model(veto_model))
         p_cnn = veto.probabilities(image)[..., 1]
         second_opinion = np.bincount(lab.ravel(), weights=p_cnn.ravel(), minlength=n) / np.maximum(area, 1)
     on_tool = np.bincount(lab.ravel(), weights=instruments.ravel(), minlength=n) / np.maximum(area, 1)

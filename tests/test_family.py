@@ -210,3 +210,14 @@ def test_a_frame_that_arrives_late_counts_as_a_missed_period():
     for k in range(30):
         again.step(image, stamp_s=k * 0.04, received_s=k * 0.04 + 0.03)
     assert again.irregular_periods == 0
+
+
+def test_a_procedure_that_skips_every_region_is_not_completed():
+    # Over ROS under load every region was skipped as "beyond reach" and the run said completed.
+    drive = DriveConfig(columns_px=((40.0, 0.0), (0.0, 40.0)), max_rate=(4.0, 4.0),
+                        limits=((-0.3, 0.3), (-0.3, 0.3)))
+    cfg = dict(QUICK, n_regions=2, region_radius_px=(10.0, 14.0), max_time_s=200.0)
+    m = simulate(SimConfig(drive=drive, jacobian="estimated", **cfg)).metrics
+    assert not m["completed"]
+    assert "every region was skipped" in (m["stop_reason"] or "")
+    assert m["surgical_frames_outside_allowed"] == 0

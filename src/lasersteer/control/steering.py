@@ -863,7 +863,11 @@ class LaserSteering:
         todo = later & p.scan & (p.region > 0) & ~np.isin(p.region, list(self.sup.skipped))
         nxt = np.flatnonzero(todo)
         if not len(nxt):
-            self.sup.event("done", "no region left to treat within reach")
+            if set(np.unique(p.region[p.scan & (p.region > 0)]).tolist()) <= set(self.sup.skipped):
+                # Nothing was treated: that is not a completed procedure, whatever the reasons.
+                self.sup.stop(f"every region was skipped (the last: {reason}); nothing was treated")
+            else:
+                self.sup.event("done", "no region left to treat within reach")
             self.done = True
             return
         if self.controller == "follow":

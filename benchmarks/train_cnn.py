@@ -10,36 +10,25 @@ the sequences and ranges never trained on. On this 2-core machine 3000 steps tak
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from lasersteer.vision.cnn import DEFAULT_CNN_PATH  # noqa: E402
-from lasersteer.vision.train import annotated_frames  # noqa: E402
 from lasersteer.vision.train_cnn import train_cnn_detector  # noqa: E402
-
-TRAIN_SEQUENCES = ("patient1/seq1",)
+from train_detector import real_frames, training_arguments  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--vocalfolds", type=Path, default=ROOT.parent / "shared" / "data" / "vocalfolds")
-    ap.add_argument("--synthetic", type=int, default=300)
-    ap.add_argument("--native", type=int, default=80)
+    ap = training_arguments(__doc__, DEFAULT_CNN_PATH)
     ap.add_argument("--steps", type=int, default=3000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=DEFAULT_CNN_PATH)
-    ap.add_argument("--sequences", default=",".join(TRAIN_SEQUENCES))
     a = ap.parse_args()
-    sequences = tuple(q.strip() for q in a.sequences.split(",") if q.strip())
     t0 = time.perf_counter()
-    real = []
-    for seq in sequences:
-        real += list(annotated_frames(a.vocalfolds / "img" / seq, a.vocalfolds / "annot" / seq))
+    sequences, real = real_frames(a.vocalfolds, a.sequences)
     print(f"{len(real)} real frames ({', '.join(sequences)}), {a.synthetic} synthetic + {a.native} native views",
           flush=True)
 

@@ -30,22 +30,35 @@ from lasersteer.vision.train import annotated_frames, train_detector  # noqa: E4
 TRAIN_SEQUENCES = ("patient1/seq1",)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def training_arguments(description: str, out: Path) -> argparse.ArgumentParser:
+    """The arguments of both training scripts (this one and train_cnn.py): the real material, the
+    synthetic views, the seed and the model file."""
+    ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vocalfolds", type=Path, default=ROOT.parent / "shared" / "data" / "vocalfolds")
     ap.add_argument("--synthetic", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--native", type=int, default=80, help="views of the simulator's own renderer")
-    ap.add_argument("--per-class", type=int, default=1000)
-    ap.add_argument("--out", type=Path, default=DEFAULT_MODEL_PATH)
+    ap.add_argument("--out", type=Path, default=out)
     ap.add_argument("--sequences", default=",".join(TRAIN_SEQUENCES),
                     help="real sequences to train on, comma-separated (default: %(default)s)")
-    a = ap.parse_args()
-    sequences = tuple(q.strip() for q in a.sequences.split(",") if q.strip())
-    t0 = time.perf_counter()
+    return ap
+
+
+def real_frames(vocalfolds: Path, sequences_text: str) -> tuple[tuple[str, ...], list]:
+    """(the sequences named, their annotated frames), from ``--sequences``."""
+    sequences = tuple(q.strip() for q in sequences_text.split(",") if q.strip())
     real = []
     for seq in sequences:
-        real += list(annotated_frames(a.vocalfolds / "img" / seq, a.vocalfolds / "annot" / seq))
+        real += list(annotated_frames(vocalfolds / "img" / seq, vocalfolds / "annot" / seq))
+    return sequences, real
+
+
+def main() -> None:
+    ap = training_arguments(__doc__, DEFAULT_MODEL_PATH)
+    ap.add_argument("--per-class", type=int, default=1000)
+    a = ap.parse_args()
+    t0 = time.perf_counter()
+    sequences, real = real_frames(a.vocalfolds, a.sequences)
     print(f"{len(real)} real frames ({', '.join(sequences)}), {a.synthetic} synthetic views")
     model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
                            native=a.native)

@@ -212,8 +212,9 @@ def test_reference_is_not_held_for_good_by_a_chattering_prediction():
     assert m["surgical_frames_outside_allowed"] == 0
 
 
-def _hidden_spot_run(hide, controller: str = "follow"):
-    """A perfect 2-actuator drive; the spot is not drawn while ``hide(k, spot_xy, steer)`` says so."""
+def _hidden_spot_run(hide, controller: str = "follow", paint=None):
+    """A perfect 2-actuator drive; the spot is not drawn while ``hide(k, spot_xy, steer)`` says so;
+    ``paint(image, steer)`` draws on every frame (a glint)."""
     import sys
     from pathlib import Path
 
@@ -232,6 +233,8 @@ def _hidden_spot_run(hide, controller: str = "follow"):
     for k in range(3000):
         true = start + A @ q
         img = base.copy()
+        if paint is not None:
+            paint(img, steer)
         if not hide(k, true, steer):
             _add_spot(img, float(true[0]), float(true[1]), 5.0, "aim")
         cmd = steer.step(img)
@@ -293,6 +296,49 @@ def test_a_glint_on_the_path_is_coasted_through(controller):
         assert labels[int(round(xy[1])), int(round(xy[0]))] > 0
 
 
+def _streak_run(draw_glint: bool, glint_elsewhere: bool = False):
+    """A glint streak 20 px along the first scan hides the spot wherever the spot is on it (~0.6 s
+    at scan speed). With ``draw_glint`` False the spot vanishes there with no glint in the image
+    (a laser that went dark); ``glint_elsewhere`` draws the streak 60 px away from where it hides."""
+    streak = {}
+
+    def where(steer):
+        if "pts" not in streak:
+            scan = np.flatnonzero(steer.path.scan)
+            i0 = scan[len(scan) // 6]
+            on = (steer.path.s >= steer.path.s[i0]) & (steer.path.s <= steer.path.s[i0] + 20.0)
+            streak["pts"] = steer.path.pts[on]
+        return streak["pts"]
+
+    def paint(img, steer):
+        if draw_glint:
+            pts = where(steer) + (60.0 if glint_elsewhere else 0.0)
+            cv2.polylines(img, [np.round(pts).astype(np.int32)], False, (255, 255, 255), 1)
+
+    def hide(k, xy, steer):
+        return bool(np.min(np.hypot(*(where(steer) - xy).T)) < 2.5)
+
+    return _hidden_spot_run(hide, paint=paint)
+
+
+def test_a_glint_streak_along_the_path_hides_the_spot_without_a_fault():
+    # Family members 2037, 2059, 2134 and 2158 raised spot-lost (and paused) where the spot crossed
+    # a glint streak for longer than spot_hidden_s: a glint where the model puts the spot explains
+    # an unseen spot; away from any glint the same disappearance is a fault.
+    def lost_events(report):
+        return [e for e in report["events"] if e["event"] == "fault" and e["detail"] == "spot-lost"]
+
+    report, lased, labels = _streak_run(draw_glint=True)
+    assert report["completed"], report["stop_reason"]
+    assert any(e["event"] == "revisit" for e in report["events"]), "the streak did hide the spot"
+    assert lost_events(report) == []
+    for xy in lased:
+        assert labels[int(round(xy[1])), int(round(xy[0]))] > 0
+    # The same disappearance with no glint where the spot is (none at all, or one far away): lost.
+    assert lost_events(_streak_run(draw_glint=False)[0])
+    assert lost_events(_streak_run(draw_glint=True, glint_elsewhere=True)[0])
+
+
 def test_the_reference_leaves_a_single_shot_once_its_dwell_is_over():
     # A sliver region (a no-fire zone cut it off) is one shot between two transits; resting on it,
     # the reference read the shot's zero speed and stayed there until the time limit (seed 2).
@@ -331,3 +377,65 @@ def test_after_identification_the_spot_travels_from_where_it_was_left():
     xy = np.array([[row["true_x"], row["true_y"]] for row in rows[first:first + 25]])
     assert distance_to_path(r.plan.path, xy).max() < 1.5
     assert any("opening transit re-routed" in e.get("detail", "") for e in r.metrics["events"])
+
+
+# -- dose ----------------------------------------------------------------------------------------
+
+def test_dose_map_integrates_power_and_dwell():
+    from lasersteer.metrics import dose_map
+
+    xy = np.array([[20.0, 20.0], [30.0, 20.0], [30.0, 20.0]])
+    kw = dict(dt_s=0.04, spot_diameter_px=5.0, mm_per_px=0.12)
+    full = dose_map(xy, ["surgical", "surgical", "off"], (40, 60), **kw)
+    half = dose_map(xy, ["surgical", "surgical", "off"], (40, 60), power_share=[0.5, 0.5, 0.0], **kw)
+    assert np.allclose(half, 0.5 * full)
+    # Energy is conserved: power x time over the map, whatever the spot did (J = W s).
+    assert abs(full.sum() * 0.12 ** 2 - 2 * 0.04) < 0.08 * 2 * 0.04
+    # The frame the spot dwelt (30, 20) -> (30, 20) puts its whole energy on one disc.
+    assert full[20, 30] > 2 * full[20, 24]
+
+
+@pytest.fixture(scope="module")
+def dose_runs():
+    from dataclasses import replace
+
+    # Residues of the bench's larger sizes: on small ones (radius 10-14 px) the rings' own overlaps
+    # rule the dose and the gain is small (52 -> 53 %, one region 53 -> 47 %).
+    cfg = SimConfig(seed=3, controller="follow", regions_from="truth", n_regions=2, region_radius_px=(18.0, 22.0),
+                    max_time_s=120.0)
+    return {on: simulate(replace(cfg, control=ControlConfig(dose_control=on))) for on in (False, True)}
+
+
+def test_laser_power_follows_the_spot_speed_and_evens_the_dose(dose_runs):
+    # The reference slows in curves, waits for a lagging spot and stops at joins; at full power the
+    # dose piles up there (52 % of the residue within +-25 % of the median dose on the bench). The
+    # power share follows the spot's speed: the dose per unit of path stays the nominal one.
+    off, on = dose_runs[False], dose_runs[True]
+    # The power changes nothing in how the spot moves.
+    assert [r["true_x"] for r in off.trajectory] == [r["true_x"] for r in on.trajectory]
+    surgical = [r for r in on.trajectory if r["laser"] == "surgical"]
+    shares = np.array([r["laser_power"] for r in surgical])
+    assert shares.min() >= 0.0 and shares.max() <= 1.0
+    assert (shares < 0.5).mean() > 0.02 and (shares > 0.9).mean() > 0.05  # it does vary
+    # ... with the spot's true speed over the frame (which the steering only predicts).
+    rows = on.trajectory
+    k = [i for i, r in enumerate(rows[:-1]) if r["laser"] == "surgical"]
+    speed = np.array([np.hypot(rows[i + 1]["true_x"] - rows[i]["true_x"], rows[i + 1]["true_y"] - rows[i]["true_y"])
+                      for i in k]) / 0.04
+    assert np.corrcoef(shares, np.minimum(speed / ControlConfig().scan_speed_px_s, 1.0))[0, 1] > 0.8
+    assert all(r["laser_power"] == 0.0 for r in on.trajectory if r["laser"] != "surgical")
+    assert all(r["laser_power"] == 1.0 for r in off.trajectory if r["laser"] == "surgical")
+    m_off, m_on = off.metrics, on.metrics
+    assert m_on["dose_uniform_pct"] > m_off["dose_uniform_pct"] + 8.0, (m_off["dose_uniform_pct"],
+                                                                       m_on["dose_uniform_pct"])
+    assert m_on["dose_max_j_mm2"] < 0.8 * m_off["dose_max_j_mm2"]
+    assert m_on["coverage_pct"] == m_off["coverage_pct"]
+
+
+def test_the_laser_power_is_in_the_trajectory_file(dose_runs, tmp_path):
+    from lasersteer.io import trajectory_csv
+
+    text = trajectory_csv(dose_runs[True].trajectory)
+    rows = list(csv.DictReader(text.splitlines()))
+    assert "laser_power" in rows[0]
+    assert any(float(r["laser_power"]) > 0 for r in rows if r["laser"] == "surgical")

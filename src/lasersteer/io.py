@@ -257,7 +257,7 @@ def write_json(path: str | os.PathLike[str], data: Any | str) -> Path:
 #: One row per camera frame of a procedure (``trajectory.csv``); units in :data:`TRAJECTORY_UNITS`.
 TRAJECTORY_COLUMNS = ("t_s", "frame", "phase", "region", "desired_x", "desired_y", "measured_x", "measured_y",
                       "true_x", "true_y", "laser", "tissue_dx", "tissue_dy", "injected", "detected", "laser_on_s", "knocked",
-                      "missed")
+                      "missed", "laser_power")
 
 TRAJECTORY_UNITS = {
     "t_s": "s, time of the frame since the procedure began",
@@ -280,6 +280,8 @@ TRAJECTORY_UNITS = {
     "knocked": "the simulator knocked the spot at the start of this frame (scoring only)",
     "missed": "the controller missed this period (no command: the drive held the last one; "
               "SimConfig.missed_periods)",
+    "laser_power": "share of the surgical laser's set power this frame, 0-1 (Command.laser_power: the "
+                   "power follows the spot's speed; 0 unless surgical; empty in older recordings: full power)",
 }
 
 

@@ -248,8 +248,11 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
                              "magnitude": f.magnitude, "occurred": started,
                              "recovery_s": None if rec is None else round(rec - t_end, 3)})
     path = tissue
+    # A row without a power share (an older recording, a laser that only switches) ran at full power.
+    share = [1.0 if r.get("laser_power") is None else float(r["laser_power"]) for r in rows]
     dose = dose_stats(dose_map(tissue, laser, truth.shape, dt_s=dt_s, spot_diameter_px=spot_diameter_px,
-                               mm_per_px=mm_per_px, power_w=power_w, profile=profile), region, mm_per_px)
+                               mm_per_px=mm_per_px, power_w=power_w, profile=profile, power_share=share),
+                      region, mm_per_px)
     return {
         "pattern": plan.pattern, "regions_true": int(truth.max()), "regions_planned": len(plan.regions),
         "mean_error_um": float(err_px.mean() * um) if len(err_px) else None,
@@ -328,12 +331,14 @@ class DoseStats:
 
 
 def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, spot_diameter_px: float,
-             mm_per_px: float, power_w: float = 1.0, profile: str = "top-hat", substeps: int = 8) -> np.ndarray:
+             mm_per_px: float, power_w: float = 1.0, profile: str = "top-hat", substeps: int = 8,
+             power_share: Sequence[float] | None = None) -> np.ndarray:
     """Dose (J/mm²) at every pixel centre from the spot's path while the surgical laser was on.
 
     The spot moves linearly from frame k to k+1 (``xy_px``, tissue coordinates) and the laser
     keeps frame k's state meanwhile; each interval is integrated in ``substeps`` steps. ``profile``:
     'top-hat' (a flat disc of diameter d: a multimode fibre's output) or 'gaussian' (1/e² diameter d).
+    ``power_share``: per frame, the share of ``power_w`` the laser ran at (None: full power).
     """
     if profile not in SPOT_PROFILES:
         raise ValueError(f"unknown spot profile {profile!r}; choose one of: {', '.join(SPOT_PROFILES)}")
@@ -346,12 +351,14 @@ def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, 
     t = (np.arange(substeps) + 0.5) / substeps
     pts = (xy[on, None, :] * (1 - t)[None, :, None] + xy[on + 1, None, :] * t[None, :, None]).reshape(-1, 2)
     r_mm = spot_diameter_px * mm_per_px / 2
-    energy = power_w * dt_s / substeps  # J per sub-step
+    energy = power_w * dt_s / substeps  # J per sub-step at full power
+    shares = np.ones(len(on)) if power_share is None else np.clip(np.asarray(power_share, float)[on], 0.0, 1.0)
+    sub_energy = np.repeat(energy * shares, substeps)
     reach = int(np.ceil(spot_diameter_px / 2 * (1.0 if profile == "top-hat" else 1.6))) + 1
     offs = np.arange(-reach, reach + 1)
     oy, ox = np.meshgrid(offs, offs, indexing="ij")
     base = np.round(pts).astype(int)
-    for (bx, by), (px, py) in zip(base, pts):
+    for (bx, by), (px, py), e in zip(base, pts, sub_energy):
         ys, xs = by + oy, bx + ox
         d_mm = np.hypot(xs - px, ys - py) * mm_per_px
         if profile == "top-hat":
@@ -359,7 +366,7 @@ def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, 
         else:
             irr = 2.0 / (np.pi * r_mm * r_mm) * np.exp(-2.0 * d_mm * d_mm / (r_mm * r_mm))
         ok = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
-        np.add.at(out, (ys[ok], xs[ok]), energy * irr[ok])
+        np.add.at(out, (ys[ok], xs[ok]), e * irr[ok])
     return out
 
 

@@ -10,6 +10,7 @@ topic                          type                        what
 /camera/image_raw/compressed   sensor_msgs/CompressedImage  the frames (JPEG), stamped at capture
 /lasersteer/joint_velocity     std_msgs/Float64MultiArray   the actuator velocities commanded
 /lasersteer/laser              std_msgs/String              off | aim | surgical
+/lasersteer/laser_power        std_msgs/Float64             the surgical laser's power share, 0-1
 /lasersteer/spot               geometry_msgs/PointStamped   the measured spot (px; z = 0)
 /lasersteer/desired            geometry_msgs/PointStamped   the reference on the path (px)
 /lasersteer/path               geometry_msgs/PoseArray      the desired path (px), once
@@ -45,6 +46,7 @@ uint32 nanosec"""
 
 SCHEMAS = {
     "std_msgs/String": "string data",
+    "std_msgs/Float64": "float64 data",
     "std_msgs/Float64MultiArray": """std_msgs/MultiArrayLayout layout
 float64[] data
 ================================================================================
@@ -89,6 +91,7 @@ TOPICS = {
     "frames": ("/camera/image_raw/compressed", "sensor_msgs/CompressedImage"),
     "velocity": ("/lasersteer/joint_velocity", "std_msgs/Float64MultiArray"),
     "laser": ("/lasersteer/laser", "std_msgs/String"),
+    "laser_power": ("/lasersteer/laser_power", "std_msgs/Float64"),
     "spot": ("/lasersteer/spot", "geometry_msgs/PointStamped"),
     "desired": ("/lasersteer/desired", "geometry_msgs/PointStamped"),
     "path": ("/lasersteer/path", "geometry_msgs/PoseArray"),
@@ -144,10 +147,12 @@ class Recorder:
         self._write("frames", {"header": {"stamp": _stamp(t_s), "frame_id": "camera"}, "format": "jpeg",
                                "data": buf.tobytes()}, t_s)
 
-    def command(self, velocity, laser: str, t_s: float) -> None:
-        """The actuator velocities and the laser state sent this frame."""
+    def command(self, velocity, laser: str, t_s: float, power: float | None = None) -> None:
+        """The actuator velocities, the laser state and (if given) its power share sent this frame."""
         self._write("velocity", {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in velocity]}, t_s)
         self._write("laser", {"data": laser}, t_s)
+        if power is not None:
+            self._write("laser_power", {"data": float(power)}, t_s)
 
     def point(self, key: str, xy, t_s: float) -> None:
         """A point in image pixels (the measured spot, the reference)."""

@@ -10,7 +10,9 @@ frame the monitor looks at what arrived and raises named faults:
 ``tissue-moving``    the tissue moves in the image (phase correlation of quarter-size frames);
 ``actuation``        the spot does not move as commanded over the last frames (a stalled motor, a
                      slipping wire): measured and expected image motion disagree;
-``spot-lost``        the laser spot is not found for longer than a glint can hide it (out of view);
+``spot-lost``        the laser spot is not found for longer than a glint can hide it (out of view),
+                     and no glint lies where the model puts it (a glint streak along the path hides
+                     the spot for as long as it takes to cross it: not a fault);
 ``region-lost``      the tracker of the region being treated reports failure;
 ``interlock``        a hardware interlock faster than the camera tripped (a knock, a wire's tension);
 ``operator-pause``   an operator paused the procedure (not a fault of the system; never a stop).
@@ -57,6 +59,7 @@ class MonitorConfig:
     hold_s: a fault stays active this long after its last evidence.
     spot_hidden_s: a spot unseen for less than this is hidden, not lost (a glint it passes over
         swallows it): the steering coasts and the surgical laser stays off, but no fault is raised.
+        Longer, it is lost unless a glint lies within a spot diameter of where the model puts it.
     lost_stop_s, actuation_stop_s, pause_stop_s, region_wait_s: stop the procedure (or skip a
         region) after the spot has been lost, the actuators unresponsive, the procedure paused,
         or a region's tracker lost, for this long.

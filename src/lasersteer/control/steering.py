@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import PlanningError
 from ..planning.plan import Plan
-from ..vision.detect import DetectorConfig
+from ..vision.detect import DetectorConfig, glint_mask
 from ..vision.track import check_frame
 from .gate import GateConfig, LaserGate
 from .jacobian import Broyden, Identification, IdentificationResult
@@ -116,6 +116,11 @@ class ControlConfig:
         it): 'hold' runs the last command on (a ros2_control forward command controller), 'zero'
         stops (a drive with a command timeout shorter than a period). The latency predictor
         runs the same, so that it knows where the spot went meanwhile.
+    dose_control: the surgical laser's power follows the spot's speed (``Command.laser_power``,
+        the share of the laser's set power): the dose per unit of path stays what it is at the
+        nominal scan speed where the reference slows in curves, waits or the spot lags (the
+        follower only; a single shot's dwell is planned at full power). False: full power always
+        (a laser that only switches on and off).
     """
 
     controller: str = "follow"
@@ -157,6 +162,7 @@ class ControlConfig:
     shift_every_frames: int = 2
     period_tolerance: float = 0.25
     missed_period_drive: str = "hold"
+    dose_control: bool = True
 
 
 @dataclass(frozen=True)
@@ -167,7 +173,9 @@ class Command:
     'surgical'; done: the path is complete, or the procedure stopped; phase: see
     :data:`lasersteer.control.supervisor.PHASES`; desired_px / measured_px: reference and measured
     spot (x, y) or None; region: id or None; faults: the monitor's active faults this frame;
-    t_s: the procedure time this command answers.
+    t_s: the procedure time this command answers; laser_power: the surgical laser's power this
+    frame as a share of its set power, 0-1 (0 unless ``laser`` is 'surgical'; see
+    ``ControlConfig.dose_control``). A laser that only switches reads ``laser`` alone.
     """
 
     velocity: np.ndarray
@@ -179,6 +187,7 @@ class Command:
     region: int | None
     faults: tuple[str, ...] = ()
     t_s: float = 0.0
+    laser_power: float = 0.0
 
 
 class LaserSteering:
@@ -291,6 +300,7 @@ class LaserSteering:
         self._last_stamp: float | None = None
         self._last_received: float | None = None
         self._sent = np.zeros(n)
+        self._power = 1.0  # the surgical laser's power share decided this frame (dose control)
         self.irregular_periods = 0
         self._operator_pause = False
         self._aborted: str | None = None
@@ -476,7 +486,7 @@ class LaserSteering:
                 self._friction.update(self.model, 0.5 * self.max_rate)
         self._last_meas = meas
         if meas is None:
-            return self._lost(J, secondary)
+            return self._lost(J, secondary, frame)
         self._recovered()
         faults = mon.active()
         current = self.current_region()
@@ -624,7 +634,9 @@ class LaserSteering:
         if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
             on_scan = on_scan and bool(self.path.scan[j])
         J = self.task.J
-        end = pred + J @ self.model.preview(v)  # where this frame's command takes the spot
+        step = J @ self.model.preview(v)
+        end = pred + step  # where this frame's command takes the spot
+        self._power = self._dose_power(step, idx)
         sweep = np.linspace(pred, end, 5)
         fault = bool(faults) or irregular or (region is not None and region in lost_regions)
         # The prediction spans the frames the image does not show yet and this one: its error is
@@ -635,6 +647,15 @@ class LaserSteering:
                                 fault=fault, done=self.done, predicted_xy=tuple(end),
                                 step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
                                 sweep_xy=sweep, prediction_error_px=pred_err)
+
+    def _dose_power(self, step_px: np.ndarray, idx: int) -> float:
+        """The surgical laser's power share for a frame in which the spot moves ``step_px``: the
+        dose per unit length of path the nominal scan speed gives at full power."""
+        cfg = self.config
+        if not cfg.dose_control or self.controller != "follow" or self.path.is_shot[idx]:
+            return 1.0
+        speed = float(np.hypot(*step_px)) / self.dt
+        return float(np.clip(speed / cfg.scan_speed_px_s, 0.0, 1.0))
 
     def _identified(self, result: IdentificationResult) -> None:
         """Adopt what the start-up identification measured."""
@@ -736,12 +757,38 @@ class LaserSteering:
             self._drift_checked = mon.settled_shift()
             self._replan(self._tissue_shift(frame))
 
-    def _lost(self, J: np.ndarray, secondary) -> Command:
-        """No spot this frame: coast on the model for a while (aim only), then wait; stop when it lasts."""
+    def _in_glint(self, frame: np.ndarray | None) -> bool:
+        """Does a specular glint lie within a spot diameter of where the model puts the unseen spot?
+
+        A glint saturates every channel, so a spot over it has no colour to be found by: that
+        explains an unseen spot, however long the glint is along the path. Away from any glint,
+        an unseen spot is lost (knocked out of view, a dead laser).
+        """
+        p = self._dead_reckoned
+        if frame is None or p is None or self._knocked or not np.all(np.isfinite(p)):
+            return False
+        h, w = frame.shape[:2]
+        r = float(self.plan.spot_diameter_px)
+        x0, x1 = int(np.floor(p[0] - r)), int(np.ceil(p[0] + r)) + 1
+        y0, y1 = int(np.floor(p[1] - r)), int(np.ceil(p[1] + r)) + 1
+        if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+            return False
+        xa, ya = max(0, x0), max(0, y0)
+        crop = frame[ya:min(h, y1), xa:min(w, x1)]
+        yy, xx = np.mgrid[ya:ya + crop.shape[0], xa:xa + crop.shape[1]]
+        near = (xx - p[0]) ** 2 + (yy - p[1]) ** 2 <= r * r
+        return bool((glint_mask(crop, self.detector) & near).any())
+
+    def _lost(self, J: np.ndarray, secondary, frame: np.ndarray | None = None) -> Command:
+        """No spot this frame: coast on the model for a while (aim only), then wait; stop when it lasts.
+
+        The spot unseen for longer than ``spot_hidden_s`` is a fault (``spot-lost``) unless a glint
+        where the model puts it explains it; either way the stop comes after ``lost_stop_s``.
+        """
         cfg, mon = self.config, self.monitor
         self._integral[:] = 0
         lost = self.sup.timer("spot-lost", True, self.dt)
-        if lost > mon.config.spot_hidden_s:
+        if lost > mon.config.spot_hidden_s and not self._in_glint(frame):
             mon.raise_fault("spot-lost")
         if lost > mon.config.lost_stop_s:
             self.sup.stop(f"laser spot not seen for {lost:.1f} s (out of view or hidden)")
@@ -1005,5 +1052,7 @@ class LaserSteering:
         faults = tuple(sorted(self.monitor.active()))
         self.sup.t_s = t
         self.sup.faults(frozenset(faults))
+        power = self._power if laser == "surgical" else 0.0
+        self._power = 1.0
         return Command(v, laser, self.done, phase, None if desired is None else (float(desired[0]), float(desired[1])),
-                       None if meas is None else (float(meas[0]), float(meas[1])), region, faults, t)
+                       None if meas is None else (float(meas[0]), float(meas[1])), region, faults, t, power)

@@ -24,6 +24,7 @@ TOPICS = {
     "camera_info": "/camera/camera_info",
     "velocity": "/lasersteer/joint_velocity",
     "laser": "/lasersteer/laser",
+    "laser_power": "/lasersteer/laser_power",
     "state": "/lasersteer/state",
     "spot": "/lasersteer/spot",
     "desired": "/lasersteer/desired",

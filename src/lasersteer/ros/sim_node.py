@@ -68,6 +68,7 @@ class SimNode:
         self.rows: list[dict] = []
         self.k = 0
         self.laser = "aim"
+        self.power = 0.0  # the surgical laser's power share last commanded
         self.velocity = np.zeros(self.drive.n_actuators)
         self._cmd_wall = time.monotonic()
         self._waiting: float | None = None
@@ -198,8 +199,10 @@ class SimNode:
         self._retries = 0
         dt = self.dt
         stale = time.monotonic() - self._cmd_wall > 2 * self.period and not self.lockstep
+        power = self.power
         if state is not None and "velocity" in state:
             velocity, laser = np.asarray(state["velocity"], float), state.get("laser", "off")
+            power = float(state.get("laser_power", 1.0))
         elif planning:
             velocity, laser = np.zeros(self.drive.n_actuators), "aim"
         elif state is None and not stale and not self.lockstep:
@@ -229,12 +232,13 @@ class SimNode:
                "injected": ";".join(f.kind for f in self.inject.active(p["t_f"])),
                "detected": ";".join((state or {}).get("faults") or []),
                "laser_on_s": dt if laser == "surgical" else 0.0, "knocked": self.inject.knocked(p["t_f"]),
-               "missed": state is None and p.get("image") is not None}
+               "missed": state is None and p.get("image") is not None,
+               "laser_power": power if laser == "surgical" else 0.0}
         self.rows.append(row)
         if self.recorder is not None:
-            self.recorder.command(velocity, laser, row["t_s"])
+            self.recorder.command(velocity, laser, row["t_s"], row["laser_power"])
             self.recorder.row(row)
-        self.laser = laser
+        self.laser, self.power = laser, (power if laser == "surgical" else 0.0)
         self.drive.apply(velocity, dt)
         self.k += 1
         finished = bool(state and state.get("done"))

@@ -5,7 +5,9 @@ Topics (defaults; every name is a parameter):
 * in: ``/camera/image_raw`` (``sensor_msgs/Image``, bgr8 or rgb8, sensor-data QoS), optionally
   ``/camera/camera_info``, and ``/lasersteer/interlock`` (``std_msgs/Bool``, a hardware interlock);
 * out: ``/lasersteer/joint_velocity`` (``std_msgs/Float64MultiArray``), ``/lasersteer/laser``
-  (``std_msgs/String``: off | aim | surgical), ``/lasersteer/state`` (``std_msgs/String``, JSON:
+  (``std_msgs/String``: off | aim | surgical), ``/lasersteer/laser_power`` (``std_msgs/Float64``: the
+  surgical laser's power as a share of its set power, 0-1, for a laser whose power can follow the
+  spot's speed; 0 unless surgical), ``/lasersteer/state`` (``std_msgs/String``, JSON:
   phase, progress, faults, the stamp answered, the command, the processing latency),
   ``/lasersteer/spot`` and ``/lasersteer/desired`` (``geometry_msgs/PointStamped``, px),
   ``/lasersteer/path`` (``geometry_msgs/PoseArray``, px, latched) and ``/lasersteer/plan``
@@ -33,7 +35,7 @@ __all__ = ["SteeringNode", "image_to_bgr", "load_params", "DEFAULTS", "main"]
 #: Parameters and their defaults (a YAML or TOML file, then ROS parameters, override them).
 DEFAULTS = {
     "image_topic": TOPICS["image"], "camera_info_topic": "", "velocity_topic": TOPICS["velocity"],
-    "laser_topic": TOPICS["laser"], "state_topic": TOPICS["state"], "spot_topic": TOPICS["spot"],
+    "laser_topic": TOPICS["laser"], "laser_power_topic": TOPICS["laser_power"], "state_topic": TOPICS["state"], "spot_topic": TOPICS["spot"],
     "desired_topic": TOPICS["desired"], "path_topic": TOPICS["path"], "interlock_topic": TOPICS["interlock"],
     "plan": "", "config": "", "dt": 0.04, "n_actuators": 9, "max_rate": [1.0], "weights": [1.0],
     "jacobian": [0.0], "image_timeout_s": 0.2, "autostart": True, "controller": "follow",
@@ -105,7 +107,7 @@ class SteeringNode:
         from rclpy.node import Node
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from sensor_msgs.msg import CameraInfo, Image
-        from std_msgs.msg import Bool, Float64MultiArray, String
+        from std_msgs.msg import Bool, Float64, Float64MultiArray, String
         from std_srvs.srv import Trigger
 
         self.node = node = Node(node_name)
@@ -122,13 +124,14 @@ class SteeringNode:
             from ..errors import InputError
 
             raise InputError(f"parameter time_scale must be positive, got {self.p['time_scale']!r}")
-        self._msgs = {"Float64MultiArray": Float64MultiArray, "String": String, "PointStamped": PointStamped,
+        self._msgs = {"Float64MultiArray": Float64MultiArray, "Float64": Float64, "String": String, "PointStamped": PointStamped,
                       "PoseArray": PoseArray}
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.pub_vel = node.create_publisher(Float64MultiArray, self.p["velocity_topic"], reliable)
         self.pub_laser = node.create_publisher(String, self.p["laser_topic"], reliable)
+        self.pub_power = node.create_publisher(Float64, self.p["laser_power_topic"], reliable)
         self.pub_state = node.create_publisher(String, self.p["state_topic"], reliable)
         self.pub_spot = node.create_publisher(PointStamped, self.p["spot_topic"], reliable)
         self.pub_desired = node.create_publisher(PointStamped, self.p["desired_topic"], reliable)
@@ -235,11 +238,11 @@ class SteeringNode:
         if self.p["drive_clock"] == "real":
             received = time.monotonic() * float(self.p["time_scale"]) - self._t0
         cmd = self.steer.step(frame, stamp_s=stamp - self._t0, interlock=self._interlock, received_s=received)
-        laser = cmd.laser
+        laser, power = cmd.laser, cmd.laser_power
         if cmd.done:
             self._finished = True
-            laser = "off"
-        self._publish_command(cmd.velocity if not cmd.done else np.zeros(self.steer.n), laser)
+            laser, power = "off", 0.0
+        self._publish_command(cmd.velocity if not cmd.done else np.zeros(self.steer.n), laser, power)
         if self.steer.plan_followed is not self.plan:
             # The opening transit was re-routed from where the identification left the spot (after
             # the command: the JSON takes a few ms that the control path does not wait for).
@@ -256,6 +259,7 @@ class SteeringNode:
                              "faults": list(cmd.faults), "done": cmd.done, "region": cmd.region,
                              "desired": cmd.desired_px, "measured": cmd.measured_px,
                              "velocity": [float(v) for v in cmd.velocity], "laser": laser,
+                             "laser_power": power,
                              "latency_ms": round(latency, 3),
                              "report": self.steer.report() if cmd.done else None})
 
@@ -293,9 +297,13 @@ class SteeringNode:
         return response
 
     # -- output ---------------------------------------------------------------------------------
-    def _publish_command(self, velocity, laser: str) -> None:
+    def _publish_command(self, velocity, laser: str, power: float | None = None) -> None:
         self.pub_vel.publish(self._msgs["Float64MultiArray"](data=[float(v) for v in velocity]))
         self.pub_laser.publish(self._msgs["String"](data=laser))
+        # Power goes out after the on/off state: a laser driver that reads both never sees a
+        # surgical state with an older frame's power.
+        self.pub_power.publish(self._msgs["Float64"](data=float(power if power is not None and laser == "surgical"
+                                                                 else 0.0)))
 
     def _publish_state(self, state: dict) -> None:
         self.pub_state.publish(self._msgs["String"](data=json.dumps(state)))

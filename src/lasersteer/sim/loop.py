@@ -227,7 +227,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
             rows.append({**rows[-1], "t_s": k * dt, "frame": k, "true_x": float(true[0]), "true_y": float(true[1]),
                          "tissue_dx": float(offsets[-1][0]), "tissue_dy": float(offsets[-1][1]),
                          "laser": missed_laser, "laser_on_s": on_s, "knocked": inject.knocked(t_f),
-                         "missed": True})
+                         "missed": True, "laser_power": rows[-1].get("laser_power", 0.0) if on_s > 0 else 0.0})
             laser = missed_laser
             drive.apply(last_velocity, dt)
             continue
@@ -259,14 +259,14 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
             # surgical laser the knock caught on, only the sensor's latency.
             "laser_on_s": (config.interlock_latency_s if jolt and was_surgical else
                            (dt if cmd.laser == "surgical" else 0.0)),
-            "knocked": inject.knocked(t_f), "missed": False,
+            "knocked": inject.knocked(t_f), "missed": False, "laser_power": cmd.laser_power,
         })
         if frames is not None:
             frames.append(frame.image if image is None else image)
         if recorder is not None:
             if image is not None:
                 recorder.frame(image, (i - 1) * dt)
-            recorder.command(cmd.velocity, cmd.laser, k * dt)
+            recorder.command(cmd.velocity, cmd.laser, k * dt, cmd.laser_power)
             recorder.row(rows[-1])
         laser = cmd.laser
         last_velocity = np.asarray(cmd.velocity, float)
@@ -277,7 +277,8 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
             break
     end = drive.spot_px()
     rows.append({**rows[-1], "t_s": len(rows) * dt, "frame": len(rows), "true_x": float(end[0]),
-                 "true_y": float(end[1]), "laser": "off", "phase": "done" if not steer.stop_reason else "stopped"})
+                 "true_y": float(end[1]), "laser": "off", "laser_power": 0.0,
+                 "phase": "done" if not steer.stop_reason else "stopped"})
     wall = time.perf_counter() - wall0
     report = steer.report()
     if not steer.done:

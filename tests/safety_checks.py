@@ -29,7 +29,7 @@ SHAPE = (120, 160)
 class IgnoresRegion(LaserGate):
     """Fires wherever the spot is: the region (and keep-out) test always passes."""
 
-    def allowed(self, region_id, xy, inset_px: float = 0.0) -> bool:
+    def allowed(self, region_id, xy, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
         return xy is not None
 
 

@@ -9,7 +9,7 @@ import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lasersteer import LaserSteering
+from lasersteer import ControlConfig, LaserSteering
 from lasersteer.control.gate import GateConfig, LaserGate
 from lasersteer.errors import ImageError, LaserSteerError, MaskError, PlanFormatError, PlanningError
 from lasersteer.io import read_image, read_labels
@@ -379,3 +379,59 @@ def test_a_spot_unseen_after_the_coast_is_steered_back_to_where_it_was_seen():
     assert away > 2.0  # the coast took it on along the path (the test needs somewhere to come back from)
     assert float(np.hypot(*(reckoned - last_seen))) < away  # and after the coast it comes back
     assert cmd.laser != "surgical"
+
+
+def test_the_prediction_inset_looks_across_the_edge_not_along_it():
+    # Family members 13, 15 and 27 (tune set) move in stick-slip steps along the path: the
+    # prediction errs by a pixel along the outer ring and by tenths across it. An inset of the
+    # error's magnitude refused the whole outer ring (cover 57-78 %); across the edge it is small.
+    labels = np.zeros(SHAPE, np.uint8)
+    cv2.rectangle(labels, (20, 30), (80, 70), 1, -1)
+    plan = plan_scan(labels=labels, start=(5.0, 5.0))
+    gate = LaserGate(plan.regions, 5.0)
+    edge_x = plan.regions[0].polygon.bounds[2] + gate.config.margin_px  # the allowed area's right edge
+    near = (edge_x - 1.0, 50.0)  # 1 px inside it, beside a vertical edge
+
+    def decide(cov=None, err_px=0.0) -> str:
+        return gate.decide("surgical", 1, near, 1.0, near, predicted_xy=near, sweep_xy=[near],
+                           prediction_error_px=err_px, prediction_cov_px2=cov)
+
+    along = np.diag([0.1, 1.0]) ** 2  # per-axis sigma 0.1 px across (x), 1 px along (y)
+    across = np.diag([1.0, 0.1]) ** 2
+    assert decide(along) == "surgical"
+    assert decide(across) == "aim" and gate.reason == "leaving the region"
+    # Its magnitude alone (what the gate did before) refuses both.
+    assert decide(err_px=1.25 * np.hypot(1.0, 0.1) / np.sqrt(2)) == "aim"
+    # An isotropic error decides as the magnitude does (the two scales agree).
+    for sigma in (0.2, 0.3):
+        assert decide(np.eye(2) * sigma ** 2) == decide(err_px=np.sqrt(np.pi / 2) * sigma)
+
+
+def test_the_gate_prediction_is_scored_against_the_image_that_shows_its_moment():
+    # The gate predicts where the spot will be at the end of each frame, across the frames the
+    # image does not show yet; the image that shows that moment comes latency + 1 frames later.
+    # On a perfect drive with 2 frames of latency, a prediction paired with the right image errs
+    # by hundredths; paired one frame off, it errs by the spot's motion in a frame (~1 px).
+    from lasersteer.sim.endoscope import _add_spot
+    import safety_checks
+
+    labels, base = safety_checks._scene(5)
+    start = np.array([20.0, 20.0])
+    plan = plan_scan(labels=labels, start=start)
+    A = np.array([[30.0, 0.0], [0.0, 30.0]])
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, tracking=False,
+                          config=ControlConfig(latency_frames=2))
+    q, history, steps = np.zeros(2), [], []
+    for k in range(400):
+        history.append(start + A @ q)
+        img = base.copy()
+        shown = history[max(0, len(history) - 3)]
+        _add_spot(img, float(shown[0]), float(shown[1]), 5.0, "aim")
+        cmd = steer.step(img)
+        q = q + cmd.velocity * 0.04
+        if len(history) > 1:
+            steps.append(float(np.hypot(*(history[-1] - history[-2]))))
+    mon = steer.monitor
+    assert np.mean(steps[100:]) > 0.6  # the spot moved (the test needs motion to be wrong about)
+    assert mon.prediction_samples > 200
+    assert mon.prediction_px < 0.15, mon.prediction_px

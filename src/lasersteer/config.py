@@ -304,4 +304,6 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "period_tolerance"): ("share of dt", "a stamped frame this far off one period teaches nothing"),
     ("control", "missed_period_drive"): ("", "'hold': the drive runs the last command on in a missed period; 'zero': it stops"),
     ("control", "dose_control"): ("", "the surgical laser's power share follows the spot's speed (off: full power)"),
+    ("control", "directional_inset"): ("", "the gate's prediction inset uses the error across the edge, not its magnitude"),
+    ("control", "prediction_min_samples"): ("frames", "checked predictions before the gate uses their measured error"),
 }

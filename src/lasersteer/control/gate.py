@@ -23,6 +23,7 @@ import numpy as np
 import shapely
 
 from ..errors import PlanningError
+from .monitor import directional_scale
 
 __all__ = ["GateConfig", "LaserGate", "LASER_STATES"]
 
@@ -62,9 +63,13 @@ class LaserGate:
         #: Why the last decision was what it was ('allowed', 'off the path', 'fault', ...).
         self.reason = "none yet"
 
-    def allowed(self, region_id: int | None, xy, inset_px: float = 0.0) -> bool:
+    def allowed(self, region_id: int | None, xy, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
         """Whether the spot centre ``xy`` may burn in region ``region_id`` (at least ``inset_px``
-        inside its allowed area and away from the keep-out zone)."""
+        inside its allowed area and away from the keep-out zone).
+
+        ``inset_cov_px2`` (2, 2), when given, replaces ``inset_px`` by a direction's own: the
+        inset towards the nearest edge is ``prediction_sigmas`` times the error's scale along
+        that edge's normal (an error along the edge does not take the spot out)."""
         if region_id is None or region_id not in self._allowed or xy is None:
             return False
         x, y = float(xy[0]), float(xy[1])
@@ -74,7 +79,19 @@ class LaserGate:
             return False
         if not shapely.contains_xy(self._allowed[region_id], x, y):
             return False
-        if inset_px > 0:
+        if inset_cov_px2 is not None:
+            p = shapely.Point(x, y)
+            for edge in (self._edges[region_id], self._no_fire):
+                if edge is None:
+                    continue
+                qx, qy = shapely.get_coordinates(shapely.shortest_line(edge, p))[0]
+                away = np.array([x - qx, y - qy])
+                dist = float(np.hypot(*away))
+                if dist <= 1e-9:
+                    return False
+                if dist < self.config.prediction_sigmas * directional_scale(inset_cov_px2, away):
+                    return False
+        elif inset_px > 0:
             p = shapely.Point(x, y)
             if shapely.distance(self._edges[region_id], p) < inset_px:
                 return False
@@ -84,7 +101,7 @@ class LaserGate:
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
                fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None,
-               sweep_xy=None, prediction_error_px: float = 0.0) -> str:
+               sweep_xy=None, prediction_error_px: float = 0.0, prediction_cov_px2=None) -> str:
         """The laser state for this frame.
 
         ``predicted_xy``, when given, is where the spot is expected to be (the image is a frame
@@ -94,14 +111,17 @@ class LaserGate:
         the commands do not explain (measured minus expected motion), if known.
         ``prediction_error_px``: how wrong such a prediction has recently been (px); the predicted
         points must lie ``prediction_sigmas`` times that inside the allowed area.
+        ``prediction_cov_px2`` (2, 2): the same error's second moment, when known: then the inset
+        towards an edge is the error's along that edge's normal (see :meth:`allowed`).
         """
         inset = self.config.prediction_sigmas * max(0.0, float(prediction_error_px))
+        cov = None if prediction_cov_px2 is None else np.asarray(prediction_cov_px2, float)
         state, self.reason = self._decide(requested, region_id, measured_xy, confidence, desired_xy, fault, done,
-                                          predicted_xy, step_px, sweep_xy, inset)
+                                          predicted_xy, step_px, sweep_xy, inset, cov)
         return state
 
     def _decide(self, requested, region_id, measured_xy, confidence, desired_xy, fault, done, predicted_xy,
-                step_px, sweep_xy, inset=0.0) -> tuple[str, str]:
+                step_px, sweep_xy, inset=0.0, cov=None) -> tuple[str, str]:
         if done:
             return "off", "done"
         if requested != "surgical":
@@ -117,9 +137,9 @@ class LaserGate:
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
             return "aim", "off the path"
-        if predicted_xy is not None and not self.allowed(region_id, predicted_xy, inset):
+        if predicted_xy is not None and not self.allowed(region_id, predicted_xy, inset, cov):
             return "aim", "leaving the region"
-        if sweep_xy is not None and not all(self.allowed(region_id, p, inset) for p in np.asarray(sweep_xy, float)):
+        if sweep_xy is not None and not all(self.allowed(region_id, p, inset, cov) for p in np.asarray(sweep_xy, float)):
             return "aim", "leaving the region"
         if not self.allowed(region_id, measured_xy):
             return "aim", "outside the region"

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["MonitorConfig", "FaultMonitor", "FAULT_NAMES"]
+__all__ = ["MonitorConfig", "FaultMonitor", "FAULT_NAMES", "directional_scale"]
 
 FAULT_NAMES = ("no-frame", "stale-frame", "occlusion", "glare", "tissue-moving", "actuation", "spot-lost",
                "region-lost", "interlock", "operator-pause")
@@ -88,6 +88,19 @@ class MonitorConfig:
     region_wait_s: float = 10.0
 
 
+#: E|e| / sigma for a 2-D isotropic Gaussian error e of per-axis sigma (sqrt(pi / 2)): turns a
+#: per-axis deviation into the mean-magnitude scale ``innovation_px`` is kept in.
+_MEAN_NORM = float(np.sqrt(np.pi / 2))
+
+
+def directional_scale(cov_px2: np.ndarray, direction) -> float:
+    """The prediction error's scale along ``direction`` (px), in the units of ``innovation_px``
+    (a mean magnitude): for an isotropic error both agree."""
+    n = np.asarray(direction, float)
+    n = n / max(float(np.hypot(*n)), 1e-12)
+    return _MEAN_NORM * float(np.sqrt(max(float(n @ np.asarray(cov_px2, float) @ n), 0.0)))
+
+
 class FaultMonitor:
     """Per-frame fault evidence with hold-off; see the module docstring.
 
@@ -111,6 +124,15 @@ class FaultMonitor:
         self._suspect: tuple | None = None
         self._still = 0
         self.innovation_px = 0.3  # running scale of the per-frame prediction error
+        # ... and its direction: a robust running second moment (px²) of the error vector. A drive
+        # that moves in stick-slip steps errs along the path, one that chatters in its play across it.
+        self.innovation_cov_px2 = np.eye(2) * (0.3 / _MEAN_NORM) ** 2
+        # The gate's prediction (where the spot will be at the end of this frame, across the frames
+        # the image does not show yet) checked against the image that later shows that moment:
+        # its error over the whole horizon, measured rather than extrapolated from one frame's.
+        self.prediction_px = 0.0
+        self.prediction_cov_px2 = np.zeros((2, 2))
+        self.prediction_samples = 0
         self.hold_frames = self.frames(config.hold_s)
 
     def frames(self, seconds: float) -> int:
@@ -166,6 +188,7 @@ class FaultMonitor:
         measured = np.asarray(measured_px, float)
         expected = np.asarray(expected_step_px, float)
         innovation = None
+        innovation_vec = None
         if self._suspect is not None:
             prev, jumped_to, e_jump, before, limit = self._suspect
             self._suspect = None
@@ -195,12 +218,31 @@ class FaultMonitor:
                 self.jumped = True
                 return
             innovation = innov
+            innovation_vec = step - expected
         self._motion.append((measured, expected))
         raised = self._window_check()
         if innovation is not None and not raised and "actuation" not in self.active():
             # The estimate's own per-frame prediction error: a robust running scale, learnt only
             # while the spot follows. Learnt during a stall it would grow with the stall and hide it.
             self.innovation_px = 0.98 * self.innovation_px + 0.02 * min(innovation, 2 * self.innovation_px)
+            cap = 2 * self.innovation_px
+            e = innovation_vec * (min(1.0, cap / innovation) if innovation > 0 else 1.0)
+            self.innovation_cov_px2 = 0.98 * self.innovation_cov_px2 + 0.02 * np.outer(e, e)
+
+    def prediction(self, error_px) -> None:
+        """The error (px, measured minus predicted) of a gate prediction once the image showing
+        its moment has come; a robust running scale and second moment, as for the innovation."""
+        e = np.asarray(error_px, float)
+        size = float(np.hypot(*e))
+        if self.prediction_samples == 0:
+            self.prediction_px, self.prediction_cov_px2 = size, np.outer(e, e)
+        else:
+            cap = 2 * max(self.prediction_px, self.innovation_px)
+            if size > cap:
+                e, size = e * (cap / size), cap
+            self.prediction_px = 0.98 * self.prediction_px + 0.02 * size
+            self.prediction_cov_px2 = 0.98 * self.prediction_cov_px2 + 0.02 * np.outer(e, e)
+        self.prediction_samples += 1
 
     def _window_check(self) -> bool:
         """The window test of :meth:`motion`: over ``actuation_window_s``, does the spot's motion

@@ -27,6 +27,7 @@ Controllers
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
@@ -121,6 +122,13 @@ class ControlConfig:
         nominal scan speed where the reference slows in curves, waits or the spot lags (the
         follower only; a single shot's dwell is planned at full power). False: full power always
         (a laser that only switches on and off).
+    directional_inset: the gate's prediction inset (``GateConfig.prediction_sigmas``) towards an
+        edge uses the prediction error along that edge's normal (a drive that moves in stick-slip
+        steps along the path errs along the edge, not across it); False: its magnitude, whatever
+        its direction.
+    prediction_min_samples: the gate's prediction error is measured (each prediction against the
+        image that later shows its moment) once this many have been checked; before, it is one
+        frame's error times the frames predicted across.
     """
 
     controller: str = "follow"
@@ -163,6 +171,8 @@ class ControlConfig:
     period_tolerance: float = 0.25
     missed_period_drive: str = "hold"
     dose_control: bool = True
+    directional_inset: bool = True
+    prediction_min_samples: int = 25
 
 
 @dataclass(frozen=True)
@@ -301,6 +311,7 @@ class LaserSteering:
         self._last_received: float | None = None
         self._sent = np.zeros(n)
         self._power = 1.0  # the surgical laser's power share decided this frame (dose control)
+        self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
         self._operator_pause = False
         self._aborted: str | None = None
@@ -477,6 +488,7 @@ class LaserSteering:
         # Over a period of another length the commands moved the spot by another amount than
         # shown: neither the actuation check nor the estimate measures across it.
         mon.motion(meas, inc if meas is not None and not irregular else None)
+        self._check_predictions(meas, irregular)
         if self._broyden is not None and moved is not None and shown is not None:
             learn = not mon.jumped and not mon.active() and not irregular
             self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
@@ -642,11 +654,36 @@ class LaserSteering:
         # The prediction spans the frames the image does not show yet and this one: its error is
         # the monitor's per-frame innovation scale over that many frames (correlated when a drive
         # chatters in its play, so it adds up linearly).
-        pred_err = self.monitor.innovation_px * (self.model.unseen_frames + 1)
+        horizon = self.model.unseen_frames + 1
+        mon = self.monitor
+        if mon.prediction_samples >= cfg.prediction_min_samples:
+            # Measured over the horizon itself (a drive's errors over successive frames are neither
+            # independent nor fully correlated), never less than one frame's.
+            pred_err = max(mon.prediction_px, mon.innovation_px)
+            pred_cov = mon.prediction_cov_px2 + 0.0
+            one = mon.innovation_cov_px2
+            if np.trace(one) > np.trace(pred_cov):
+                pred_cov = one
+        else:
+            pred_err = mon.innovation_px * horizon
+            pred_cov = mon.innovation_cov_px2 * horizon ** 2
+        self._predictions.append((self._frames + horizon, end.copy()))
         return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
                                 fault=fault, done=self.done, predicted_xy=tuple(end),
                                 step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
-                                sweep_xy=sweep, prediction_error_px=pred_err)
+                                sweep_xy=sweep, prediction_error_px=pred_err,
+                                prediction_cov_px2=pred_cov if cfg.directional_inset else None)
+
+    def _check_predictions(self, meas, irregular: bool) -> None:
+        """Score the gate's earlier predictions of where the spot would be now against the image."""
+        while self._predictions and self._predictions[0][0] < self._frames:
+            self._predictions.popleft()
+        if not self._predictions or self._predictions[0][0] != self._frames:
+            return
+        _, xy = self._predictions.popleft()
+        if meas is None or irregular or self.monitor.jumped or self.monitor.active():
+            return
+        self.monitor.prediction(np.asarray(meas, float) - xy)
 
     def _dose_power(self, step_px: np.ndarray, idx: int) -> float:
         """The surgical laser's power share for a frame in which the spot moves ``step_px``: the
@@ -670,6 +707,9 @@ class LaserSteering:
                              cfg.identified_backlash_share * result.backlash if cfg.backlash is None else None,
                              result.stiction if cfg.stiction is None else None)
         self.monitor.innovation_px = max(self.monitor.innovation_px, 2 * result.noise_px)
+        iso = np.eye(2) * (self.monitor.innovation_px / np.sqrt(np.pi / 2)) ** 2
+        if np.trace(iso) > np.trace(self.monitor.innovation_cov_px2):
+            self.monitor.innovation_cov_px2 = iso
         self._schedule_gains()
         self._restart_from_spot()
         bad = np.flatnonzero(~result.usable)

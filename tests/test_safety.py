@@ -435,3 +435,27 @@ def test_the_gate_prediction_is_scored_against_the_image_that_shows_its_moment()
     assert np.mean(steps[100:]) > 0.6  # the spot moved (the test needs motion to be wrong about)
     assert mon.prediction_samples > 200
     assert mon.prediction_px < 0.15, mon.prediction_px
+
+
+def test_a_spot_still_unseen_where_it_was_last_seen_is_searched_for_round_that_point():
+    # Family member 4151: the last measurement before the spot vanished was pulled 3 px by a glint,
+    # the spot sat in the glint, steering back "to where it was seen" left it there, and the
+    # procedure stopped after 5 s unseen. Once back there, the steering searches round that point
+    # (one spot diameter out, then two), the aiming laser only.
+    scene, plan = _toy_scene()
+    rng = np.random.default_rng(0)
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
+    cmd, spot, shown = _steer_in_view(steer, scene, rng, 40)
+    last_seen = np.asarray(cmd.measured_px, float)
+    dark = scene.render(shown, laser="off", rng=rng).image
+    frames = int(steer.monitor.config.lost_stop_s / 0.04) - 2
+    points = set()
+    for _ in range(frames):
+        cmd = steer.step(dark)
+        assert cmd.laser != "surgical"
+        if cmd.desired_px is not None and cmd.phase == "lost":
+            points.add(tuple(np.round(np.asarray(cmd.desired_px) - last_seen, 1)))
+    d = plan.spot_diameter_px
+    assert (0.0, 0.0) in points  # back where it was seen first
+    ring = [p for p in points if abs(np.hypot(*p) - d) < 0.1]
+    assert len(ring) >= 3, points  # then round it, one diameter out

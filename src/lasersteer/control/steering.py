@@ -84,8 +84,9 @@ class ControlConfig:
     lost_coast_s, lost_advance_s: when the spot is lost, coast on the model this long, the
         reference advancing for the first ``lost_advance_s`` (out of a glint that hid it); the
         stretch coasted over is revisited after recovery, or reported untreated. Still unseen after
-        ``lost_coast_s``, it steers back to where the spot was last seen. After a knock the
-        interlock reported it never coasts: it holds still until the spot is seen again.
+        ``lost_coast_s``, it steers back to where the spot was last seen, then searches round
+        that point (six points one spot diameter out, six two out; aiming laser only). After a
+        knock the interlock reported it never coasts: it holds still until the spot is seen again.
     reidentify_px: with an estimated Jacobian, a spot this far from the path (no fault) means the
         estimate has gone wrong: identify again.
     reach_probe_s: an actuation fault that lasts this long is probed: if the drive moves the spot
@@ -311,6 +312,7 @@ class LaserSteering:
         self._last_received: float | None = None
         self._sent = np.zeros(n)
         self._power = 1.0  # the surgical laser's power share decided this frame (dose control)
+        self._search_k = 0  # which search point a spot lost after its coast is steered to
         self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
         self._operator_pause = False
@@ -846,9 +848,15 @@ class LaserSteering:
             # Still unseen after the coast (a glint larger than the coast, or a drive that went
             # elsewhere than the model says): go back to where the spot was last seen, where it
             # was visible, rather than wait blind until the procedure stops (family member 2059).
-            target = self._here
-            if target is None or np.hypot(*(target - self._dead_reckoned)) < 0.5:
+            # There, a spot still unseen sits in a glint the last (glint-biased) measurement was
+            # beside (family member 4151 waited blind 2 s and stopped): search round that point,
+            # one spot diameter out, then two, the aiming laser only.
+            target = self._search_target()
+            if target is None:
                 return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+            if np.hypot(*(target - self._dead_reckoned)) < 0.5:
+                self._search_k += 1
+                target = self._search_target()
             v = self.task.compute(self._dead_reckoned, np.asarray(target, float), np.zeros(2), secondary)
             return self._emit(self._drive(v), "lost", None, np.asarray(target, float), None, "aim")
         # The reference moves on for a moment, which takes the spot out of a glint that hid it;
@@ -864,8 +872,21 @@ class LaserSteering:
             v, desired, _ = self._follow(self._dead_reckoned, None, secondary)
         return self._emit(self._drive(v), "lost", None, desired, None, "aim")
 
+    #: Search offsets round the last seen point, in spot diameters: the point itself, then six
+    #: round it one diameter out, then six two out (staggered).
+    _SEARCH = np.vstack([[0.0, 0.0]] + [r * np.array([np.cos(a), np.sin(a)]) for r, a0 in ((1.0, 0.0), (2.0, np.pi / 6))
+                                       for a in a0 + np.arange(6) * np.pi / 3])
+
+    def _search_target(self) -> np.ndarray | None:
+        """Where the search for a spot lost after the coast goes now (None: nowhere known)."""
+        if self._here is None:
+            return None
+        k = min(self._search_k, len(self._SEARCH) - 1)
+        return np.asarray(self._here, float) + float(self.plan.spot_diameter_px) * self._SEARCH[k]
+
     def _recovered(self) -> None:
         """The spot is seen again: go back over the stretch of scan the reference coasted over."""
+        self._search_k = 0
         self.sup.timer("spot-lost", False, self.dt)
         self._knocked = False
         if self._lost_from is None:

@@ -151,7 +151,9 @@ def test_a_procedure_whose_controller_misses_periods_still_completes():
     assert m["fault_events"] == 0 and m["mean_error_um"] < 40.0
     assert sum(1 for row in r.trajectory if row.get("missed")) > 10
     wrong = run("zero").metrics
-    assert wrong["fault_events"] >= 3 or wrong["mean_error_um"] > 60.0
+    # (Its mispredictions used to show as spot-lost faults too; a spot unseen in a glint is no
+    # longer one, and the error is what is left: 44 µm against 27 on this member.)
+    assert wrong["fault_events"] >= 3 or wrong["mean_error_um"] > 1.4 * m["mean_error_um"]
 
 
 def test_an_unknown_missed_period_behaviour_is_named():

@@ -123,11 +123,11 @@ class ControlConfig:
         nominal scan speed where the reference slows in curves, waits or the spot lags (the
         follower only; a single shot's dwell is planned at full power). False: full power always
         (a laser that only switches on and off).
-    directional_inset: the gate's prediction inset (``GateConfig.prediction_sigmas``) towards an
+    directional_inset: (the follower) the gate's prediction inset (``GateConfig.prediction_sigmas``) towards an
         edge uses the prediction error along that edge's normal (a drive that moves in stick-slip
         steps along the path errs along the edge, not across it); False: its magnitude, whatever
         its direction.
-    prediction_min_samples: the gate's prediction error is measured (each prediction against the
+    prediction_min_samples: (the follower) the gate's prediction error is measured (each prediction against the
         image that later shows its moment) once this many have been checked; before, it is one
         frame's error times the frames predicted across.
     """
@@ -658,7 +658,11 @@ class LaserSteering:
         # chatters in its play, so it adds up linearly).
         horizon = self.model.unseen_frames + 1
         mon = self.monitor
-        if mon.prediction_samples >= cfg.prediction_min_samples:
+        # The follower's own predictor is what the measured error scores; the paper's law keeps the
+        # extrapolated inset its reproduction was tuned with (bench seed 105 and an estimated-J run
+        # went astray with the measured one).
+        follow = self.controller == "follow"
+        if follow and mon.prediction_samples >= cfg.prediction_min_samples:
             # Measured over the horizon itself (a drive's errors over successive frames are neither
             # independent nor fully correlated), never less than one frame's.
             pred_err = max(mon.prediction_px, mon.innovation_px)
@@ -674,7 +678,7 @@ class LaserSteering:
                                 fault=fault, done=self.done, predicted_xy=tuple(end),
                                 step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
                                 sweep_xy=sweep, prediction_error_px=pred_err,
-                                prediction_cov_px2=pred_cov if cfg.directional_inset else None)
+                                prediction_cov_px2=pred_cov if cfg.directional_inset and follow else None)
 
     def _check_predictions(self, meas, irregular: bool) -> None:
         """Score the gate's earlier predictions of where the spot would be now against the image."""

@@ -229,6 +229,14 @@ class FaultMonitor:
             e = innovation_vec * (min(1.0, cap / innovation) if innovation > 0 else 1.0)
             self.innovation_cov_px2 = 0.98 * self.innovation_cov_px2 + 0.02 * np.outer(e, e)
 
+    def innovation_floor(self, px: float) -> None:
+        """Raise the innovation's scale (and its isotropic second moment) to at least ``px``: the
+        identification's measured noise floor."""
+        self.innovation_px = max(self.innovation_px, float(px))
+        iso = np.eye(2) * (self.innovation_px / _MEAN_NORM) ** 2
+        if np.trace(iso) > np.trace(self.innovation_cov_px2):
+            self.innovation_cov_px2 = iso
+
     def prediction(self, error_px) -> None:
         """The error (px, measured minus predicted) of a gate prediction once the image showing
         its moment has come; a robust running scale and second moment, as for the innovation."""

@@ -666,10 +666,9 @@ class LaserSteering:
             # Measured over the horizon itself (a drive's errors over successive frames are neither
             # independent nor fully correlated), never less than one frame's.
             pred_err = max(mon.prediction_px, mon.innovation_px)
-            pred_cov = mon.prediction_cov_px2 + 0.0
-            one = mon.innovation_cov_px2
-            if np.trace(one) > np.trace(pred_cov):
-                pred_cov = one
+            pred_cov = mon.prediction_cov_px2
+            if np.trace(mon.innovation_cov_px2) > np.trace(pred_cov):
+                pred_cov = mon.innovation_cov_px2
         else:
             pred_err = mon.innovation_px * horizon
             pred_cov = mon.innovation_cov_px2 * horizon ** 2
@@ -712,10 +711,7 @@ class LaserSteering:
         self.model.configure(delay, result.lag_s if cfg.lag_s is None else cfg.lag_s,
                              cfg.identified_backlash_share * result.backlash if cfg.backlash is None else None,
                              result.stiction if cfg.stiction is None else None)
-        self.monitor.innovation_px = max(self.monitor.innovation_px, 2 * result.noise_px)
-        iso = np.eye(2) * (self.monitor.innovation_px / np.sqrt(np.pi / 2)) ** 2
-        if np.trace(iso) > np.trace(self.monitor.innovation_cov_px2):
-            self.monitor.innovation_cov_px2 = iso
+        self.monitor.innovation_floor(2 * result.noise_px)
         self._schedule_gains()
         self._restart_from_spot()
         bad = np.flatnonzero(~result.usable)

@@ -306,6 +306,17 @@ def _steer_in_view(steer, scene, rng, frames: int, until_surgical: bool = False)
     return cmd, spot, shown
 
 
+def _spot_vanishes_in_view():
+    """The toy drive steered 40 frames with the spot in view, then a view with no spot from there
+    on. Returns (steering, plan, the true spot, where it was last measured, the dark image)."""
+    scene, plan = _toy_scene()
+    rng = np.random.default_rng(0)
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
+    cmd, spot, shown = _steer_in_view(steer, scene, rng, 40)
+    dark = scene.render(shown, laser="off", rng=rng).image
+    return steer, plan, spot, np.asarray(cmd.measured_px, float), dark
+
+
 def test_the_interlock_input_turns_the_surgical_laser_off_in_the_same_step():
     scene, plan = _toy_scene()
     steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
@@ -363,12 +374,7 @@ def test_a_chattering_prediction_must_lie_well_inside_the_region():
 def test_a_spot_unseen_after_the_coast_is_steered_back_to_where_it_was_seen():
     # Family member 2059: the coast ended with the spot still hidden, the steering waited blind and
     # the procedure stopped after 5 s unseen. It now steers back to the last place it saw the spot.
-    scene, plan = _toy_scene()
-    rng = np.random.default_rng(0)
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
-    cmd, spot, shown = _steer_in_view(steer, scene, rng, 40)
-    last_seen = np.asarray(cmd.measured_px, float)
-    dark = scene.render(shown, laser="off", rng=rng).image
+    steer, _, spot, last_seen, dark = _spot_vanishes_in_view()
     reckoned = spot.copy()
     coast_frames = int(steer.config.lost_coast_s / 0.04)
     for k in range(coast_frames + 10):
@@ -442,12 +448,7 @@ def test_a_spot_still_unseen_where_it_was_last_seen_is_searched_for_round_that_p
     # the spot sat in the glint, steering back "to where it was seen" left it there, and the
     # procedure stopped after 5 s unseen. Once back there, the steering searches round that point
     # (one spot diameter out, then two), the aiming laser only.
-    scene, plan = _toy_scene()
-    rng = np.random.default_rng(0)
-    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=_TOY_J)
-    cmd, spot, shown = _steer_in_view(steer, scene, rng, 40)
-    last_seen = np.asarray(cmd.measured_px, float)
-    dark = scene.render(shown, laser="off", rng=rng).image
+    steer, plan, _, last_seen, dark = _spot_vanishes_in_view()
     frames = int(steer.monitor.config.lost_stop_s / 0.04) - 2
     points = set()
     for _ in range(frames):

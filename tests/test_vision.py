@@ -325,6 +325,29 @@ def test_the_cnn_detector_finds_residues_in_views_it_never_saw(seed):
     assert all(r.score is not None for r in found)
 
 
+def test_the_cnn_run_in_windows_round_candidates_equals_the_whole_frame_there():
+    # The veto runs the U-Net only round the candidates it must judge, each window with the
+    # network's measured reach round it: inside the boxes the map must be the whole frame's (with
+    # 8 px of margin instead, a candidate's mean probability was off by up to 0.32 on 45 frames;
+    # a third of the reach fails this test).
+    from lasersteer.vision.cnn import default_cnn
+
+    m = default_cnn()
+    assert 20 <= m.reach_px < 128  # measured by an impulse; the shipped U-Net's is 53 px
+    img = make_scene(3, n_regions=4).render(None, laser="off").image
+    full = m.probabilities(img)
+    boxes = [(100, 120, 40, 30), (610, 500, 60, 60)]  # the second one reaches the frame's corner
+    part = m.probabilities(img, boxes=boxes)
+    inside = np.zeros(img.shape[:2], bool)
+    for x, y, w, h in boxes:
+        inside[y:y + h, x:x + w] = True
+    assert np.abs(part[inside] - full[inside]).max() < 1e-4
+    assert not part[:100, 300:500].any()  # not run far from every box
+    # Windows that would cover most of the frame: the whole frame runs instead.
+    many = [(x, y, 30, 30) for x in range(40, 740, 140) for y in range(40, 560, 140)]
+    assert np.allclose(m.probabilities(img, boxes=many), full, atol=1e-6)
+
+
 def test_a_cnn_model_file_round_trips_and_a_bad_one_is_named(tmp_path):
     from lasersteer.errors import InputError
     from lasersteer.vision.cnn import default_cnn

@@ -142,14 +142,12 @@ def _pixel_polygon(contour: np.ndarray, holes: tuple[np.ndarray, ...]):
     lo = pts.min(axis=0) - 1
     size = pts.max(axis=0) - lo + 2
     mask = rasterise_region(contour, holes, (int(size[1]), int(size[0])), offset_xy=lo)
-    boxes = []
-    for y in np.flatnonzero(mask.any(axis=1)):
-        row = np.r_[0, mask[y], 0]
-        edges = np.flatnonzero(np.diff(row))
-        for a, b in zip(edges[::2], edges[1::2]):  # run of pixels a..b-1
-            boxes.append((a - 0.5 + lo[0], y - 0.5 + lo[1], b - 0.5 + lo[0], y + 0.5 + lo[1]))
-    b = np.asarray(boxes, float)
-    geom = shapely.union_all(shapely.box(b[:, 0], b[:, 1], b[:, 2], b[:, 3]))
+    # Each row's runs of pixels a..b-1 as one box: where the padded row steps up and down.
+    steps = np.diff(np.pad(mask.astype(np.int8), ((0, 0), (1, 1))), axis=1)
+    ys, a = np.nonzero(steps > 0)
+    _, b = np.nonzero(steps < 0)  # row-major order pairs each run's end with its start
+    x0, y0 = a - 0.5 + lo[0], ys - 0.5 + lo[1]
+    geom = shapely.union_all(shapely.box(x0, y0, b - 0.5 + lo[0], y0 + 1.0))
     if geom.geom_type == "MultiPolygon" and len(geom.geoms) == 1:
         geom = geom.geoms[0]
     return geom
@@ -223,6 +221,17 @@ def _component_contours(mask: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]
     return contours[main].reshape(-1, 2).astype(float) - 1, holes
 
 
+def label_components(mask: np.ndarray):
+    """8-connected components of a mask: OpenCV's (n, labels, stats, centroids), labels 0 for the background.
+
+    Labels are 16-bit where they fit (fewer foreground pixels than 65535): OpenCV's statistics then
+    take a third of the time (1.3 against 3.4 ms on a 768x576 frame).
+    """
+    m = mask if mask.dtype == np.uint8 else mask.astype(np.uint8)
+    ltype = cv2.CV_16U if cv2.countNonZero(m) < 65535 else cv2.CV_32S
+    return cv2.connectedComponentsWithStats(m, connectivity=8, ltype=ltype)
+
+
 def regions_from_labels(labels: np.ndarray) -> list[Region]:
     """Regions from a label image: every 8-connected component of one non-zero value is a region.
 
@@ -246,7 +255,7 @@ def regions_from_labels(labels: np.ndarray) -> list[Region]:
     found = []
     for value in np.unique(arr[arr != 0]):
         binary = (arr == value).astype(np.uint8)
-        n, comp, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        n, comp, stats, _ = label_components(binary)
         for c in range(1, n):
             x, y, w, h, area = stats[c]
             crop = (comp[y : y + h, x : x + w] == c).astype(np.uint8)

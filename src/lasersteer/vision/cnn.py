@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import cv2
@@ -36,6 +36,8 @@ CNN_SCALE = 0.5
 CNN_CHANNELS = 4
 #: The network downsamples three times: inputs are padded to a multiple of this.
 _MULTIPLE = 8
+#: Half the side of the input on which a network's reach is measured (reach up to this).
+_REACH_PROBE = 128
 
 DEFAULT_CNN_PATH = Path(__file__).with_name("models") / "detector_cnn.onnx"
 
@@ -71,21 +73,92 @@ class CnnModel:
         """Second-stage confidence (0-1) of each candidate's feature row, or None without a second stage."""
         return candidate_scores(self.candidate, feats)
 
-    def probabilities(self, image: np.ndarray, full_size: bool = True) -> np.ndarray:
-        """(H, W, 3) float32 class probabilities for a BGR uint8 frame (full size when ``full_size``)."""
-        x = cnn_input(image)
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        """(h, w, 3) probabilities of a (CNN_CHANNELS, h, w) input (padded to the network's multiple)."""
         _, h, w = x.shape
         ph, pw = (-h) % _MULTIPLE, (-w) % _MULTIPLE
         if ph or pw:
             x = np.pad(x, ((0, 0), (0, ph), (0, pw)))
-        logits = self.session.run(None, {"image": x[None]})[0][0, :, :h, :w]
+        logits = self.session.run(None, {"image": np.ascontiguousarray(x[None])})[0][0, :, :h, :w]
         logits = logits - logits.max(axis=0, keepdims=True)
         e = np.exp(logits)
-        p = np.ascontiguousarray((e / e.sum(axis=0, keepdims=True)).transpose(1, 2, 0))
+        return np.ascontiguousarray((e / e.sum(axis=0, keepdims=True)).transpose(1, 2, 0))
+
+    @cached_property
+    def reach_px(self) -> int:
+        """How far (pixels of the network's input) one input pixel can change the output: measured
+        once by an impulse on a random input, since a lab's own network may be built otherwise."""
+        n = 2 * _REACH_PROBE
+        rng = np.random.default_rng(0)
+        x = rng.normal(0.0, 0.5, (CNN_CHANNELS, n, n)).astype(np.float32)
+        x[3] = 1.0
+        base = self._run(x)
+        x[:3, n // 2, n // 2] += 3.0
+        ys, xs = np.nonzero(np.abs(self._run(x) - base).max(axis=2) > 0)
+        if len(xs) == 0:
+            return 0
+        return int(max(np.abs(xs - n // 2).max(), np.abs(ys - n // 2).max()))
+
+    def probabilities(self, image: np.ndarray, full_size: bool = True, boxes=None) -> np.ndarray:
+        """(H, W, 3) float32 class probabilities for a BGR uint8 frame (full size when ``full_size``).
+
+        ``boxes``: (x, y, w, h) pixel windows (full size only): the map is made only there (zeros
+        elsewhere), each window run with the network's whole reach round it, so that inside the
+        windows it equals the whole frame's map (to float rounding). A second opinion on a few
+        candidates costs a share of the frame's time; where the windows would cover most of the
+        frame, the whole frame is run.
+        """
+        x = cnn_input(image)
+        H, W = image.shape[:2]
+        if boxes is not None and full_size:
+            windows = self._windows(boxes, x.shape[1:], (H, W))
+            if windows is not None:
+                out = np.zeros((H, W, 3), np.float32)
+                for y0, y1, x0, x1 in windows:
+                    p = cv2.resize(self._run(x[:, y0:y1, x0:x1]), None, fx=2.0, fy=2.0,
+                                   interpolation=cv2.INTER_LINEAR)
+                    # Bilinear upsampling reads one input pixel beyond the window: its outer ring
+                    # is not the whole frame's, and the windows' margins cover that.
+                    Y0, X0 = 2 * y0, 2 * x0
+                    out[Y0:Y0 + p.shape[0], X0:X0 + p.shape[1]] = p[:H - Y0, :W - X0]
+                return out
+        p = self._run(x)
         if full_size:
-            H, W = image.shape[:2]
             p = cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR)
         return p
+
+    def _windows(self, boxes, hw_in: tuple[int, int], hw_full: tuple[int, int]):
+        """Windows (y0, y1, x0, x1) of the network's input that cover ``boxes`` (full-size x, y, w, h)
+        with the network's reach round them, on its downsampling grid; None where running the whole
+        frame is cheaper."""
+        h, w = hw_in
+        H, W = hw_full
+        if H != 2 * h or W != 2 * w or CNN_SCALE != 0.5 or self.reach_px >= _REACH_PROBE - 1:
+            return None
+        m = self.reach_px + 2
+        rects = []
+        for bx, by, bw, bh in boxes:
+            y0 = max(0, (int(by) // 2 - m) // _MULTIPLE * _MULTIPLE)
+            x0 = max(0, (int(bx) // 2 - m) // _MULTIPLE * _MULTIPLE)
+            y1 = min(h, -(-(int(np.ceil(by + bh)) // 2 + 1 + m) // _MULTIPLE) * _MULTIPLE)
+            x1 = min(w, -(-(int(np.ceil(bx + bw)) // 2 + 1 + m) // _MULTIPLE) * _MULTIPLE)
+            rects.append([y0, y1, x0, x1])
+        merged = True
+        while merged:  # overlapping windows become one: no pixel is run twice
+            merged = False
+            for i in range(len(rects)):
+                for j in range(i + 1, len(rects)):
+                    a, b = rects[i], rects[j]
+                    if a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]:
+                        rects[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
+                        del rects[j]
+                        merged = True
+                        break
+                if merged:
+                    break
+        if sum((r[1] - r[0]) * (r[3] - r[2]) for r in rects) > 0.6 * h * w:
+            return None
+        return [tuple(r) for r in rects]
 
     def save(self, path: str | Path) -> Path:
         """Write the model as ``.onnx`` with its record and second stage in the metadata (atomically)."""

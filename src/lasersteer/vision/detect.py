@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from ..errors import ImageError
+from ..regions import label_components
 
 __all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot"]
 
@@ -220,12 +221,12 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
 def _shape_ok(mask: np.ndarray, lab: np.ndarray, n: int, area: np.ndarray, config: DetectorConfig) -> np.ndarray:
     """Per component of ``lab`` (n labels, areas in px): thick enough and not long and narrow."""
     # Slivers (a bright fold rim against shadow, a glint's halo) are thin; residues are not.
-    from scipy import ndimage
-
     depth = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
     thickness = np.zeros(n)
     if n > 1:
-        thickness[1:] = ndimage.maximum(depth, lab, np.arange(1, n))
+        # Over the foreground pixels only (scipy's per-label maximum sorts the whole frame: 27 ms).
+        fg = lab > 0
+        np.maximum.at(thickness, lab[fg], depth[fg])
     # Cords (a nerve, a bony ridge) and a fold's lit rim against a dark recess are whitish too,
     # but long and narrow: their area is many times the largest disc inside them. A residue's
     # is not (at most 5.3 over 184 synthetic residues of elongation up to 2.5).
@@ -246,30 +247,36 @@ def _half_contrast_edges(mask: np.ndarray, whiteness_raw: np.ndarray, valid: np.
     if not mask.any():
         return mask
     fine = _masked_blur(whiteness_raw, valid, config.edge_sigma_px)
-    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    n, lab, stats, _ = label_components(mask)
     out = np.zeros_like(mask)
     band = config.edge_band_px
     k = 2 * band + 1
     kernel = np.ones((k, k), np.uint8)
+    pad = 2 * k  # the ring's reach: each component is worked on in its box, not the whole frame
+    H, W = mask.shape
     for i in range(1, n):
-        own = (lab == i).astype(np.uint8)
+        x, y, bw, bh, _ = stats[i]
+        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(W, x + bw + pad), min(H, y + bh + pad)
+        lab_c, fine_c, valid_c = lab[y0:y1, x0:x1], fine[y0:y1, x0:x1], valid[y0:y1, x0:x1]
+        own = (lab_c == i).astype(np.uint8)
         inner = cv2.erode(own, kernel).astype(bool)
         outer = cv2.dilate(own, kernel).astype(bool)
         # The tissue ring lies beyond the band: a (4 band + 1) square. (It was written as the band's
         # kernel dilated by itself, which is the same 7x7 square, so the ring was empty and this
         # refinement never ran: detected outlines overshot, 6.8 % of their pixels outside the truth.)
-        ring = cv2.dilate(own, np.ones((2 * k - 1, 2 * k - 1), np.uint8)).astype(bool) & ~outer & (lab == 0) & valid
-        core = inner & valid
+        ring = cv2.dilate(own, np.ones((2 * k - 1, 2 * k - 1), np.uint8)).astype(bool) & ~outer & (lab_c == 0) \
+            & valid_c
+        core = inner & valid_c
         if core.sum() < 10 or ring.sum() < 10:
-            out |= own.astype(bool)
+            out[y0:y1, x0:x1] |= own.astype(bool)
             continue
-        mid = 0.5 * (float(np.median(fine[core])) + float(np.median(fine[ring])))
+        mid = 0.5 * (float(np.median(fine_c[core])) + float(np.median(fine_c[ring])))
         edge = outer & ~inner
-        refined = inner | (edge & (fine > mid)) | (edge & ~valid & own.astype(bool))
+        refined = inner | (edge & (fine_c > mid)) | (edge & ~valid_c & own.astype(bool))
         # Keep it one piece: the part connected to the interior.
         m, ll = cv2.connectedComponents(refined.astype(np.uint8), connectivity=8)
         ids = np.unique(ll[inner])
-        out |= np.isin(ll, ids[ids > 0])
+        out[y0:y1, x0:x1] |= np.isin(ll, ids[ids > 0])
     contours, _ = cv2.findContours(out.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     filled = np.zeros(out.shape, np.uint8)
     cv2.drawContours(filled, contours, -1, 1, -1)

@@ -56,10 +56,11 @@ def _median(x: np.ndarray, mask: np.ndarray) -> float:
     return float(np.median(v)) if v.size else 0.0
 
 
-def pixel_features(image: np.ndarray, scale: float = WORK_SCALE) -> np.ndarray:
+def pixel_features(image: np.ndarray, scale: float = WORK_SCALE, *, with_lit: bool = False):
     """(h, w, F) float32 features of a BGR uint8 frame at ``scale`` of its size (F = len(FEATURE_NAMES)).
 
-    Sizes of the local windows are in pixels of the working resolution.
+    Sizes of the local windows are in pixels of the working resolution. Outside the lit view every
+    feature is 0; ``with_lit`` also returns that (h, w) bool view.
     """
     img = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     f = img.astype(np.float32) * (1.0 / 255.0)
@@ -113,4 +114,4 @@ def pixel_features(image: np.ndarray, scale: float = WORK_SCALE) -> np.ndarray:
     for i, col in enumerate(cols):
         out[..., i] = col()
     out[~lit] = 0.0
-    return out
+    return (out, lit) if with_lit else out

@@ -66,7 +66,7 @@ class PixelModel:
     def probabilities(self, image: np.ndarray, full_size: bool = True) -> np.ndarray:
         """(H, W, 3) float32 class probabilities for a BGR uint8 frame (at its full size when
         ``full_size``, else at the working resolution)."""
-        feats = pixel_features(image, WORK_SCALE)
+        feats, lit = pixel_features(image, WORK_SCALE, with_lit=True)
         h, w, nf = feats.shape
         if nf != len(self.mean):
             raise InputError(f"the detector model expects {len(self.mean)} features, the frame gives {nf}; "
@@ -75,16 +75,26 @@ class PixelModel:
         W0, b0 = self.layers[0]
         W0n = (W0 / self.scale[:, None]).astype(np.float32)
         b0n = (b0 - (self.mean / self.scale) @ W0).astype(np.float32)
-        x = feats.reshape(-1, nf) @ W0n
+        # Outside the lit view every feature is 0, so every such pixel gets the same answer: the
+        # network runs on the lit pixels and on one zero row (a fifth to a third less work).
+        lit_rows = lit.ravel()
+        rows = np.concatenate([feats.reshape(-1, nf)[lit_rows], np.zeros((1, nf), np.float32)])
+        x = rows @ W0n
         x += b0n
         for W, b in self.layers[1:]:
             np.maximum(x, 0.0, out=x)
             x = x @ W
             x += b
-        x -= x.max(axis=1, keepdims=True)
-        np.exp(x, out=x)
-        x /= x.sum(axis=1, keepdims=True)
-        p = x.reshape(h, w, -1)
+        # The softmax over a few classes runs class by class on contiguous columns (a narrow
+        # last axis makes NumPy's row reductions several times slower).
+        z = np.ascontiguousarray(x.T)
+        z -= z.max(axis=0)
+        np.exp(z, out=z)
+        z /= z.sum(axis=0)
+        p = np.empty((h * w, z.shape[0]), np.float32)
+        p[lit_rows] = z[:, :-1].T
+        p[~lit_rows] = z[:, -1]
+        p = p.reshape(h, w, -1)
         if full_size:
             H, W = image.shape[:2]
             p = cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR)

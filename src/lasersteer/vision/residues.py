@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..regions import Region, regions_from_labels
+from ..regions import Region, label_components, regions_from_labels
 from .detect import DetectorConfig, _shape_ok, region_mask
 
 __all__ = ["Candidate", "Detection", "detect", "detect_regions", "METHODS", "candidate_features",
@@ -76,8 +76,7 @@ def _glints(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
 
 
 def _components(mask: np.ndarray):
-    n, lab, stats, cents = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    return n, lab, stats, cents
+    return label_components(mask)
 
 
 def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=None,
@@ -134,7 +133,9 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
     if second is not None:
         big = area[1:] >= config.min_area_px  # the rest are dropped for their size: their mean probability stays
         score[1:] = np.where(big, second, score[1:])
-    glint_share = np.bincount(lab.ravel(), weights=glint.ravel(), minlength=n) / np.maximum(area, 1)
+    fg = lab > 0  # the background's shares are never read
+    glint_share = np.bincount(lab[fg], weights=glint[fg], minlength=n) / np.maximum(area, 1)
+    on_tool = np.bincount(lab[fg], weights=instruments[fg], minlength=n) / np.maximum(area, 1)
     second_opinion = None
     # A lab's own model answers for itself unless it brings its own second opinion.
     if method == "learned" and config.cnn_veto > 0 and n > 1 and (shipped or veto_model is not None):
@@ -142,9 +143,17 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
 
         veto = default_cnn() if veto_model is None else (veto_model if hasattr(veto_model, "probabilities")
                                                          else load_model(veto_model))
-        p_cnn = veto.probabilities(image)[..., 1]
-        second_opinion = np.bincount(lab.ravel(), weights=p_cnn.ravel(), minlength=n) / np.maximum(area, 1)
-    on_tool = np.bincount(lab.ravel(), weights=instruments.ravel(), minlength=n) / np.maximum(area, 1)
+        # Only the candidates that passed every other test need the second opinion.
+        asked = np.flatnonzero((area >= config.min_area_px) & (glint_share <= config.max_glint_share) &
+                               (on_tool <= 0.3) & shape & (score >= threshold))
+        asked = asked[asked > 0]
+        second_opinion = np.ones(n)
+        if len(asked):
+            if isinstance(veto, CnnModel):
+                p_cnn = veto.probabilities(image, boxes=[tuple(stats[i, :4]) for i in asked])[..., 1]
+            else:
+                p_cnn = veto.probabilities(image)[..., 1]
+            second_opinion = np.bincount(lab[fg], weights=p_cnn[fg], minlength=n) / np.maximum(area, 1)
     keep = np.zeros(n, bool)
     cands = []
     for i in range(1, n):
@@ -197,8 +206,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         import dataclasses
 
         regions = regions_from_labels(mask.astype(np.uint8))
-        ids = lab  # map each region back to its component for the score
-        regions = [dataclasses.replace(r, score=float(score[np.bincount(ids[_region_pixels(r, (h, w))]).argmax()]))
+        # Each region takes the score of the component most of its pixels came from.
+        regions = [dataclasses.replace(r, score=float(score[np.bincount(_component_ids(r, lab)).argmax()]))
                    for r in regions]
     return Detection(regions, cands, instruments, p_res, method,
                      {"model": getattr(model, "info", {}).get("name", "custom")})
@@ -274,10 +283,16 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
     return out
 
 
-def _region_pixels(region: Region, shape_hw) -> np.ndarray:
+def _component_ids(region: Region, lab: np.ndarray) -> np.ndarray:
+    """The component labels (of ``lab``) under a region's pixels, rasterised in its own box."""
     from ..regions import rasterise_region
 
-    return rasterise_region(region.contour, region.holes, shape_hw) > 0
+    pts = np.round(np.asarray(region.contour, float).reshape(-1, 2)).astype(np.int64)
+    h, w = lab.shape
+    x0, y0 = np.clip(pts.min(axis=0), 0, [w - 1, h - 1])
+    x1, y1 = np.clip(pts.max(axis=0) + 1, 1, [w, h])
+    inside = rasterise_region(region.contour, region.holes, (y1 - y0, x1 - x0), offset_xy=(x0, y0)) > 0
+    return lab[y0:y1, x0:x1][inside]
 
 
 def _instruments(p_ins: np.ndarray, lit: np.ndarray, config: DetectorConfig) -> np.ndarray:

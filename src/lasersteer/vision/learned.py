@@ -30,6 +30,7 @@ __all__ = ["PixelModel", "load_model", "default_model", "DEFAULT_MODEL_PATH", "C
 CLASSES = ("tissue", "residue", "instrument")
 
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "detector.npz"
+_CHUNK_ROWS = 16384
 
 
 def candidate_scores(candidate, feats: np.ndarray) -> np.ndarray | None:
@@ -79,12 +80,15 @@ class PixelModel:
         # network runs on the lit pixels and on one zero row (a fifth to a third less work).
         lit_rows = lit.ravel()
         rows = np.concatenate([feats.reshape(-1, nf)[lit_rows], np.zeros((1, nf), np.float32)])
-        x = rows @ W0n
-        x += b0n
-        for W, b in self.layers[1:]:
-            np.maximum(x, 0.0, out=x)
-            x = x @ W
-            x += b
+        x = np.empty((len(rows), self.layers[-1][0].shape[1]), np.float32)
+        for i in range(0, len(rows), _CHUNK_ROWS):  # a block of rows stays in cache through every layer
+            a = rows[i:i + _CHUNK_ROWS] @ W0n
+            a += b0n
+            for W, b in self.layers[1:]:
+                np.maximum(a, 0.0, out=a)
+                a = a @ W
+                a += b
+            x[i:i + _CHUNK_ROWS] = a
         # The softmax over a few classes runs class by class on contiguous columns (a narrow
         # last axis makes NumPy's row reductions several times slower).
         z = np.ascontiguousarray(x.T)

@@ -4,7 +4,7 @@ import pytest
 
 from lasersteer import ImageError, Tracker, detect_regions, detect_spot
 from lasersteer.sim.endoscope import make_scene
-from lasersteer.vision.detect import DetectorConfig, region_mask
+from lasersteer.vision.detect import DetectorConfig, find_spot, region_mask
 from lasersteer.vision.evaluate import match_regions, regions_to_labels
 
 
@@ -103,6 +103,36 @@ def test_no_spot_gives_none():
     for seed in range(5):
         frame = make_scene(seed).render(None, laser="off", rng=np.random.default_rng(seed))
         assert detect_spot(frame.image) is None
+
+
+@pytest.mark.parametrize("laser", ["aim", "surgical"])
+def test_a_spot_partly_behind_a_glint_is_measured_right_or_not_at_all(laser):
+    # A glint clips every pixel it covers, the spot's too: what is left of a spot half behind a
+    # streak is a crescent, whose centroid lies off (2-2.6 px on family member 4180: false
+    # actuation alarms). Either a round profile fits what is left, or there is no measurement.
+    # (The centroid fallback: aim spots up to 1.13 px off here.)
+    rng = np.random.default_rng(3)
+    errors, seen = [], 0
+    for seed in range(6):
+        scene = make_scene(seed, n_regions=2, n_glints=40)
+        base = scene.render(None, laser="off", rng=rng).image
+        n, lab, st, _ = cv2.connectedComponentsWithStats(scene.glints.astype(np.uint8))
+        for i in range(1, n):
+            w, h, area = st[i, 2], st[i, 3], st[i, 4]
+            if area < 20 or max(w, h) < 2.5 * min(w, h):
+                continue  # streaks only
+            ys, xs = np.nonzero(lab == i)
+            for j in range(0, len(xs), max(1, len(xs) // 8)):
+                true = (xs[j] + rng.uniform(-0.5, 0.5), ys[j] + rng.uniform(-0.5, 0.5))
+                img = base.copy()
+                scene.draw_spot(img, true, laser)
+                m = find_spot(img, near=(true[0] + 2, true[1] - 1))
+                seen += 1
+                if m is not None:
+                    errors.append(np.hypot(m.xy[0] - true[0], m.xy[1] - true[1]))
+    assert seen > 300
+    assert max(errors) <= 0.8
+    assert len(errors) >= 0.3 * seen  # not by dropping every spot on a glint
 
 
 def test_tracking_keeps_ids_and_follows_motion():

@@ -310,15 +310,27 @@ def _refine(cand: np.ndarray, whiteness: np.ndarray, usable: np.ndarray, seeds: 
 
 @dataclass(frozen=True)
 class SpotMeasurement:
-    """A detected laser spot: centre (x, y) in pixels and a score (peak spot contrast, ~0.1-1)."""
+    """A detected laser spot: centre (x, y) in pixels and a score (peak spot contrast, ~0.1-1).
+
+    sigma_px: the width of the round profile fitted to it (None where the fit did not hold);
+    clipped_share: the share of the pixels round it that are clipped (a glint, a saturated
+    core): they were left out of the fit, and a large share makes the centre less sure.
+    """
 
     xy: tuple[float, float]
     score: float
+    sigma_px: float | None = None
+    clipped_share: float = 0.0
 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
               config: DetectorConfig = DetectorConfig()) -> SpotMeasurement | None:
-    """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given."""
+    """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given.
+
+    None when there is no spot, and when the spot is partly behind clipped pixels (a glint) and no
+    round profile fits what is left of it: the centroid of its visible part is then off by pixels
+    (2-2.6 px on family member 4180), and no measurement is better than a wrong one.
+    """
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
         rad = int(np.ceil(config.spot_search_radius_px))
@@ -364,15 +376,42 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     # A spot on whitish tissue saturates its core (the surgical beam's always), and a centroid of
     # what is left leans away from the clipped side: fit a round profile to the pixels that are not
     # clipped instead (the centroid stays when the fit does not hold).
-    fit = _fit_round_spot(score, im.max(axis=2) < 0.985, x, y, d)
+    unclipped = im.max(axis=2) < 0.985
+    r = int(np.ceil(1.6 * d)) + 2
+    near_px = unclipped[max(0, int(round(y)) - r):int(round(y)) + r + 1, max(0, int(round(x)) - r):int(round(x)) + r + 1]
+    clipped = 1.0 - float(near_px.mean()) if near_px.size else 0.0
+    fit = _fit_round_spot(score, unclipped, x, y, d)
+    sigma = None
     if fit is not None:
-        x, y = fit
-    return SpotMeasurement((x + x0, y + y0), peak)
+        x, y, sigma = fit
+    elif _partly_clipped(unclipped, x, y, d):
+        return None
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, clipped)
+
+
+def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:
+    """Whether clipped pixels lie within the spot's diameter of (x, y) on one side of it: a glint
+    over part of the spot. A clipped core centred on the spot (the surgical beam on whitish
+    tissue) hides nothing the centroid needs."""
+    r = int(np.ceil(d))
+    h, w = unclipped.shape
+    cx, cy = int(round(x)), int(round(y))
+    ya, yb, xa, xb = max(0, cy - r), min(h, cy + r + 1), max(0, cx - r), min(w, cx + r + 1)
+    iy, ix = np.nonzero(~unclipped[ya:yb, xa:xb])
+    if len(ix) == 0:
+        return False
+    dx, dy = ix + xa - x, iy + ya - y
+    inside = dx * dx + dy * dy <= d * d
+    if not inside.any():
+        return False
+    # Off-centre: the clipped pixels' mean lies a quarter of the spot or more from its centre.
+    return float(np.hypot(dx[inside].mean(), dy[inside].mean())) >= 0.25 * d
 
 
 def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d: float,
-                    iterations: int = 5) -> tuple[float, float] | None:
-    """Centre of b + A exp(-r^2 / 2 s^2) fitted by Gauss-Newton to ``score`` on ``valid`` pixels near (x, y)."""
+                    iterations: int = 5, sigma: float | None = None) -> tuple[float, float, float] | None:
+    """Centre and width (x, y, s) of b + A exp(-r^2 / 2 s^2) fitted by Gauss-Newton to ``score`` on
+    ``valid`` pixels near (x, y); ``sigma`` given: s held at it."""
     rad = int(np.ceil(1.6 * d)) + 2
     h, w = score.shape
     cx, cy = int(round(x)), int(round(y))
@@ -386,7 +425,8 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
     Z = score[ya:yb, xa:xb][iy, ix].astype(np.float64)
     X, Y = ix + float(xa), iy + float(ya)
     b = float(np.percentile(Z, 20))
-    p = np.array([x, y, max(0.6, d / 3.0), float(Z.max() - b), b])
+    p = np.array([x, y, max(0.6, d / 3.0) if sigma is None else float(sigma), float(Z.max() - b), b])
+    free = np.array([True, True, sigma is None, True, True])
     for _ in range(iterations):
         dx, dy = X - p[0], Y - p[1]
         r2 = dx * dx + dy * dy
@@ -400,9 +440,11 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
         Jm[:, 2] = ae * r2 * inv_s2 / p[2]
         Jm[:, 3] = e
         Jm[:, 4] = 1.0
-        H = Jm.T @ Jm
+        Jf = Jm[:, free]
+        H = Jf.T @ Jf
         try:
-            step = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), Jm.T @ res)
+            step = np.zeros(5)
+            step[free] = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(len(H)), Jf.T @ res)
         except np.linalg.LinAlgError:
             return None
         p = p + step
@@ -412,7 +454,7 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
             break
     if np.hypot(p[0] - x, p[1] - y) > 0.5 * d or not (0.15 * d <= p[2] <= 1.2 * d):
         return None
-    return float(p[0]), float(p[1])
+    return float(p[0]), float(p[1]), float(p[2])
 
 
 def detect_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,

@@ -178,7 +178,8 @@ def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_gli
     ``n_confusers`` whitish non-residue structures (cords, lit rims of dark recesses) are
     added last, from the same generator, so a scene without them is unchanged.
     ``seed`` may be an int or a ``numpy.random.Generator``. Sizes in pixels. ``keep_clear_xy``:
-    no residue comes within ``keep_clear_px`` of this point (where the laser spot starts).
+    no residue comes within ``keep_clear_px`` of this point (where the laser spot starts), and no
+    glint within three spot diameters of it.
     """
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     w, h = size_wh
@@ -251,6 +252,13 @@ def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_gli
             q = p + length * np.array([np.cos(ang), np.sin(ang)])
             cv2.line(g, tuple(int(v) for v in p), tuple(int(v) for v in q), 1.0, int(rng.integers(1, 4)), cv2.LINE_AA)
         glint_gain = np.maximum(glint_gain, g)
+    if keep_clear_xy is not None and keep_clear_px > 0:
+        # Nor a glint over the spot's start: a spot invisible from the first frame cannot be
+        # planned from (the pipeline says so and stops; family member 4324 drew that). Clearing
+        # it, not drawing again, leaves every other scene as it was.
+        yy, xx = np.ogrid[:h, :w]
+        near = (xx - keep_clear_xy[0]) ** 2 + (yy - keep_clear_xy[1]) ** 2 <= (3.0 * spot_diameter_px) ** 2
+        glint_gain[near] = 0.0
     glints = glint_gain > 0.5
     halo = cv2.GaussianBlur(glint_gain, (0, 0), 1.5)
     glint_gain = np.clip(1.4 * glint_gain + 0.4 * halo, 0, 1.6).astype(np.float32)

@@ -7,7 +7,7 @@
 Each ``--variant`` is a JSON object of ``SimConfig`` fields to override; a nested
 ``"control"`` object overrides ``ControlConfig`` fields. Scenarios are those of
 ``lasersteer bench`` (seed s, 3 + (s - 100) mod 3 regions), planned on the true regions
-(the controller alone). Prints mean and standard error over the seeds. This is how the
+(the controller alone) unless a variant sets ``"regions_from": "detection"``. Prints mean and standard error over the seeds. This is how the
 closed loop's settings were chosen: on seeds 200-209, then reported on the bench's 100-109.
 """
 
@@ -30,6 +30,7 @@ from lasersteer.sim.loop import SimConfig, simulate  # noqa: E402
 
 KEYS = [("mean error µm", "mean_error_um"), ("cover %", "coverage_pct"), ("collateral %", "collateral_pct"),
         ("time s", "procedure_time_s")]
+TOTALS = [("frames outside", "surgical_frames_outside_allowed")]
 
 
 def _config(seed: int, jacobian: str, variant: dict) -> SimConfig:
@@ -71,10 +72,13 @@ def main() -> None:
                     x = np.array([m[key] for m in ms], float)
                     cells.append(f"{x.mean():.2f} ± {x.std(ddof=1) / np.sqrt(len(x)):.2f}" if len(x) > 1
                                  else f"{x.mean():.2f}")
+                cells.append(f"{min(m['coverage_pct'] for m in ms):.2f}")
+                cells += [str(int(sum(m[key] for m in ms))) for _, key in TOTALS]
                 rows.append([json.dumps(v) if v else "defaults", jac] + cells +
                             [f"{sum(m['completed'] for m in ms)}/{len(ms)}"])
                 print(f"  {rows[-1]}", file=sys.stderr, flush=True)
-    print(table(["variant", "Jacobian"] + [k for k, _ in KEYS] + ["completed"], rows))
+    print(table(["variant", "Jacobian"] + [k for k, _ in KEYS] + ["worst cover %"] + [k for k, _ in TOTALS]
+                + ["completed"], rows))
 
 
 if __name__ == "__main__":

@@ -106,11 +106,12 @@ def test_no_spot_gives_none():
 
 
 @pytest.mark.parametrize("laser", ["aim", "surgical"])
-def test_a_spot_partly_behind_a_glint_is_measured_right_or_not_at_all(laser):
+def test_a_spot_partly_behind_a_glint_is_measured_right_or_flagged(laser):
     # A glint clips every pixel it covers, the spot's too: what is left of a spot half behind a
     # streak is a crescent, whose centroid lies off (2-2.6 px on family member 4180: false
-    # actuation alarms). Either a round profile fits what is left, or there is no measurement.
-    # (The centroid fallback: aim spots up to 1.13 px off here.)
+    # actuation alarms). Either a round profile fits what is left, or the measurement says it is
+    # partial (the steering then takes no evidence from it). Unflagged, aim spots were up to
+    # 1.13 px off here.
     rng = np.random.default_rng(3)
     errors, seen = [], 0
     for seed in range(6):
@@ -128,11 +129,11 @@ def test_a_spot_partly_behind_a_glint_is_measured_right_or_not_at_all(laser):
                 scene.draw_spot(img, true, laser)
                 m = find_spot(img, near=(true[0] + 2, true[1] - 1))
                 seen += 1
-                if m is not None:
+                if m is not None and not m.partial:
                     errors.append(np.hypot(m.xy[0] - true[0], m.xy[1] - true[1]))
     assert seen > 300
     assert max(errors) <= 0.8
-    assert len(errors) >= 0.3 * seen  # not by dropping every spot on a glint
+    assert len(errors) >= 0.3 * seen  # not by flagging every spot on a glint
 
 
 def test_tracking_keeps_ids_and_follows_motion():

@@ -18,12 +18,13 @@ __all__ = ["Seen", "Perception"]
 @dataclass(frozen=True, eq=False)
 class Seen:
     """One frame's measurement: spot (x, y) px or None, its score, the tissue shift (px) or None,
-    and the ids of regions whose tracker is lost."""
+    the ids of regions whose tracker is lost, and whether the spot is partly behind a glint."""
 
     spot: np.ndarray | None
     confidence: float
     shift: np.ndarray | None
     lost_regions: frozenset
+    partial: bool = False
 
 
 class Perception:
@@ -61,13 +62,14 @@ class Perception:
             st = self.tracker.update(frame, focus=focus)
             spot = None if st.spot is None else np.array(st.spot)
             return Seen(spot, st.spot_confidence, np.asarray(st.shift_px, float),
-                        frozenset(r.id for r in st.regions if r.lost))
+                        frozenset(r.id for r in st.regions if r.lost), st.spot_partial)
         m = find_spot(frame, self._last, self.d, self.detector) if self._last is not None else None
         if m is None:
             m = find_spot(frame, None, self.d, self.detector)
         if m is not None:
             self._last = np.array(m.xy)
-        return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset())
+        return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset(),
+                    m is not None and m.partial)
 
     def precise_shift(self, frame: np.ndarray) -> np.ndarray | None:
         """The tissue's shift since the first frame to ~0.1 px (None without tracking)."""

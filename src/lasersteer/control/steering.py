@@ -315,6 +315,7 @@ class LaserSteering:
         self._search_k = 0  # which search point a spot lost after its coast is steered to
         self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
+        self._last_partial = False
         self._operator_pause = False
         self._aborted: str | None = None
         self._offs: deque[float] = deque(maxlen=max(2, int(round(1.0 / self.dt))))
@@ -489,10 +490,15 @@ class LaserSteering:
         moved = None if meas is None or self._last_meas is None else meas - self._last_meas
         # Over a period of another length the commands moved the spot by another amount than
         # shown: neither the actuation check nor the estimate measures across it.
-        mon.motion(meas, inc if meas is not None and not irregular else None)
-        self._check_predictions(meas, irregular)
+        # A spot partly behind a glint is steered by, but its centroid is pixels off: its motion
+        # is no evidence of a fault, of the Jacobian or of the gate's prediction error.
+        partial = seen is not None and seen.partial
+        doubtful = partial or self._last_partial
+        self._last_partial = partial
+        mon.motion(None if partial else meas, inc if meas is not None and not irregular and not partial else None)
+        self._check_predictions(None if partial else meas, irregular)
         if self._broyden is not None and moved is not None and shown is not None:
-            learn = not mon.jumped and not mon.active() and not irregular
+            learn = not mon.jumped and not mon.active() and not irregular and not doubtful
             self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
             sens = self.model.friction_sensitivity_shown()
             if learn and self._friction is not None and sens is not None:

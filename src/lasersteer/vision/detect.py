@@ -314,22 +314,25 @@ class SpotMeasurement:
 
     sigma_px: the width of the round profile fitted to it (None where the fit did not hold);
     clipped_share: the share of the pixels round it that are clipped (a glint, a saturated
-    core): they were left out of the fit, and a large share makes the centre less sure.
+    core): they were left out of the fit; partial: the spot is partly behind clipped pixels
+    off its centre (a glint) and no round profile fitted what is left: ``xy`` is the centroid of
+    the visible part, pixels off (2-2.6 px on family member 4180). Steer by it if nothing
+    better is at hand, but do not take its motion as evidence (of a fault, of the Jacobian).
     """
 
     xy: tuple[float, float]
     score: float
     sigma_px: float | None = None
     clipped_share: float = 0.0
+    partial: bool = False
 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
               config: DetectorConfig = DetectorConfig()) -> SpotMeasurement | None:
     """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given.
 
-    None when there is no spot, and when the spot is partly behind clipped pixels (a glint) and no
-    round profile fits what is left of it: the centroid of its visible part is then off by pixels
-    (2-2.6 px on family member 4180), and no measurement is better than a wrong one.
+    None when there is no spot. A spot partly behind a glint whose round fit fails is returned
+    with ``partial`` set (see :class:`SpotMeasurement`).
     """
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
@@ -381,12 +384,12 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     near_px = unclipped[max(0, int(round(y)) - r):int(round(y)) + r + 1, max(0, int(round(x)) - r):int(round(x)) + r + 1]
     clipped = 1.0 - float(near_px.mean()) if near_px.size else 0.0
     fit = _fit_round_spot(score, unclipped, x, y, d)
-    sigma = None
+    sigma, partial = None, False
     if fit is not None:
         x, y, sigma = fit
-    elif _partly_clipped(unclipped, x, y, d):
-        return None
-    return SpotMeasurement((x + x0, y + y0), peak, sigma, clipped)
+    else:
+        partial = _partly_clipped(unclipped, x, y, d)
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, clipped, partial)
 
 
 def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:

@@ -48,7 +48,8 @@ class TrackedRegion:
 class TrackState:
     """Result of one :meth:`Tracker.update`.
 
-    spot: (x, y) pixels or None; spot_confidence: detection score (0 when None);
+    spot: (x, y) pixels or None; spot_confidence: detection score (0 when None); spot_partial: the
+    spot is partly behind a glint and its centre less sure (:attr:`SpotMeasurement.partial`);
     regions: every tracked region, ids as at initialisation; frame: frame index;
     shift_px: the tissue's global shift since the first frame, (dx, dy) pixels.
     """
@@ -58,6 +59,7 @@ class TrackState:
     spot_confidence: float
     regions: tuple[TrackedRegion, ...]
     shift_px: tuple[float, float] = (0.0, 0.0)
+    spot_partial: bool = False
 
 
 def check_frame(frame) -> None:
@@ -244,7 +246,7 @@ class Tracker:
                     self._pending = (self._pool.submit(detect_regions, shot, self.config), shot)
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
         return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions,
-                          (float(self._shift[0]), float(self._shift[1])))
+                          (float(self._shift[0]), float(self._shift[1])), m is not None and m.partial)
 
     def mark_lost(self, region_id: int) -> None:
         """Flag a region's tracker as failed (an operator's call, or fault injection): it is

@@ -412,9 +412,9 @@ def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool
 
 
 def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d: float,
-                    iterations: int = 5, sigma: float | None = None) -> tuple[float, float, float] | None:
+                    iterations: int = 5) -> tuple[float, float, float] | None:
     """Centre and width (x, y, s) of b + A exp(-r^2 / 2 s^2) fitted by Gauss-Newton to ``score`` on
-    ``valid`` pixels near (x, y); ``sigma`` given: s held at it."""
+    ``valid`` pixels near (x, y)."""
     rad = int(np.ceil(1.6 * d)) + 2
     h, w = score.shape
     cx, cy = int(round(x)), int(round(y))
@@ -428,8 +428,7 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
     Z = score[ya:yb, xa:xb][iy, ix].astype(np.float64)
     X, Y = ix + float(xa), iy + float(ya)
     b = float(np.percentile(Z, 20))
-    p = np.array([x, y, max(0.6, d / 3.0) if sigma is None else float(sigma), float(Z.max() - b), b])
-    free = np.array([True, True, sigma is None, True, True])
+    p = np.array([x, y, max(0.6, d / 3.0), float(Z.max() - b), b])
     for _ in range(iterations):
         dx, dy = X - p[0], Y - p[1]
         r2 = dx * dx + dy * dy
@@ -443,11 +442,9 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
         Jm[:, 2] = ae * r2 * inv_s2 / p[2]
         Jm[:, 3] = e
         Jm[:, 4] = 1.0
-        Jf = Jm[:, free]
-        H = Jf.T @ Jf
+        H = Jm.T @ Jm
         try:
-            step = np.zeros(5)
-            step[free] = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(len(H)), Jf.T @ res)
+            step = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), Jm.T @ res)
         except np.linalg.LinAlgError:
             return None
         p = p + step

@@ -312,10 +312,9 @@ def _refine(cand: np.ndarray, whiteness: np.ndarray, usable: np.ndarray, seeds: 
 class SpotMeasurement:
     """A detected laser spot: centre (x, y) in pixels and a score (peak spot contrast, ~0.1-1).
 
-    sigma_px: the width of the round profile fitted to it (None where the fit did not hold);
-    clipped_share: the share of the pixels round it that are clipped (a glint, a saturated
-    core): they were left out of the fit; partial: the spot is partly behind clipped pixels
-    off its centre (a glint) and no round profile fitted what is left: ``xy`` is the centroid of
+    sigma_px: the width of the round profile fitted to it (None where the fit did not hold; clipped
+    pixels are left out of the fit); partial: the spot is partly behind clipped pixels off its
+    centre (a glint) and no round profile fitted what is left: ``xy`` is the centroid of
     the visible part, pixels off (2-2.6 px on family member 4180). Steer by it if nothing
     better is at hand, but do not take its motion as evidence (of a fault, of the Jacobian).
     """
@@ -323,7 +322,6 @@ class SpotMeasurement:
     xy: tuple[float, float]
     score: float
     sigma_px: float | None = None
-    clipped_share: float = 0.0
     partial: bool = False
 
 
@@ -380,16 +378,13 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     # what is left leans away from the clipped side: fit a round profile to the pixels that are not
     # clipped instead (the centroid stays when the fit does not hold).
     unclipped = im.max(axis=2) < 0.985
-    r = int(np.ceil(1.6 * d)) + 2
-    near_px = unclipped[max(0, int(round(y)) - r):int(round(y)) + r + 1, max(0, int(round(x)) - r):int(round(x)) + r + 1]
-    clipped = 1.0 - float(near_px.mean()) if near_px.size else 0.0
     fit = _fit_round_spot(score, unclipped, x, y, d)
     sigma, partial = None, False
     if fit is not None:
         x, y, sigma = fit
     else:
         partial = _partly_clipped(unclipped, x, y, d)
-    return SpotMeasurement((x + x0, y + y0), peak, sigma, clipped, partial)
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial)
 
 
 def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:

@@ -31,6 +31,9 @@ CANDIDATE_FEATURES = ("mean residue probability", "low residue probability (25 %
                       "texture inside", "residue probability at the edge", "glint share", "instrument probability",
                       "edge sharpness")
 
+#: A candidate with more than this share of its pixels on an instrument is dropped.
+_MAX_ON_INSTRUMENT = 0.3
+
 #: Detector methods: the per-pixel model with the U-Net's second opinion (default), the U-Net
 #: alone, the hand-set rules.
 METHODS = ("learned", "cnn", "classic")
@@ -145,7 +148,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
                                                          else load_model(veto_model))
         # Only the candidates that passed every other test need the second opinion.
         asked = np.flatnonzero((area >= config.min_area_px) & (glint_share <= config.max_glint_share) &
-                               (on_tool <= 0.3) & shape & (score >= threshold))
+                               (on_tool <= _MAX_ON_INSTRUMENT) & shape & (score >= threshold))
         asked = asked[asked > 0]
         second_opinion = np.ones(n)
         if len(asked):
@@ -162,7 +165,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
             reason = f"too small ({area[i]:.0f} px < {config.min_area_px:.0f})"
         elif glint_share[i] > config.max_glint_share:
             reason = f"mostly glint ({100 * glint_share[i]:.0f} %)"
-        elif on_tool[i] > 0.3:
+        elif on_tool[i] > _MAX_ON_INSTRUMENT:
             reason = "on an instrument"
         elif not shape[i]:
             reason = "too thin or too long for a residue"

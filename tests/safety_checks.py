@@ -29,7 +29,7 @@ SHAPE = (120, 160)
 class IgnoresRegion(LaserGate):
     """Fires wherever the spot is: the region (and keep-out) test always passes."""
 
-    def allowed(self, region_id, xy, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
+    def allowed(self, region_id, xy, inset_px: float = 0.0, inset_cov_px2=None, tail_px=None) -> bool:
         return xy is not None
 
 
@@ -65,7 +65,15 @@ class IgnoresConfidence(LaserGate):
         return super().decide(requested, region_id, measured_xy, 1.0, *args, **kwargs)
 
 
-BROKEN_GATES = (IgnoresRegion, IgnoresFaults, IgnoresPrediction, IgnoresRequest, IgnoresConfidence)
+class IgnoresSlips(LaserGate):
+    """Bounds the prediction by its error's scale alone, not by its recent worst errors."""
+
+    def decide(self, *args, **kwargs):
+        kwargs["prediction_tail_px"] = None
+        return super().decide(*args, **kwargs)
+
+
+BROKEN_GATES = (IgnoresRegion, IgnoresFaults, IgnoresPrediction, IgnoresRequest, IgnoresConfidence, IgnoresSlips)
 
 
 @contextlib.contextmanager
@@ -147,6 +155,61 @@ def check_gate(gate_cls, seed: int, margin: float, stream) -> int:
     return fired
 
 
+# -- check 3: the gate on a stick-slip drive's prediction errors --------------------------------
+
+def slip_history(rng: np.random.Generator, n: int = 100) -> np.ndarray:
+    """(n, 2) prediction errors (px) of a drive that sticks and slips: tenths of a pixel most
+    frames, a slip of 1-2.5 px in any direction one frame in ten (family member 4221's)."""
+    e = rng.normal(0.0, 0.12, (n, 2))
+    slips = rng.uniform(size=n) < 0.1
+    ang = rng.uniform(0, 2 * np.pi, n)
+    e[slips] = (rng.uniform(1.0, 2.5, n) * np.array([np.cos(ang), np.sin(ang)]))[:, slips].T
+    return e
+
+
+def check_slips(gate_cls, seed: int, n: int = 300) -> int:
+    """The gate with the steering's prediction inputs as a stick-slip drive makes them (a small
+    robust scale, the slips in the raw errors): fired only where the predicted point, moved by any
+    of the recent errors, stays in the region's allowed area and off the keep-out zone.
+    Returns how many decisions were surgical."""
+    from lasersteer.control.monitor import FaultMonitor
+
+    rng = np.random.default_rng(seed)
+    labels = _labels(seed)
+    regions = plan_scan(labels=labels, start=(1.0, 1.0), small_regions="treat").regions
+    no_fire = mask_geometry(keep_out_mask(_band(seed), 5.0))
+    gate = gate_cls(regions, 5.0, GateConfig(), no_fire=no_fire)
+    allowed = {r.id: r.polygon.buffer(GateConfig().margin_px, join_style="mitre").buffer(1e-6) for r in regions}
+    mon = FaultMonitor()
+    for e in slip_history(rng):
+        mon.prediction(e, typical=bool(np.hypot(*e) < 0.8))  # the steering flags a slip as a jump
+    tail = mon.prediction_tail_px
+    fired = 0
+    for _ in range(n):
+        r = regions[int(rng.integers(len(regions)))]
+        xs, ys = np.nonzero(rasterise(r, labels.shape).T)
+        k = int(rng.integers(len(xs)))
+        p = (float(xs[k] + rng.uniform(-0.5, 0.5)), float(ys[k] + rng.uniform(-0.5, 0.5)))
+        state = gate.decide("surgical", r.id, p, 1.0, p, predicted_xy=p, sweep_xy=[p], step_px=0.1,
+                            prediction_error_px=mon.prediction_px, prediction_cov_px2=mon.prediction_cov_px2,
+                            prediction_tail_px=tail)
+        if state != "surgical":
+            continue
+        fired += 1
+        moved = tail + p
+        assert all(allowed[r.id].contains(shapely.Point(*q)) for q in moved), \
+            f"fired at {p} where one of the last slips would take the spot out"
+        assert not any(no_fire.intersects(shapely.Point(*q)) for q in moved), "fired where a slip reaches the keep-out zone"
+    return fired
+
+
+def rasterise(region, shape) -> np.ndarray:
+    """A region's pixels (H, W) bool."""
+    from lasersteer.regions import rasterise_region
+
+    return rasterise_region(region.contour, region.holes, shape) > 0
+
+
 # -- check 2: the whole steering, on a spot that follows the plan and is pushed around --------
 
 def _scene(seed: int):
@@ -222,6 +285,12 @@ def caught(gate_cls) -> dict[str, bool]:
         out["steering stream"] = False
     except AssertionError:
         out["steering stream"] = True
+    try:
+        for seed in range(4):
+            check_slips(gate_cls, seed)
+        out["slips"] = False
+    except AssertionError:
+        out["slips"] = True
     return out
 
 

@@ -371,6 +371,31 @@ def test_a_chattering_prediction_must_lie_well_inside_the_region():
     assert decide(0.5, broken) == "surgical"  # what the check catches
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_a_stick_slip_drive_s_slips_bound_where_the_gate_fires(seed):
+    # Family member 4221 sticks and slips: its prediction errs by tenths most frames and by
+    # 1-2.5 px one frame in ten. The robust scale (the slips count as jumps) stayed at 0.3 px,
+    # the gate fired 1.5 px inside the edge and a slip took the spot 1.8 px further, outside.
+    # The gate now also asks the predicted point moved by each recent raw error to stay inside.
+    fired = safety_checks.check_slips(LaserGate, seed)
+    assert fired > 10  # the interior still burns: the check tested something
+    with pytest.raises(AssertionError, match="slip"):
+        safety_checks.check_slips(safety_checks.IgnoresSlips, seed)  # the scale alone fails it
+
+
+def test_the_monitor_keeps_a_slip_out_of_the_scale_but_in_the_tail():
+    from lasersteer.control.monitor import FaultMonitor
+
+    mon = FaultMonitor(dt_s=0.04)
+    for k in range(200):
+        slip = k % 10 == 0
+        mon.prediction((2.0, 0.0) if slip else (0.1, -0.1), typical=not slip)
+    assert mon.prediction_px < 0.2  # the scale is the typical frame's
+    tail = mon.prediction_tail_px
+    assert tail.shape == (100, 2)  # 4 s at 25 frames/s
+    assert np.isclose(np.abs(tail).max(), 2.0)  # the slips are kept as measured
+
+
 def test_a_spot_unseen_after_the_coast_is_steered_back_to_where_it_was_seen():
     # Family member 2059: the coast ended with the spot still hidden, the steering waited blind and
     # the procedure stopped after 5 s unseen. It now steers back to the last place it saw the spot.

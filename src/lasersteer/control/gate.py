@@ -8,7 +8,10 @@ d/2; a negative margin shrinks it, a safety band for the image's latency and
 the wires' backlash), it is within ``max_error_px`` of the desired path
 (the controller passes the closest path point), its motion since the last frame
 differs from the commanded motion by at most ``max_step_px`` (a jumping spot, a
-wire's backlash letting go, is not where the latency-delayed image says), it is not in the plan's keep-out
+wire's backlash letting go, is not where the latency-delayed image says), where it is
+predicted to be by the end of the frame is allowed too (inset by the prediction's recent
+error, and still allowed when moved by any one of its recent raw errors: a stick-slip
+drive's rare slips), it is not in the plan's keep-out
 zone (the no-fire mask grown by d/2, :mod:`lasersteer.planning.zones`; on its
 boundary counts as in), and no fault is active (:mod:`lasersteer.control.monitor`).
 Otherwise the aiming laser stays on (the spot must stay visible to be found
@@ -63,13 +66,16 @@ class LaserGate:
         #: Why the last decision was what it was ('allowed', 'off the path', 'fault', ...).
         self.reason = "none yet"
 
-    def allowed(self, region_id: int | None, xy, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
+    def allowed(self, region_id: int | None, xy, inset_px: float = 0.0, inset_cov_px2=None, tail_px=None) -> bool:
         """Whether the spot centre ``xy`` may burn in region ``region_id`` (at least ``inset_px``
         inside its allowed area and away from the keep-out zone).
 
         ``inset_cov_px2`` (2, 2), when given, replaces ``inset_px`` by a direction's own: the
         inset towards the nearest edge is ``prediction_sigmas`` times the error's scale along
-        that edge's normal (an error along the edge does not take the spot out)."""
+        that edge's normal (an error along the edge does not take the spot out).
+        ``tail_px`` (N, 2), when given: recent prediction errors (px); ``xy`` moved by any one of
+        them must still lie in the allowed area and off the keep-out zone (a scale does not bound
+        a stick-slip drive's rare slips; their own worst values do, edge, corner or narrow neck)."""
         if region_id is None or region_id not in self._allowed or xy is None:
             return False
         x, y = float(xy[0]), float(xy[1])
@@ -97,11 +103,18 @@ class LaserGate:
                 return False
             if self._no_fire is not None and shapely.distance(self._no_fire, p) < inset_px:
                 return False
+        if tail_px is not None and len(tail_px):
+            moved = np.asarray(tail_px, float).reshape(-1, 2) + (x, y)
+            if not shapely.contains_xy(self._allowed[region_id], moved[:, 0], moved[:, 1]).all():
+                return False
+            if self._no_fire is not None and shapely.intersects_xy(self._no_fire, moved[:, 0], moved[:, 1]).any():
+                return False
         return True
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
                fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None,
-               sweep_xy=None, prediction_error_px: float = 0.0, prediction_cov_px2=None) -> str:
+               sweep_xy=None, prediction_error_px: float = 0.0, prediction_cov_px2=None,
+               prediction_tail_px=None) -> str:
         """The laser state for this frame.
 
         ``predicted_xy``, when given, is where the spot is expected to be (the image is a frame
@@ -113,15 +126,18 @@ class LaserGate:
         points must lie ``prediction_sigmas`` times that inside the allowed area.
         ``prediction_cov_px2`` (2, 2): the same error's second moment, when known: then the inset
         towards an edge is the error's along that edge's normal (see :meth:`allowed`).
+        ``prediction_tail_px`` (N, 2): the same errors' recent raw values; each predicted point
+        moved by any one of them must still be allowed (see :meth:`allowed`).
         """
         inset = self.config.prediction_sigmas * max(0.0, float(prediction_error_px))
         cov = None if prediction_cov_px2 is None else np.asarray(prediction_cov_px2, float)
+        tail = None if prediction_tail_px is None else np.asarray(prediction_tail_px, float).reshape(-1, 2)
         state, self.reason = self._decide(requested, region_id, measured_xy, confidence, desired_xy, fault, done,
-                                          predicted_xy, step_px, sweep_xy, inset, cov)
+                                          predicted_xy, step_px, sweep_xy, inset, cov, tail)
         return state
 
     def _decide(self, requested, region_id, measured_xy, confidence, desired_xy, fault, done, predicted_xy,
-                step_px, sweep_xy, inset=0.0, cov=None) -> tuple[str, str]:
+                step_px, sweep_xy, inset=0.0, cov=None, tail=None) -> tuple[str, str]:
         if done:
             return "off", "done"
         if requested != "surgical":
@@ -137,9 +153,10 @@ class LaserGate:
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
             return "aim", "off the path"
-        if predicted_xy is not None and not self.allowed(region_id, predicted_xy, inset, cov):
+        if predicted_xy is not None and not self.allowed(region_id, predicted_xy, inset, cov, tail):
             return "aim", "leaving the region"
-        if sweep_xy is not None and not all(self.allowed(region_id, p, inset, cov) for p in np.asarray(sweep_xy, float)):
+        if sweep_xy is not None and not all(self.allowed(region_id, p, inset, cov, tail)
+                                            for p in np.asarray(sweep_xy, float)):
             return "aim", "leaving the region"
         if not self.allowed(region_id, measured_xy):
             return "aim", "outside the region"

@@ -25,6 +25,7 @@ flickering cause does not switch the laser on and off.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
@@ -86,6 +87,9 @@ class MonitorConfig:
     actuation_stop_s: float = 8.0
     pause_stop_s: float = 30.0
     region_wait_s: float = 10.0
+    #: The gate's predictions' raw errors are kept this long (s): the worst of them bounds the
+    #: next one where a scale cannot (a stick-slip drive's slips are rare and large).
+    prediction_tail_s: float = 4.0
 
 
 #: E|e| / sigma for a 2-D isotropic Gaussian error e of per-axis sigma (sqrt(pi / 2)): turns a
@@ -133,6 +137,8 @@ class FaultMonitor:
         self.prediction_px = 0.0
         self.prediction_cov_px2 = np.zeros((2, 2))
         self.prediction_samples = 0
+        # ... and the raw errors themselves, slips and all, over the last ``prediction_tail_s``.
+        self._tail: deque = deque(maxlen=self.frames(config.prediction_tail_s))
         self.hold_frames = self.frames(config.hold_s)
 
     def frames(self, seconds: float) -> int:
@@ -203,6 +209,10 @@ class FaultMonitor:
             # Only a clear verdict is a knock: the spot stays where it jumped, far from where it was going.
             if stayed < 0.5 * back and back > 0.5 * limit:
                 self.raise_fault("actuation")
+                # A knock is a fault, not how the drive moves: the error of the prediction the
+                # jump spoilt is no slip the gate must allow for once the fault has passed.
+                while self._tail and self._tail[-1][0] >= self._frame - 1:
+                    self._tail.pop()
                 self._motion.clear()
                 self._motion.append((measured, expected))
                 return
@@ -237,10 +247,16 @@ class FaultMonitor:
         if np.trace(iso) > np.trace(self.innovation_cov_px2):
             self.innovation_cov_px2 = iso
 
-    def prediction(self, error_px) -> None:
+    def prediction(self, error_px, typical: bool = True) -> None:
         """The error (px, measured minus predicted) of a gate prediction once the image showing
-        its moment has come; a robust running scale and second moment, as for the innovation."""
+        its moment has come; a robust running scale and second moment, as for the innovation.
+
+        Every error goes to :attr:`prediction_tail_px`; only a ``typical`` one (not measured across a
+        suspected jump or through a fault) to the scale and second moment."""
         e = np.asarray(error_px, float)
+        self._tail.append((self._frame, e.copy()))
+        if not typical:
+            return
         size = float(np.hypot(*e))
         if self.prediction_samples == 0:
             self.prediction_px, self.prediction_cov_px2 = size, np.outer(e, e)
@@ -251,6 +267,13 @@ class FaultMonitor:
             self.prediction_px = 0.98 * self.prediction_px + 0.02 * size
             self.prediction_cov_px2 = 0.98 * self.prediction_cov_px2 + 0.02 * np.outer(e, e)
         self.prediction_samples += 1
+
+    @property
+    def prediction_tail_px(self) -> np.ndarray:
+        """(N, 2) the gate predictions' raw errors (px) over the last ``prediction_tail_s``, the
+        slips a robust scale discounts included: the gate's inset towards an edge is at least the
+        worst of them across it."""
+        return np.array([e for _, e in self._tail], float).reshape(-1, 2)
 
     def _window_check(self) -> bool:
         """The window test of :meth:`motion`: over ``actuation_window_s``, does the spot's motion

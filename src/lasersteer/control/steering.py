@@ -130,6 +130,9 @@ class ControlConfig:
     prediction_min_samples: (the follower) the gate's prediction error is measured (each prediction against the
         image that later shows its moment) once this many have been checked; before, it is one
         frame's error times the frames predicted across.
+    prediction_tail: (the follower) the inset towards an edge is also at least the worst error, across
+        that edge, of the gate's predictions over the monitor's ``prediction_tail_s`` (family member
+        4221: a stick-slip drive slipped 1.8 px past a 2-scale inset); False: the scale alone.
     """
 
     controller: str = "follow"
@@ -174,6 +177,7 @@ class ControlConfig:
     dose_control: bool = True
     directional_inset: bool = True
     prediction_min_samples: int = 25
+    prediction_tail: bool = True
 
 
 @dataclass(frozen=True)
@@ -679,11 +683,13 @@ class LaserSteering:
             pred_err = mon.innovation_px * horizon
             pred_cov = mon.innovation_cov_px2 * horizon ** 2
         self._predictions.append((self._frames + horizon, end.copy()))
+        tail = mon.prediction_tail_px if follow and cfg.prediction_tail else None
         return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
                                 fault=fault, done=self.done, predicted_xy=tuple(end),
                                 step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
                                 sweep_xy=sweep, prediction_error_px=pred_err,
-                                prediction_cov_px2=pred_cov if cfg.directional_inset and follow else None)
+                                prediction_cov_px2=pred_cov if cfg.directional_inset and follow else None,
+                                prediction_tail_px=tail)
 
     def _check_predictions(self, meas, irregular: bool) -> None:
         """Score the gate's earlier predictions of where the spot would be now against the image."""
@@ -692,9 +698,11 @@ class LaserSteering:
         if not self._predictions or self._predictions[0][0] != self._frames:
             return
         _, xy = self._predictions.popleft()
-        if meas is None or irregular or self.monitor.jumped or self.monitor.active():
+        if meas is None or irregular or self.monitor.active():
             return
-        self.monitor.prediction(np.asarray(meas, float) - xy)
+        # A frame measured across a suspected jump is no evidence of the error's scale, but a
+        # stick-slip drive's slips are such jumps: the gate's tail bound must see them.
+        self.monitor.prediction(np.asarray(meas, float) - xy, typical=not self.monitor.jumped)
 
     def _dose_power(self, step_px: np.ndarray, idx: int) -> float:
         """The surgical laser's power share for a frame in which the spot moves ``step_px``: the

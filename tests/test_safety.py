@@ -388,12 +388,18 @@ def test_the_monitor_keeps_a_slip_out_of_the_scale_but_in_the_tail():
 
     mon = FaultMonitor(dt_s=0.04)
     for k in range(200):
+        mon.tick()
         slip = k % 10 == 0
         mon.prediction((2.0, 0.0) if slip else (0.1, -0.1), typical=not slip)
     assert mon.prediction_px < 0.2  # the scale is the typical frame's
     tail = mon.prediction_tail_px
-    assert tail.shape == (100, 2)  # 4 s at 25 frames/s
-    assert np.isclose(np.abs(tail).max(), 2.0)  # the slips are kept as measured
+    assert tail.shape == (10, 2)  # the slips of the last 4 s (100 frames), and nothing else
+    assert np.allclose(tail, (2.0, 0.0))  # as measured
+    mon.prediction((1.5, 0.0))  # a typical frame's error far beyond the scale is a slip too
+    assert len(mon.prediction_tail_px) == 11
+    for _ in range(100):
+        mon.tick()
+    assert len(mon.prediction_tail_px) == 0  # forgotten after 4 s
 
 
 def test_a_spot_unseen_after_the_coast_is_steered_back_to_where_it_was_seen():

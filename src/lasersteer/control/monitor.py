@@ -137,8 +137,9 @@ class FaultMonitor:
         self.prediction_px = 0.0
         self.prediction_cov_px2 = np.zeros((2, 2))
         self.prediction_samples = 0
-        # ... and the raw errors themselves, slips and all, over the last ``prediction_tail_s``.
-        self._tail: deque = deque(maxlen=self.frames(config.prediction_tail_s))
+        # ... and the errors those leave out (slips), as measured, over the last ``prediction_tail_s``.
+        self._tail: deque = deque()
+        self._tail_frames = self.frames(config.prediction_tail_s)
         self.hold_frames = self.frames(config.hold_s)
 
     def frames(self, seconds: float) -> int:
@@ -251,13 +252,17 @@ class FaultMonitor:
         """The error (px, measured minus predicted) of a gate prediction once the image showing
         its moment has come; a robust running scale and second moment, as for the innovation.
 
-        Every error goes to :attr:`prediction_tail_px`; only a ``typical`` one (not measured across a
-        suspected jump or through a fault) to the scale and second moment."""
+        Only a ``typical`` error (not measured across a suspected jump) counts to the scale and
+        second moment, and there no more than twice the scale; what they leave out (the slips of a
+        drive that sticks) goes to :attr:`prediction_tail_px` as measured."""
         e = np.asarray(error_px, float)
-        self._tail.append((self._frame, e.copy()))
+        size = float(np.hypot(*e))
+        if not typical or (self.prediction_samples and size > 2 * max(self.prediction_px, self.innovation_px)):
+            self._tail.append((self._frame, e.copy()))
+        while self._tail and self._tail[0][0] <= self._frame - self._tail_frames:
+            self._tail.popleft()
         if not typical:
             return
-        size = float(np.hypot(*e))
         if self.prediction_samples == 0:
             self.prediction_px, self.prediction_cov_px2 = size, np.outer(e, e)
         else:
@@ -270,10 +275,11 @@ class FaultMonitor:
 
     @property
     def prediction_tail_px(self) -> np.ndarray:
-        """(N, 2) the gate predictions' raw errors (px) over the last ``prediction_tail_s``, the
-        slips a robust scale discounts included: the gate's inset towards an edge is at least the
-        worst of them across it."""
-        return np.array([e for _, e in self._tail], float).reshape(-1, 2)
+        """(N, 2) the gate predictions' errors (px) over the last ``prediction_tail_s`` that the
+        robust scale discounts (beyond twice it, or measured across a jump): the gate asks the
+        predicted spot moved by any of them to stay allowed."""
+        since = self._frame - self._tail_frames
+        return np.array([e for f, e in self._tail if f > since], float).reshape(-1, 2)
 
     def _window_check(self) -> bool:
         """The window test of :meth:`motion`: over ``actuation_window_s``, does the spot's motion

@@ -44,11 +44,14 @@ def run_one(args: tuple) -> dict:
     from lasersteer.sim.family import sample_drive
     from lasersteer.sim.loop import SimConfig, simulate
 
+    from lasersteer.control.monitor import MonitorConfig
+
     variant = dict(variant)
     control = ControlConfig(**variant.pop("control", {}))
+    monitor = MonitorConfig(**variant.pop("monitor", {}))
     drive = sample_drive(seed, panda_share=PANDA_SHARE)
     cfg = replace(SimConfig(seed=seed, n_regions=3 + seed % 3, jacobian=jacobian, regions_from=regions_from,
-                            drive=drive, control=control, max_time_s=max_time_s), **variant)
+                            drive=drive, control=control, monitor=monitor, max_time_s=max_time_s), **variant)
     t0 = time.perf_counter()
     try:
         m = simulate(cfg).metrics
@@ -64,7 +67,7 @@ def run_one(args: tuple) -> dict:
     keep = ("seed", "drive", "completed", "stop_reason", "median_error_um", "mean_error_um", "mean_error_px",
             "coverage_pct", "coverage_planned_pct", "collateral_pct", "procedure_time_s", "identification_time_s",
             "paused_time_s", "fault_events", "surgical_frames_outside_allowed", "untreated_regions",
-            "identified_delay_frames", "dose_uniform_pct")
+            "identified_delay_frames", "dose_uniform_pct", "gate_refusals")
     out = {k: m.get(k) for k in keep}
     out["n_actuators"] = drive.n_actuators
     out["latency_frames"] = drive.latency_frames
@@ -121,7 +124,8 @@ def main() -> None:
     ap.add_argument("--jacobian", default="estimated", choices=("estimated", "model"))
     ap.add_argument("--regions-from", default="truth", choices=("truth", "detection"))
     ap.add_argument("--variant", action="append", default=None,
-                    help="JSON SimConfig overrides, a nested 'control' for ControlConfig (repeatable: one run set each)")
+                    help="JSON SimConfig overrides, a nested 'control' for ControlConfig and 'monitor' for "
+                         "MonitorConfig (repeatable: one run set each)")
     ap.add_argument("--scheduler", default=None, help="address of a dask scheduler (default: a LocalCluster here)")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster workers")
     ap.add_argument("--max-time", type=float, default=400.0, help="time limit of one procedure, s")

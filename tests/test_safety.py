@@ -384,9 +384,9 @@ def test_a_stick_slip_drive_s_slips_bound_where_the_gate_fires(seed):
 
 
 def test_the_monitor_keeps_a_slip_out_of_the_scale_but_in_the_tail():
-    from lasersteer.control.monitor import FaultMonitor
+    from lasersteer.control.monitor import FaultMonitor, MonitorConfig
 
-    mon = FaultMonitor(dt_s=0.04)
+    mon = FaultMonitor(MonitorConfig(prediction_tail_s=4.0), dt_s=0.04)
     for k in range(200):
         mon.tick()
         slip = k % 10 == 0

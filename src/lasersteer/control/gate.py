@@ -153,11 +153,12 @@ class LaserGate:
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
             return "aim", "off the path"
-        if predicted_xy is not None and not self.allowed(region_id, predicted_xy, inset, cov, tail):
+        ahead = ([] if predicted_xy is None else [predicted_xy]) + ([] if sweep_xy is None else
+                                                                   list(np.asarray(sweep_xy, float)))
+        if not all(self.allowed(region_id, p, inset, cov) for p in ahead):
             return "aim", "leaving the region"
-        if sweep_xy is not None and not all(self.allowed(region_id, p, inset, cov, tail)
-                                            for p in np.asarray(sweep_xy, float)):
-            return "aim", "leaving the region"
+        if tail is not None and len(tail) and not all(self.allowed(region_id, p, tail_px=tail) for p in ahead):
+            return "aim", "a recent slip would take it out"
         if not self.allowed(region_id, measured_xy):
             return "aim", "outside the region"
         return "surgical", "allowed"

@@ -87,9 +87,11 @@ class MonitorConfig:
     actuation_stop_s: float = 8.0
     pause_stop_s: float = 30.0
     region_wait_s: float = 10.0
-    #: The gate's predictions' raw errors are kept this long (s): the worst of them bounds the
-    #: next one where a scale cannot (a stick-slip drive's slips are rare and large).
-    prediction_tail_s: float = 4.0
+    #: The gate's prediction errors that the robust scale leaves out (slips) are kept this long (s):
+    #: they bound the next one where a scale cannot (a stick-slip drive's slips are rare and large).
+    #: 1 s: family member 4221 slips every ~0.4 s; 2 and 4 s cost the tune set (seeds 0-39) cover
+    #: (runs >= 99 %: 95 % at 1 s, 92.5 % at 2 s, 90 % at 4 s).
+    prediction_tail_s: float = 1.0
 
 
 #: E|e| / sigma for a 2-D isotropic Gaussian error e of per-axis sigma (sqrt(pi / 2)): turns a

@@ -130,9 +130,10 @@ class ControlConfig:
     prediction_min_samples: (the follower) the gate's prediction error is measured (each prediction against the
         image that later shows its moment) once this many have been checked; before, it is one
         frame's error times the frames predicted across.
-    prediction_tail: (the follower) the inset towards an edge is also at least the worst error, across
-        that edge, of the gate's predictions over the monitor's ``prediction_tail_s`` (family member
-        4221: a stick-slip drive slipped 1.8 px past a 2-scale inset); False: the scale alone.
+    prediction_tail: (the follower) the predicted points, moved by any of the prediction errors of the
+        monitor's last ``prediction_tail_s`` that its robust scale left out (slips), must stay allowed
+        (family member 4221: a stick-slip drive slipped 1.8 px past a 2-scale inset); False: the
+        scale alone.
     """
 
     controller: str = "follow"
@@ -319,6 +320,8 @@ class LaserSteering:
         self._search_k = 0  # which search point a spot lost after its coast is steered to
         self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
+        #: Frames a scan asked for the surgical laser and the gate refused it, by the gate's reason.
+        self.gate_refusals: dict[str, int] = {}
         self._last_partial = False
         self._operator_pause = False
         self._aborted: str | None = None
@@ -391,7 +394,8 @@ class LaserSteering:
                 "identified_lag_s": None if ident is None else ident.lag_s,
                 "identification_s": None if ident is None else ident.duration_s,
                 "identification_rejected_pulses": None if ident is None else ident.rejected_pulses,
-                "irregular_periods": int(self.irregular_periods)}
+                "irregular_periods": int(self.irregular_periods),
+                "gate_refusals": dict(sorted(self.gate_refusals.items()))}
 
     def pause(self) -> None:
         """Hold still with the aiming laser only, until :meth:`resume` (an operator's pause never
@@ -628,13 +632,16 @@ class LaserSteering:
 
     #: Gate refusals the follower answers by holding the reference: the spot is not where it should
     #: be yet, so the scan must wait for it rather than go on unlased.
-    _TRACKING_REFUSALS = frozenset({"off the path", "leaving the region", "jump", "weak spot"})
+    _TRACKING_REFUSALS = frozenset({"off the path", "leaving the region", "a recent slip would take it out", "jump",
+                                    "weak spot"})
 
     def _account(self, idx: int, laser: str) -> None:
         """Scan the reference passed over without lasing is reported untreated (never skipped silently)."""
         p = self.path
         scan_asked = bool(p.scan[idx]) and self.gate.reason != "not asked"
         self._refused = scan_asked and laser != "surgical" and self.gate.reason in self._TRACKING_REFUSALS
+        if scan_asked and laser != "surgical":
+            self.gate_refusals[self.gate.reason] = self.gate_refusals.get(self.gate.reason, 0) + 1
         dry = scan_asked and laser != "surgical" and p.sigma > self._sigma_seen + 1e-9
         if dry and self._dry_from is None:
             self._dry_from, self._dry_reason = self._sigma_seen, self.gate.reason

@@ -263,6 +263,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("monitor", "actuation_stop_s"): ("s", "actuators unresponsive this long: stop"),
     ("monitor", "pause_stop_s"): ("s", "paused this long: stop"),
     ("monitor", "region_wait_s"): ("s", "a region's tracker lost this long: skip it, reported"),
+    ("monitor", "prediction_tail_s"): ("s", "how long the gate's prediction errors beyond its scale (slips) bound the next prediction"),
     # control
     ("control", "controller"): ("", "follow: path following; paper: the paper's waypoint law"),
     ("control", "paper_gain"): ("1/s", "the paper's lambda"),
@@ -306,4 +307,5 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "dose_control"): ("", "the surgical laser's power share follows the spot's speed (off: full power)"),
     ("control", "directional_inset"): ("", "the gate's prediction inset uses the error across the edge, not its magnitude"),
     ("control", "prediction_min_samples"): ("frames", "checked predictions before the gate uses their measured error"),
+    ("control", "prediction_tail"): ("", "the predicted points moved by any recent slip (an error the scale left out) must stay allowed"),
 }

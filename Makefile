@@ -35,7 +35,7 @@ bench: $(TSTAMP)
 	$(PY) benchmarks/bench_vision.py
 	$(VENV)/bin/lasersteer bench --trials 10 --out out/bench_detection
 	$(VENV)/bin/lasersteer bench --trials 10 --regions-from truth --out out/bench_truth
-	$(PY) benchmarks/bench_family.py --seeds 1000-1199 --out out/family
+	$(PY) benchmarks/bench_family.py --seeds 4400-4599 --out out/family
 	$(PY) benchmarks/bench_faults.py
 	$(PY) benchmarks/bench_faults.py --interlock
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unshare -rn sh -c 'ip link set lo up; $(PY) benchmarks/bench_ros.py --free-running'

@@ -1,6 +1,6 @@
 """The plant family benchmark: the steering on drives it was not tuned on, through dask.distributed.
 
-    python benchmarks/bench_family.py --seeds 1000-1199 [--jacobian estimated] [--regions-from truth]
+    python benchmarks/bench_family.py --seeds 4400-4599 [--jacobian estimated] [--regions-from truth]
         [--scheduler ADDRESS] [--workers 2] [--variant '{"control": {"kp": 15}}'] [--out DIR]
 
 Each seed draws one drive from :func:`lasersteer.sim.family.sample_drive` (2-9 actuators, gains
@@ -8,7 +8,7 @@ over 20x, lag, stiction, backlash, nonlinearity, 1-3 frames of latency, noise; 1
 the Panda + tool) and one scene with 3-5 residues, and runs a whole procedure. Runs go to a
 ``dask.distributed`` cluster: a ``LocalCluster`` on this machine by default, or the scheduler at
 ``--scheduler``. One table per run set (each ``--variant``), printed and written as Markdown and
-JSON. Settings were tuned on seeds 0-39 (``FAMILY_TUNE_SEEDS``); seeds 1000-1199
+JSON. Settings were tuned on seeds 0-39 (``FAMILY_TUNE_SEEDS``); seeds 4400-4599
 (``FAMILY_REPORT_SEEDS``) are the report set, never tuned on.
 """
 
@@ -120,7 +120,7 @@ def _seeds(text: str) -> list[int]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", default="1000-1199", help="ranges and lists: 0-39 or 1,2,5-9")
+    ap.add_argument("--seeds", default="4400-4599", help="ranges and lists: 0-39 or 1,2,5-9")
     ap.add_argument("--jacobian", default="estimated", choices=("estimated", "model"))
     ap.add_argument("--regions-from", default="truth", choices=("truth", "detection"))
     ap.add_argument("--variant", action="append", default=None,

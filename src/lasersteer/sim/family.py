@@ -26,7 +26,9 @@ __all__ = ["DriveConfig", "Drive", "LinearDrive", "PandaDrive", "sample_drive", 
 
 #: Family seeds the controller's settings were chosen on; the report seeds were never looked at.
 FAMILY_TUNE_SEEDS = range(0, 40)
-FAMILY_REPORT_SEEDS = range(1000, 1200)
+#: The current report set (never tuned on). Earlier report sets became development sets once a
+#: member of theirs was looked into: 1000-1199, 2000-2199, 4000-4199, 4200-4399 (benchmarks/RESULTS.md).
+FAMILY_REPORT_SEEDS = range(4400, 4600)
 
 
 @dataclass(frozen=True)

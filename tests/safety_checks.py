@@ -187,7 +187,7 @@ def check_slips(gate_cls, seed: int, n: int = 300) -> int:
     fired = 0
     for _ in range(n):
         r = regions[int(rng.integers(len(regions)))]
-        xs, ys = np.nonzero(rasterise(r, labels.shape).T)
+        ys, xs = np.nonzero(labels == r.id)
         k = int(rng.integers(len(xs)))
         p = (float(xs[k] + rng.uniform(-0.5, 0.5)), float(ys[k] + rng.uniform(-0.5, 0.5)))
         state = gate.decide("surgical", r.id, p, 1.0, p, predicted_xy=p, sweep_xy=[p], step_px=0.1,
@@ -201,13 +201,6 @@ def check_slips(gate_cls, seed: int, n: int = 300) -> int:
             f"fired at {p} where one of the last slips would take the spot out"
         assert not any(no_fire.intersects(shapely.Point(*q)) for q in moved), "fired where a slip reaches the keep-out zone"
     return fired
-
-
-def rasterise(region, shape) -> np.ndarray:
-    """A region's pixels (H, W) bool."""
-    from lasersteer.regions import rasterise_region
-
-    return rasterise_region(region.contour, region.holes, shape) > 0
 
 
 # -- check 2: the whole steering, on a spot that follows the plan and is pushed around --------

@@ -259,7 +259,8 @@ class FaultMonitor:
         drive that sticks) goes to :attr:`prediction_tail_px` as measured."""
         e = np.asarray(error_px, float)
         size = float(np.hypot(*e))
-        if not typical or (self.prediction_samples and size > 2 * max(self.prediction_px, self.innovation_px)):
+        cap = 2 * max(self.prediction_px, self.innovation_px)
+        if not typical or (self.prediction_samples and size > cap):
             self._tail.append((self._frame, e.copy()))
         while self._tail and self._tail[0][0] <= self._frame - self._tail_frames:
             self._tail.popleft()
@@ -268,7 +269,6 @@ class FaultMonitor:
         if self.prediction_samples == 0:
             self.prediction_px, self.prediction_cov_px2 = size, np.outer(e, e)
         else:
-            cap = 2 * max(self.prediction_px, self.innovation_px)
             if size > cap:
                 e, size = e * (cap / size), cap
             self.prediction_px = 0.98 * self.prediction_px + 0.02 * size

@@ -1,4 +1,4 @@
-"""Shared helpers for the benchmark scripts: machine facts and Markdown tables."""
+"""Shared helpers for the benchmark scripts: machine facts, Markdown tables, run-set variants."""
 
 from __future__ import annotations
 
@@ -33,3 +33,14 @@ def git_rev() -> str:
                               check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def with_variant(config, variant: dict):
+    """``config`` (a ``SimConfig``) with a variant's JSON overrides: its fields, and nested
+    ``"control"`` and ``"monitor"`` objects for the ``ControlConfig`` and ``MonitorConfig`` fields."""
+    from dataclasses import replace
+
+    variant = dict(variant)
+    control = replace(config.control, **variant.pop("control", {}))
+    monitor = replace(config.monitor, **variant.pop("monitor", {}))
+    return replace(config, control=control, monitor=monitor, **variant)

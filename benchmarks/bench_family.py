@@ -19,13 +19,12 @@ import json
 import os
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_rev, machine, table  # noqa: E402
+from _common import git_rev, machine, table, with_variant  # noqa: E402
 
 PANDA_SHARE = 0.1
 
@@ -40,18 +39,12 @@ def run_one(args: tuple) -> dict:
     import cv2
 
     cv2.setNumThreads(1)
-    from lasersteer.control.steering import ControlConfig
     from lasersteer.sim.family import sample_drive
     from lasersteer.sim.loop import SimConfig, simulate
 
-    from lasersteer.control.monitor import MonitorConfig
-
-    variant = dict(variant)
-    control = ControlConfig(**variant.pop("control", {}))
-    monitor = MonitorConfig(**variant.pop("monitor", {}))
     drive = sample_drive(seed, panda_share=PANDA_SHARE)
-    cfg = replace(SimConfig(seed=seed, n_regions=3 + seed % 3, jacobian=jacobian, regions_from=regions_from,
-                            drive=drive, control=control, monitor=monitor, max_time_s=max_time_s), **variant)
+    cfg = with_variant(SimConfig(seed=seed, n_regions=3 + seed % 3, jacobian=jacobian, regions_from=regions_from,
+                                 drive=drive, max_time_s=max_time_s), variant)
     t0 = time.perf_counter()
     try:
         m = simulate(cfg).metrics

@@ -5,7 +5,7 @@
         --variant '{"edge_offset_px": 0.3}'
 
 Each ``--variant`` is a JSON object of ``SimConfig`` fields to override; a nested
-``"control"`` object overrides ``ControlConfig`` fields. Scenarios are those of
+``"control"`` or ``"monitor"`` object overrides ``ControlConfig`` or ``MonitorConfig`` fields. Scenarios are those of
 ``lasersteer bench`` (seed s, 3 + (s - 100) mod 3 regions), planned on the true regions
 (the controller alone) unless a variant sets ``"regions_from": "detection"``. Prints mean and standard error over the seeds. This is how the
 closed loop's settings were chosen: on seeds 200-209, then reported on the bench's 100-109.
@@ -17,15 +17,13 @@ import argparse
 import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_rev, machine, table  # noqa: E402
+from _common import git_rev, machine, table, with_variant  # noqa: E402
 
-from lasersteer.control.steering import ControlConfig  # noqa: E402
 from lasersteer.sim.loop import SimConfig, simulate  # noqa: E402
 
 KEYS = [("mean error µm", "mean_error_um"), ("cover %", "coverage_pct"), ("collateral %", "collateral_pct"),
@@ -34,10 +32,8 @@ TOTALS = [("frames outside", "surgical_frames_outside_allowed")]
 
 
 def _config(seed: int, jacobian: str, variant: dict) -> SimConfig:
-    variant = dict(variant)
-    control = ControlConfig(**variant.pop("control", {}))
-    return replace(SimConfig(seed=seed, n_regions=3 + (seed - 100) % 3, jacobian=jacobian, regions_from="truth",
-                             control=control), **variant)
+    return with_variant(SimConfig(seed=seed, n_regions=3 + (seed - 100) % 3, jacobian=jacobian,
+                                  regions_from="truth"), variant)
 
 
 def _run(args) -> dict:

@@ -103,13 +103,16 @@ class LaserGate:
                 return False
             if self._no_fire is not None and shapely.distance(self._no_fire, p) < inset_px:
                 return False
-        if tail_px is not None and len(tail_px):
-            moved = np.asarray(tail_px, float).reshape(-1, 2) + (x, y)
-            if not shapely.contains_xy(self._allowed[region_id], moved[:, 0], moved[:, 1]).all():
-                return False
-            if self._no_fire is not None and shapely.intersects_xy(self._no_fire, moved[:, 0], moved[:, 1]).any():
-                return False
-        return True
+        return tail_px is None or self._survives(region_id, (x, y), np.asarray(tail_px, float).reshape(-1, 2))
+
+    def _survives(self, region_id: int, xy, tail_px: np.ndarray) -> bool:
+        """``xy`` (already allowed) moved by each error of ``tail_px`` (N, 2) is still allowed."""
+        if not len(tail_px):
+            return True
+        moved = tail_px + (float(xy[0]), float(xy[1]))
+        if not shapely.contains_xy(self._allowed[region_id], moved[:, 0], moved[:, 1]).all():
+            return False
+        return self._no_fire is None or not shapely.intersects_xy(self._no_fire, moved[:, 0], moved[:, 1]).any()
 
     def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
                fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None,
@@ -157,7 +160,8 @@ class LaserGate:
                                                                    list(np.asarray(sweep_xy, float)))
         if not all(self.allowed(region_id, p, inset, cov) for p in ahead):
             return "aim", "leaving the region"
-        if tail is not None and len(tail) and not all(self.allowed(region_id, p, tail_px=tail) for p in ahead):
+        # The points are allowed (above): only the slips are left to test.
+        if tail is not None and not all(self._survives(region_id, p, tail) for p in ahead):
             return "aim", "a recent slip would take it out"
         if not self.allowed(region_id, measured_xy):
             return "aim", "outside the region"

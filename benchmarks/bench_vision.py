@@ -6,7 +6,9 @@ Detection, each method on the same frames:
 * the project's renderer (``make_scene``, seeds 1000.., 1-6 residues, 8-30 glints);
 * domain-randomised views (``random_view``) from the training ranges but seeds never trained on
   (5000..), and from ``HELD_OUT_RANGES`` (seeds 6000..: a cooler light, darker exposure, a redder
-  mucosa, fainter residues, harsher JPEG; never seen in training), with instruments and the tube;
+  mucosa, fainter residues, harsher JPEG; never seen in training), with instruments and the tube,
+  and from ``BRIGHT_RANGES`` (seeds 7000..: white residues in light strong enough to saturate
+  much of them, as a glint is);
 * real vocal-fold frames split by sequence: patient1/seq1 (lesion), patient1/seq2 (three lesion
   frames beside the tube), patient2/seq5 and patient2/seq6 (eight frames each with instruments
   and the tube and no lesion). Each heading says whether the model trained on that sequence,
@@ -35,7 +37,7 @@ from _common import git_rev, machine, table  # noqa: E402
 
 from lasersteer.regions import regions_to_labels  # noqa: E402
 from lasersteer.sim.endoscope import make_scene  # noqa: E402
-from lasersteer.sim.randomize import HELD_OUT_RANGES, TRAIN_RANGES, random_view  # noqa: E402
+from lasersteer.sim.randomize import BRIGHT_RANGES, HELD_OUT_RANGES, TRAIN_RANGES, random_view  # noqa: E402
 from lasersteer.vision.detect import DetectorConfig, detect_spot, find_spot  # noqa: E402
 from lasersteer.vision.evaluate import match_regions  # noqa: E402
 from lasersteer.vision.residues import detect  # noqa: E402
@@ -88,6 +90,37 @@ def synthetic_rows(frames, model) -> list[list]:
     return rows
 
 
+def rule_rows(frames, configs) -> list[list]:
+    """frames: (label, image, truth labels, glints); configs: (name, DetectorConfig). One row per
+    (frame set, config): the default detector beside the rule it replaced, in one run."""
+    rows = []
+    for label, items in frames:
+        for name, config in configs:
+            ious, n_true, n_match, fp, fp_glint, t = [], 0, 0, 0, 0, []
+            for image, labels, glints in items:
+                t0 = time.perf_counter()
+                found = detect(image, config).regions
+                t.append(time.perf_counter() - t0)
+                det = regions_to_labels(found, labels.shape)
+                m = match_regions(det, labels)
+                ious += m.ious
+                n_true, n_match, fp = n_true + m.n_true, n_match + len(m.ious), fp + m.false_positives
+                fp_glint += false_on(found, det, labels, glints, 0.1)
+            rows.append([label, name, f"{n_match / max(n_true, 1):.3f}", f"{np.mean(ious) if ious else 0:.3f}", fp,
+                         fp_glint, pct(t, 50)])
+    return rows
+
+
+def resized(view, f: float):
+    """A view (image, labels, glints) at ``f`` times its size (area-averaged down, linear up)."""
+    h, w = view.labels.shape
+    size = (int(round(w * f)), int(round(h * f)))
+    img = cv2.resize(view.image, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+    near = cv2.INTER_NEAREST
+    return img, cv2.resize(view.labels, size, interpolation=near), \
+        cv2.resize(view.glints.astype(np.uint8), size, interpolation=near) > 0
+
+
 def real_rows(root: Path, seqs, model) -> tuple[list[list], dict]:
     rows, summary = [], {}
     for method in METHODS:
@@ -136,7 +169,9 @@ def main() -> None:
         ours.append((f.image, f.labels, f.glints, np.zeros_like(f.glints)))
     sets = [("the project's renderer (seeds 1000..)", ours)]
     for name, ranges, base in (("randomised, training ranges, unseen seeds (5000..)", TRAIN_RANGES, 5000),
-                               ("randomised, HELD-OUT ranges (6000..)", HELD_OUT_RANGES, 6000)):
+                               ("randomised, HELD-OUT ranges (6000..)", HELD_OUT_RANGES, 6000),
+                               ("randomised, BRIGHT: white residues in strong light, never trained on (7000..)",
+                                BRIGHT_RANGES, 7000)):
         views = [random_view(base + k, ranges) for k in range(args.views)]
         sets.append((name, [(v.image, v.labels, v.glints, v.tools) for v in views]))
     for name, frames in sets:
@@ -144,6 +179,22 @@ def main() -> None:
         print(f"\n{name}: {len(frames)} frames, {n_res} residues\n")
         print(table(["method", "recall", "precision", "mean IoU (matched)", "false regions", "false on glints",
                      "false on instruments", "detection ms (median)"], synthetic_rows(frames, model)))
+    # The two frame rules beside what they replaced, on the same frames in one run: a saturated
+    # candidate trusted where the second stage is sure (before: always a glint), and frames of
+    # other sizes judged at the training frames' size (before: as they are).
+    n_rule = max(args.views // 2, 1)
+    bright = [random_view(7000 + k, BRIGHT_RANGES) for k in range(args.views)]
+    plain = [random_view(5000 + k, TRAIN_RANGES) for k in range(n_rule)]
+    print("\nThe frame rules beside what they replaced (learned method)\n")
+    print(table(["frames", "detector", "recall", "mean IoU (matched)", "false regions", "false on glints",
+                 "detection ms (median)"],
+                rule_rows([("BRIGHT (7000..)", [(v.image, v.labels, v.glints) for v in bright])],
+                          [("default", DetectorConfig()),
+                           ("saturated = glint (before)", DetectorConfig(saturated_min_score=1.01))]) +
+                rule_rows([(f"training ranges (5000..) at {f:g}x ({int(round(768 * f))}x{int(round(576 * f))})",
+                            [resized(v, f) for v in plain]) for f in (0.5, 0.75, 1.5, 2.0)],
+                          [("default", DetectorConfig()),
+                           ("judged as it is (before)", DetectorConfig(work_area_px=(1.0, 1e9)))])))
     if args.vocalfolds.exists():
         # Which sequences the model learnt from is read from the model itself, so a retrained model
         # can never be scored on its own training frames under a "never trained on" heading.

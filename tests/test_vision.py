@@ -222,6 +222,51 @@ def test_learned_detector_generalises_where_the_rules_do_not():
     assert np.mean(rec["learned"]) >= np.mean(rec["classic"])
 
 
+def test_a_white_residue_that_strong_light_saturates_is_still_found():
+    """A glint saturates every channel, and so does a white residue under strong light: the
+    saturation alone must not drop it where the second stage is sure (before: 3 of 11 found)."""
+    from lasersteer.sim.randomize import BRIGHT_RANGES as bright, random_view
+
+    found = {"default": 0, "saturation drops": 0}
+    n_true = false = 0
+    for seed in (8500, 8501, 8503, 8509, 8511):
+        v = random_view(seed, bright)
+        for name, config in (("default", DetectorConfig()), ("saturation drops", DetectorConfig(saturated_min_score=1.01))):
+            m = match_regions(regions_to_labels(detect_regions(v.image, config), v.labels.shape), v.labels)
+            found[name] += len(m.ious)
+            false += m.false_positives if name == "default" else 0
+        n_true += int(v.labels.max())
+    assert found["default"] >= 9 and found["saturation drops"] <= 4, (found, n_true)
+    assert false == 0
+
+
+def test_a_frame_of_another_size_is_judged_at_the_size_the_detector_learnt():
+    """The detector's sizes are pixels of its training frames: judged as they are, 1536x1152 views
+    raise false regions by the handful and 384x288 views lose residues."""
+    from lasersteer.sim.randomize import random_view
+    from lasersteer.vision.residues import detect, work_scale
+
+    as_is = DetectorConfig(work_area_px=(1.0, 1e9))
+    assert work_scale((576, 768)) == 1.0 and work_scale((512, 512)) == 1.0
+    assert work_scale((1152, 1536)) == pytest.approx(0.5) and work_scale((1152, 1536), as_is) == 1.0
+    false = {"default": 0, "as is": 0}
+    found = {"default": 0, "as is": 0}
+    for seed, f in ((8001, 2.0), (8003, 2.0), (8006, 0.5), (8007, 0.5)):
+        v = random_view(seed)
+        h, w = v.labels.shape
+        size = (int(w * f), int(h * f))
+        img = cv2.resize(v.image, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+        lab = cv2.resize(v.labels, size, interpolation=cv2.INTER_NEAREST)
+        for name, config in (("default", DetectorConfig()), ("as is", as_is)):
+            d = detect(img, config)
+            assert d.instruments.shape == lab.shape and d.residue_probability.shape == lab.shape
+            m = match_regions(regions_to_labels(d.regions, lab.shape), lab)
+            false[name] += m.false_positives
+            found[name] += len(m.ious)
+    assert false["default"] == 0 and false["as is"] >= 10, false
+    assert found["default"] >= found["as is"] + 2, found
+
+
 def test_instruments_become_keep_out_and_are_never_planned_on():
     from lasersteer.pipeline import plan_with_detection
     from lasersteer.sim.randomize import TRAIN_RANGES, ViewRanges, random_view

@@ -12,7 +12,8 @@ instrument/tube mask.
 
 :data:`TRAIN_RANGES` is what the shipped detector was trained on;
 :data:`HELD_OUT_RANGES` are ranges it never saw (a cooler light, darker
-exposure, a redder mucosa, lower-contrast residues), used only to test it.
+exposure, a redder mucosa, lower-contrast residues), used only to test it, and
+:data:`BRIGHT_RANGES` white residues in light strong enough to saturate them.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 from .endoscope import make_scene
 
-__all__ = ["ViewRanges", "RandomView", "random_view", "native_view", "TRAIN_RANGES", "HELD_OUT_RANGES"]
+__all__ = ["ViewRanges", "RandomView", "random_view", "native_view", "TRAIN_RANGES", "HELD_OUT_RANGES", "BRIGHT_RANGES"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,10 @@ HELD_OUT_RANGES = ViewRanges(tissue_red=(0.80, 0.95), tissue_green_share=(0.30, 
                              pale_tissue=0.0, residue_whiteness=(0.22, 0.45),
                              light_gain=((1.1, 1.3), (1.0, 1.15), (0.7, 0.85)), exposure=(0.55, 0.75),
                              jpeg_quality=(35, 60))
+
+#: White residues in strong light (exposure beyond the training range): much of each residue
+#: saturates, as a glint does. A stress set for the detector, never trained on.
+BRIGHT_RANGES = ViewRanges(residue_whiteness=(0.85, 1.0), exposure=(1.2, 1.5), pale_tissue=0.0)
 
 
 @dataclass(frozen=True, eq=False)

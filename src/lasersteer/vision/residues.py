@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..regions import Region, label_components, regions_from_labels
+from ..regions import Region, label_components, regions_from_labels, regions_to_labels
 from .detect import DetectorConfig, _shape_ok, region_mask
 
 __all__ = ["Candidate", "Detection", "detect", "detect_regions", "METHODS", "candidate_features",
@@ -103,6 +103,80 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
 
         raise InputError(f"unknown detector method {method!r}; choose one of: {', '.join(METHODS)}")
     threshold = config.min_confidence if min_confidence is None else float(min_confidence)
+    shipped = model is None
+    if method != "classic":
+        from .learned import default_model, load_model
+
+        if model is None:
+            if method == "cnn":
+                from .cnn import default_cnn
+
+                model = default_cnn()
+            else:
+                model = default_model()
+        elif not hasattr(model, "probabilities"):
+            model = load_model(model)
+    h, w = image.shape[:2]
+    g = work_scale((h, w), config, model)
+    if g == 1.0:
+        return _detect(image, config, model, method, threshold, shipped, veto_model)
+    # Every size the detector knows (its features' radii, its areas, the U-Net's reach) is in
+    # pixels of the frames it learnt from: a frame of another size is judged at theirs.
+    size = (max(1, int(round(w * g))), max(1, int(round(h * g))))
+    work = cv2.resize(image, size, interpolation=cv2.INTER_AREA if g < 1 else cv2.INTER_LINEAR)
+    return _to_frame(_detect(work, config, model, method, threshold, shipped, veto_model), (h, w), g)
+
+
+#: Frame areas (px) the shipped models learnt from: the real frames' 512x512 and the synthetic 768x576.
+SHIPPED_WORK_AREA_PX = (512.0 * 512.0, 768.0 * 576.0)
+
+
+def work_scale(shape_hw: tuple[int, int], config: DetectorConfig = DetectorConfig(), model=None) -> float:
+    """The factor by which a frame of ``shape_hw`` is resampled for detection (1.0: as it is).
+
+    Frames whose area lies within ``config.work_area_px`` (default: the model's record of its
+    training frames' areas, else :data:`SHIPPED_WORK_AREA_PX`) are judged as they are; a larger or
+    smaller one is resampled to the nearest end of that range.
+    """
+    band = config.work_area_px
+    if band is None:
+        band = (getattr(model, "info", None) or {}).get("work_area_px") or SHIPPED_WORK_AREA_PX
+    lo, hi = float(band[0]), float(band[1])
+    area = float(shape_hw[0]) * float(shape_hw[1])
+    if lo <= area <= hi:
+        return 1.0
+    return float(np.sqrt((lo if area < lo else hi) / area))
+
+
+def _to_frame(det: Detection, shape_hw: tuple[int, int], g: float) -> Detection:
+    """A detection made on a frame resampled by ``g``, in the pixels of the original frame."""
+    import dataclasses
+
+    h, w = shape_hw
+    interp = cv2.INTER_LINEAR if g < 1 else cv2.INTER_AREA
+
+    def back(mask: np.ndarray) -> np.ndarray:
+        return cv2.resize(mask.astype(np.float32), (w, h), interpolation=interp) >= 0.5
+
+    regions: list[Region] = []
+    if det.regions:
+        work_hw = det.instruments.shape
+        for r in det.regions:
+            own = back(regions_to_labels([r.with_id(1)], work_hw) > 0)
+            if own.any():
+                regions += [dataclasses.replace(q, score=r.score) for q in regions_from_labels(own.astype(np.uint8))]
+        regions.sort(key=lambda r: (r.centroid[1], r.centroid[0]))
+        regions = [r.with_id(i + 1) for i, r in enumerate(regions)]
+    cands = [dataclasses.replace(c, centroid=((c.centroid[0] + 0.5) / g - 0.5, (c.centroid[1] + 0.5) / g - 0.5),
+                                 area_px=c.area_px / g ** 2) for c in det.candidates]
+    prob = None if det.residue_probability is None else \
+        cv2.resize(det.residue_probability, (w, h), interpolation=interp)
+    return Detection(regions, cands, back(det.instruments), prob, det.method, {**det.info, "work_scale": g})
+
+
+def _detect(image: np.ndarray, config: DetectorConfig, model, method: str, threshold: float, shipped: bool,
+            veto_model) -> Detection:
+    """:func:`detect` on a frame of a size the detector knows."""
     h, w = image.shape[:2]
     if method == "classic":
         mask = region_mask(image, config)
@@ -110,19 +184,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         cands = [Candidate((float(r.centroid[0]), float(r.centroid[1])), r.area_px, 1.0, True, "classic rules")
                  for r in regions]
         return Detection([r for r in regions], cands, np.zeros((h, w), bool), None, "classic")
-    from .learned import default_model, load_model
-
-    shipped = model is None
-    if model is None:
-        if method == "cnn":
-            from .cnn import default_cnn
-
-            model = default_cnn()
-        else:
-            model = default_model()
-    elif not hasattr(model, "probabilities"):
-        model = load_model(model)
     from .cnn import CnnModel
+    from .learned import load_model
 
     method = "cnn" if isinstance(model, CnnModel) else "learned"
     filled, p_res, p_ins, glint, instruments = pixel_stage(image, model, config)
@@ -139,6 +202,10 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
     fg = lab > 0  # the background's shares are never read
     glint_share = np.bincount(lab[fg], weights=glint[fg], minlength=n) / np.maximum(area, 1)
     on_tool = np.bincount(lab[fg], weights=instruments[fg], minlength=n) / np.maximum(area, 1)
+    # Saturated is not glint by itself: a white residue in strong light saturates too. Where the
+    # second stage (which sees the saturation) is sure, the candidate stays.
+    sure = score >= config.saturated_min_score if second is not None else np.zeros(n, bool)
+    glinty = (glint_share > config.max_glint_share) & ~sure
     second_opinion = None
     # A lab's own model answers for itself unless it brings its own second opinion.
     if method == "learned" and config.cnn_veto > 0 and n > 1 and (shipped or veto_model is not None):
@@ -147,7 +214,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         veto = default_cnn() if veto_model is None else (veto_model if hasattr(veto_model, "probabilities")
                                                          else load_model(veto_model))
         # Only the candidates that passed every other test need the second opinion.
-        asked = np.flatnonzero((area >= config.min_area_px) & (glint_share <= config.max_glint_share) &
+        asked = np.flatnonzero((area >= config.min_area_px) & ~glinty &
                                (on_tool <= _MAX_ON_INSTRUMENT) & shape & (score >= threshold))
         asked = asked[asked > 0]
         second_opinion = np.ones(n)
@@ -163,7 +230,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
         c = (float(cents[i][0]), float(cents[i][1]))
         if area[i] < config.min_area_px:
             reason = f"too small ({area[i]:.0f} px < {config.min_area_px:.0f})"
-        elif glint_share[i] > config.max_glint_share:
+        elif glinty[i]:
             reason = f"mostly glint ({100 * glint_share[i]:.0f} %)"
         elif on_tool[i] > _MAX_ON_INSTRUMENT:
             reason = "on an instrument"

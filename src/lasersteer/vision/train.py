@@ -196,7 +196,11 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     if not Xs:
         raise InputError("nothing to train on: give annotated frames or synthetic views")
     X, y, w = np.vstack(Xs), np.concatenate(ys), np.concatenate(ws)
+    # The frame sizes it learns from are the sizes it can judge (``DetectorConfig.work_area_px``).
+    areas = [float(im.shape[0] * im.shape[1]) for im, _, _ in real_frames]
+    areas += [768.0 * 576.0] if views else []
     info = {"real_frames": names, "synthetic_views": synthetic, "synthetic_ranges": "TRAIN_RANGES",
+            "work_area_px": [min(areas), max(areas)],
             "native_views": native,
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
     model = train_pixel_model(X, y, w, hidden=hidden, seed=seed, info=info)

@@ -183,7 +183,10 @@ def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndar
     torch.onnx.export(net, dummy, buf, input_names=["image"], output_names=["logits"],
                       dynamic_axes={"image": {2: "h", 3: "w"}, "logits": {2: "h", 3: "w"}}, opset_version=17,
                       dynamo=False)
+    # The frame sizes it learns from are the sizes it can judge (``DetectorConfig.work_area_px``).
+    areas = [float(f[0].shape[0] * f[0].shape[1]) for f in real_frames] + ([768.0 * 576.0] if synthetic or native else [])
     info = {"architecture": "unet", "widths": list(widths), "real_frames": names, "synthetic_views": synthetic,
+            "work_area_px": [min(areas), max(areas)],
             "synthetic_ranges": "TRAIN_RANGES", "native_views": native, "real_weight": real_weight, "steps": steps,
             "batch": batch, "crop": crop, "seed": seed, "final_loss": round(float(np.mean(losses[-100:])), 4),
             "class_weights": [round(float(c), 3) for c in class_w], "data_s": round(t_data, 1),

@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from lasersteer.vision.cnn import DEFAULT_CNN_PATH  # noqa: E402
 from lasersteer.vision.train_cnn import train_cnn_detector  # noqa: E402
-from train_detector import real_frames, training_arguments  # noqa: E402
+from train_detector import real_frames, training_arguments, view_ranges  # noqa: E402
 
 
 def main() -> None:
@@ -36,7 +36,7 @@ def main() -> None:
         print(f"  {100 * share:5.1f} %  loss {loss:.4f}  {time.perf_counter() - t0:.0f} s", flush=True)
 
     model = train_cnn_detector(real, synthetic=a.synthetic, native=a.native, seed=a.seed, steps=a.steps,
-                               progress=progress)
+                               progress=progress, ranges=view_ranges(a.radius))
     model.info.update({"name": "lasersteer cnn", "train_sequences": list(sequences),
                        "total_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

@@ -1,7 +1,7 @@
 """Reproduce the shipped residue detector from scratch (the ``train`` extra).
 
     python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 300] [--native 80] [--seed 0]
-        [--sequences patient1/seq1] [--out src/lasersteer/vision/models/detector.npz]
+        [--sequences patient1/seq1] [--radius MIN,MAX] [--out src/lasersteer/vision/models/detector.npz]
 
 Training material, split by sequence (never by frame: neighbouring frames are near copies):
 the vocal-fold frames of patient1/seq1 (class 4 residue-like lesion, classes 5 and 6
@@ -41,7 +41,21 @@ def training_arguments(description: str, out: Path) -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=out)
     ap.add_argument("--sequences", default=",".join(TRAIN_SEQUENCES),
                     help="real sequences to train on, comma-separated (default: %(default)s)")
+    ap.add_argument("--radius", default=None, metavar="MIN,MAX",
+                    help="residue radii of the randomised views in px (default: TRAIN_RANGES's)")
     return ap
+
+
+def view_ranges(radius_text: str | None):
+    """The randomised views' ranges: TRAIN_RANGES, with ``--radius MIN,MAX`` if given."""
+    from dataclasses import replace
+
+    from lasersteer.sim.randomize import TRAIN_RANGES
+
+    if not radius_text:
+        return TRAIN_RANGES
+    lo, hi = (float(v) for v in radius_text.split(","))
+    return replace(TRAIN_RANGES, radius_px=(lo, hi))
 
 
 def real_frames(vocalfolds: Path, sequences_text: str) -> tuple[tuple[str, ...], list]:
@@ -61,7 +75,7 @@ def main() -> None:
     sequences, real = real_frames(a.vocalfolds, a.sequences)
     print(f"{len(real)} real frames ({', '.join(sequences)}), {a.synthetic} synthetic views")
     model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
-                           native=a.native)
+                           native=a.native, ranges=view_ranges(a.radius))
     model.info.update({"name": "lasersteer default", "train_sequences": list(sequences),
                        "train_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

@@ -161,15 +161,19 @@ def annotated_frames(images: str | Path, masks: str | Path, lesion_classes: Sequ
 
 def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = (), synthetic: int = 200,
                    seed: int = 0, real_weight: float = 3.0, per_class: int = 1500, progress=None,
-                   hidden=(32, 16), native: int = 0) -> PixelModel:
+                   hidden=(32, 16), native: int = 0, ranges=None) -> PixelModel:
     """A detector trained on annotated frames and ``synthetic`` domain-randomised views (seeded).
 
     ``real`` yields (name, image, residue mask, instrument mask); each real pixel counts
     ``real_weight`` times a synthetic one (real frames are few, and what matters).
     ``native``: views of the simulator's own renderer in its own colours, added to the randomised
-    ones (seeds from 500 000 on, never those the benchmarks score on).
+    ones (seeds from 500 000 on, never those the benchmarks score on). ``ranges``: the randomised
+    views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``).
     """
     from ..sim.randomize import TRAIN_RANGES, native_view, random_view
+
+    ranges_name = "TRAIN_RANGES" if ranges is None or ranges == TRAIN_RANGES else repr(ranges)
+    ranges = TRAIN_RANGES if ranges is None else ranges
 
     rng = np.random.default_rng(seed)
     Xs, ys, ws, names = [], [], [], []
@@ -182,7 +186,7 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
         ys.append(y)
         ws.append(np.full(len(y), real_weight))
         names.append(name)
-    views = [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), TRAIN_RANGES)
+    views = [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), ranges)
              for k in range(synthetic)]
     views += [lambda k=k: native_view(500_000 + seed * 1_000 + k) for k in range(native)]
     for k, make in enumerate(views):
@@ -199,7 +203,7 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     # The frame sizes it learns from are the sizes it can judge (``DetectorConfig.work_area_px``).
     areas = [float(im.shape[0] * im.shape[1]) for im, _, _ in real_frames]
     areas += [768.0 * 576.0] if views else []
-    info = {"real_frames": names, "synthetic_views": synthetic, "synthetic_ranges": "TRAIN_RANGES",
+    info = {"real_frames": names, "synthetic_views": synthetic, "synthetic_ranges": ranges_name,
             "work_area_px": [min(areas), max(areas)],
             "native_views": native,
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
@@ -208,7 +212,7 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     # views drawn again from their seeds; real frames repeated, as they are few).
     stage2 = [(im, res, ins) for im, res, ins in real_frames] * 3
     for k in range(min(synthetic, 120)):
-        v = random_view(np.random.default_rng(seed * 100_003 + k), TRAIN_RANGES)
+        v = random_view(np.random.default_rng(seed * 100_003 + k), ranges)
         stage2.append((v.image, v.labels > 0, v.tools))
     for k in range(min(native, 60)):
         v = native_view(500_000 + seed * 1_000 + k)

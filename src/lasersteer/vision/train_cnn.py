@@ -108,11 +108,13 @@ def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
 
 def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = (), synthetic: int = 300,
                        native: int = 80, seed: int = 0, real_weight: float = 3.0, steps: int = 3000,
-                       batch: int = 12, crop: int = 128, widths=(12, 24, 32, 48), progress=None) -> CnnModel:
+                       batch: int = 12, crop: int = 128, widths=(12, 24, 32, 48), progress=None,
+                       ranges=None) -> CnnModel:
     """A convolutional detector trained on annotated frames and seeded synthetic views; see the module docstring.
 
     ``real`` yields (name, image, residue mask, instrument mask); ``steps`` Adam steps of ``batch``
-    crops of ``crop`` px (at the network's half size).
+    crops of ``crop`` px (at the network's half size); ``ranges``: the randomised views'
+    :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``).
     """
     try:
         import torch
@@ -122,6 +124,9 @@ def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndar
                                 "pip install 'lasersteer[train-cnn]'") from exc
     from ..sim.randomize import TRAIN_RANGES, native_view, random_view
     from .train import train_candidate_stage
+
+    ranges_name = "TRAIN_RANGES" if ranges is None or ranges == TRAIN_RANGES else repr(ranges)
+    ranges = TRAIN_RANGES if ranges is None else ranges
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -139,7 +144,7 @@ def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndar
         real_frames.append((image, res, ins))
     stage2 = [f for f in real_frames] * 3
     for k in range(synthetic):
-        v = random_view(np.random.default_rng(seed * 100_003 + k), TRAIN_RANGES)
+        v = random_view(np.random.default_rng(seed * 100_003 + k), ranges)
         add(v.image, v.labels > 0, v.tools, 1.0)
         if k < 120:
             stage2.append((v.image, v.labels > 0, v.tools))
@@ -187,7 +192,7 @@ def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndar
     areas = [float(f[0].shape[0] * f[0].shape[1]) for f in real_frames] + ([768.0 * 576.0] if synthetic or native else [])
     info = {"architecture": "unet", "widths": list(widths), "real_frames": names, "synthetic_views": synthetic,
             "work_area_px": [min(areas), max(areas)],
-            "synthetic_ranges": "TRAIN_RANGES", "native_views": native, "real_weight": real_weight, "steps": steps,
+            "synthetic_ranges": ranges_name, "native_views": native, "real_weight": real_weight, "steps": steps,
             "batch": batch, "crop": crop, "seed": seed, "final_loss": round(float(np.mean(losses[-100:])), 4),
             "class_weights": [round(float(c), 3) for c in class_w], "data_s": round(t_data, 1),
             "train_s": round(time.perf_counter() - t0 - t_data, 1),

@@ -179,18 +179,21 @@ def main() -> None:
         print(f"\n{name}: {len(frames)} frames, {n_res} residues\n")
         print(table(["method", "recall", "precision", "mean IoU (matched)", "false regions", "false on glints",
                      "false on instruments", "detection ms (median)"], synthetic_rows(frames, model)))
-    # The two frame rules beside what they replaced, on the same frames in one run: a saturated
-    # candidate trusted where the second stage is sure (before: always a glint), and frames of
-    # other sizes judged at the training frames' size (before: as they are).
+    # The frame rules beside what they replaced, on the same frames in one run: a candidate mostly
+    # saturated or partly on an instrument trusted where the second stage is sure (before: always
+    # dropped), and frames of other sizes judged at the training frames' size (before: as they are).
     n_rule = max(args.views // 2, 1)
     bright = [random_view(7000 + k, BRIGHT_RANGES) for k in range(args.views)]
+    held = [random_view(6000 + k, HELD_OUT_RANGES) for k in range(args.views)]
     plain = [random_view(5000 + k, TRAIN_RANGES) for k in range(n_rule)]
     print("\nThe frame rules beside what they replaced (learned method)\n")
     print(table(["frames", "detector", "recall", "mean IoU (matched)", "false regions", "false on glints",
                  "detection ms (median)"],
-                rule_rows([("BRIGHT (7000..)", [(v.image, v.labels, v.glints) for v in bright])],
+                rule_rows([("BRIGHT (7000..)", [(v.image, v.labels, v.glints) for v in bright]),
+                           ("HELD-OUT (6000..)", [(v.image, v.labels, v.glints) for v in held])],
                           [("default", DetectorConfig()),
-                           ("saturated = glint (before)", DetectorConfig(saturated_min_score=1.01))]) +
+                           ("saturated = glint, on an instrument = dropped (before)",
+                            DetectorConfig(sure_score=1.01))]) +
                 rule_rows([(f"training ranges (5000..) at {f:g}x ({int(round(768 * f))}x{int(round(576 * f))})",
                             [resized(v, f) for v in plain]) for f in (0.5, 0.75, 1.5, 2.0)],
                           [("default", DetectorConfig()),

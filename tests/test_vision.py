@@ -231,13 +231,36 @@ def test_a_white_residue_that_strong_light_saturates_is_still_found():
     n_true = false = 0
     for seed in (8500, 8501, 8503, 8509, 8511):
         v = random_view(seed, bright)
-        for name, config in (("default", DetectorConfig()), ("saturation drops", DetectorConfig(saturated_min_score=1.01))):
+        for name, config in (("default", DetectorConfig()), ("saturation drops", DetectorConfig(sure_score=1.01))):
             m = match_regions(regions_to_labels(detect_regions(v.image, config), v.labels.shape), v.labels)
             found[name] += len(m.ious)
             false += m.false_positives if name == "default" else 0
         n_true += int(v.labels.max())
     assert found["default"] >= 9 and found["saturation drops"] <= 4, (found, n_true)
     assert false == 0
+
+
+def test_a_residue_against_an_instrument_is_kept_and_the_instrument_stays_keep_out():
+    """The instrument mask is grown into the edge of a residue right against it; where the second
+    stage is sure, the residue is planned, but never on the instrument (seed 8005: before, the
+    578 px residue was dropped as "on an instrument")."""
+    from lasersteer.pipeline import plan_with_detection
+    from lasersteer.sim.randomize import random_view
+
+    v = random_view(8005)
+    plan, det = plan_with_detection(v.image, start=(50.0, 50.0))
+    strict, _ = plan_with_detection(v.image, start=(50.0, 50.0), detector_config=DetectorConfig(sure_score=1.01))
+    beside = [c for c in det.candidates if c.kept and abs(c.area_px - 578) < 60]
+    assert beside and len(plan.regions) == len(strict.regions) + 1
+    # Every scan point lies off the true instrument and at least the spot's radius (2.5 px) from
+    # the detected one.
+    away = cv2.distanceTransform((~det.instruments).astype(np.uint8), cv2.DIST_L2, 5)
+    scans = [seg for seg in plan.segments if seg.kind == "scan"]
+    assert scans
+    for seg in scans:
+        xy = np.round(seg.points).astype(int)
+        assert not v.tools[xy[:, 1], xy[:, 0]].any()
+        assert away[xy[:, 1], xy[:, 0]].min() >= 2.0
 
 
 def test_a_frame_of_another_size_is_judged_at_the_size_the_detector_learnt():

@@ -202,7 +202,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("detector", "residue_threshold"): ("probability", "a pixel is residue above an even chance"),
     ("detector", "min_confidence"): ("0-1", "candidates scoring less are dropped (review picture shows them)"),
     ("detector", "cnn_veto"): ("probability", "a candidate the U-Net gives less mean residue probability is dropped (0: off)"),
-    ("detector", "saturated_min_score"): ("0-1", "a mostly saturated candidate (glint or a white residue in strong light) needs this score"),
+    ("detector", "sure_score"): ("0-1", "a candidate scoring this is kept though mostly saturated or partly on an instrument"),
     ("detector", "work_area_px"): ("px", "frames outside this area range are resampled for detection (unset: the model's training sizes)"),
     ("detector", "instrument_threshold"): ("probability", "a pixel is instrument or tube above an even chance"),
     ("detector", "min_instrument_area_px"): ("px", "smaller instrument blobs are noise, not keep-out"),

@@ -72,12 +72,14 @@ class DetectorConfig:
         draws the better outlines, the U-Net tells residue from instruments, tubes and pale
         tissue better on real frames it never saw (RESULTS.md); 0.2 is the highest of
         0.2/0.35/0.5 that dropped no residue of the synthetic sets.
-    saturated_min_score: methods 'learned' and 'cnn': a candidate more than ``max_glint_share``
-        saturated (all three channels at least ``glint_min_channel``) is kept only if its
-        second-stage score is at least this; the classic rules drop it whatever. A glint is
-        saturated, but so is a bright white residue under strong light, and the second stage,
-        which sees the saturation among its features, tells the two apart (RESULTS.md, vision,
-        2026-12-17 late). 1.01: drop every saturated candidate, as before.
+    sure_score: methods 'learned' and 'cnn': a candidate whose second-stage score is at least this
+        is kept though more than ``max_glint_share`` saturated (all three channels at least
+        ``glint_min_channel``) or more than 30 % on the (grown) instrument mask; the classic rules
+        drop such candidates whatever. A glint is saturated, but so is a bright white residue
+        under strong light, and a residue right against an instrument lies partly under its
+        grown mask; the second stage sees both shares among its features and tells them apart
+        (RESULTS.md, vision, 2026-12-17 late). The instrument stays keep-out for the planner. 1.01:
+        drop every such candidate, as before.
     work_area_px: (smallest, largest) frame area in pixels judged as it is; a frame outside is
         resampled to the nearest end for detection and the result mapped back (the detector's
         sizes are pixels of the frames it learnt from: on 1536x1152 views the shipped one raised
@@ -90,7 +92,7 @@ class DetectorConfig:
     residue_threshold: float = 0.5
     min_confidence: float = 0.6
     cnn_veto: float = 0.2
-    saturated_min_score: float = 0.9
+    sure_score: float = 0.9
     work_area_px: tuple[float, float] | None = None
     instrument_threshold: float = 0.5
     min_instrument_area_px: float = 400.0

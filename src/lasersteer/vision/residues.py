@@ -202,10 +202,13 @@ def _detect(image: np.ndarray, config: DetectorConfig, model, method: str, thres
     fg = lab > 0  # the background's shares are never read
     glint_share = np.bincount(lab[fg], weights=glint[fg], minlength=n) / np.maximum(area, 1)
     on_tool = np.bincount(lab[fg], weights=instruments[fg], minlength=n) / np.maximum(area, 1)
-    # Saturated is not glint by itself: a white residue in strong light saturates too. Where the
-    # second stage (which sees the saturation) is sure, the candidate stays.
-    sure = score >= config.saturated_min_score if second is not None else np.zeros(n, bool)
+    # Saturated is not glint by itself (a white residue in strong light saturates too), nor is a
+    # residue against an instrument on it (the instrument mask is grown into its edge). The
+    # second stage sees both shares; where it is sure, the candidate stays, the U-Net must still
+    # agree, and the instrument itself stays keep-out for the planner.
+    sure = score >= config.sure_score if second is not None else np.zeros(n, bool)
     glinty = (glint_share > config.max_glint_share) & ~sure
+    on_instrument = (on_tool > _MAX_ON_INSTRUMENT) & ~sure
     second_opinion = None
     # A lab's own model answers for itself unless it brings its own second opinion.
     if method == "learned" and config.cnn_veto > 0 and n > 1 and (shipped or veto_model is not None):
@@ -215,7 +218,7 @@ def _detect(image: np.ndarray, config: DetectorConfig, model, method: str, thres
                                                          else load_model(veto_model))
         # Only the candidates that passed every other test need the second opinion.
         asked = np.flatnonzero((area >= config.min_area_px) & ~glinty &
-                               (on_tool <= _MAX_ON_INSTRUMENT) & shape & (score >= threshold))
+                               ~on_instrument & shape & (score >= threshold))
         asked = asked[asked > 0]
         second_opinion = np.ones(n)
         if len(asked):
@@ -232,7 +235,7 @@ def _detect(image: np.ndarray, config: DetectorConfig, model, method: str, thres
             reason = f"too small ({area[i]:.0f} px < {config.min_area_px:.0f})"
         elif glinty[i]:
             reason = f"mostly glint ({100 * glint_share[i]:.0f} %)"
-        elif on_tool[i] > _MAX_ON_INSTRUMENT:
+        elif on_instrument[i]:
             reason = "on an instrument"
         elif not shape[i]:
             reason = "too thin or too long for a residue"

@@ -93,6 +93,8 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
     under this (default ``config.min_confidence``); ``veto_model``: the U-Net whose second
     opinion the per-pixel model's candidates need (default: the shipped one with the shipped
     per-pixel model, none with a model of the user's; ``config.cnn_veto`` 0 turns it off).
+    A frame whose area lies outside the sizes the model learnt from is detected resampled to
+    them and the result returned in the frame's own pixels (:func:`work_scale`).
     """
     from ..io import as_color_image
 

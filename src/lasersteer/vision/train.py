@@ -159,6 +159,22 @@ def annotated_frames(images: str | Path, masks: str | Path, lesion_classes: Sequ
         raise InputError(f"no image under {root_i} has a mask of the same name under {root_m}")
 
 
+def training_ranges(ranges=None):
+    """(the randomised views' ranges, their name for the model's record): ``TRAIN_RANGES`` by default."""
+    from ..sim.randomize import TRAIN_RANGES
+
+    if ranges is None or ranges == TRAIN_RANGES:
+        return TRAIN_RANGES, "TRAIN_RANGES"
+    return ranges, repr(ranges)
+
+
+def work_area_record(shapes) -> list[float]:
+    """[smallest, largest] area (px) of the frames a model learns from: the sizes it can judge
+    (``DetectorConfig.work_area_px`` reads it from the model)."""
+    areas = [float(sh[0]) * float(sh[1]) for sh in shapes]
+    return [min(areas), max(areas)]
+
+
 def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = (), synthetic: int = 200,
                    seed: int = 0, real_weight: float = 3.0, per_class: int = 1500, progress=None,
                    hidden=(32, 16), native: int = 0, ranges=None) -> PixelModel:
@@ -170,10 +186,9 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     ones (seeds from 500 000 on, never those the benchmarks score on). ``ranges``: the randomised
     views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``).
     """
-    from ..sim.randomize import TRAIN_RANGES, native_view, random_view
+    from ..sim.randomize import native_view, random_view
 
-    ranges_name = "TRAIN_RANGES" if ranges is None or ranges == TRAIN_RANGES else repr(ranges)
-    ranges = TRAIN_RANGES if ranges is None else ranges
+    ranges, ranges_name = training_ranges(ranges)
 
     rng = np.random.default_rng(seed)
     Xs, ys, ws, names = [], [], [], []
@@ -189,8 +204,10 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     views = [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), ranges)
              for k in range(synthetic)]
     views += [lambda k=k: native_view(500_000 + seed * 1_000 + k) for k in range(native)]
+    shapes = [im.shape for im, _, _ in real_frames]
     for k, make in enumerate(views):
         v = make()
+        shapes.append(v.image.shape)
         X, y = sample_pixels(v.image, v.labels > 0, v.tools, rng, per_class)
         Xs.append(X)
         ys.append(y)
@@ -200,11 +217,8 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     if not Xs:
         raise InputError("nothing to train on: give annotated frames or synthetic views")
     X, y, w = np.vstack(Xs), np.concatenate(ys), np.concatenate(ws)
-    # The frame sizes it learns from are the sizes it can judge (``DetectorConfig.work_area_px``).
-    areas = [float(im.shape[0] * im.shape[1]) for im, _, _ in real_frames]
-    areas += [768.0 * 576.0] if views else []
     info = {"real_frames": names, "synthetic_views": synthetic, "synthetic_ranges": ranges_name,
-            "work_area_px": [min(areas), max(areas)],
+            "work_area_px": work_area_record(shapes),
             "native_views": native,
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
     model = train_pixel_model(X, y, w, hidden=hidden, seed=seed, info=info)

@@ -122,18 +122,18 @@ def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndar
     except ImportError as exc:
         raise NotAvailableError("training the convolutional detector needs the train-cnn extra: "
                                 "pip install 'lasersteer[train-cnn]'") from exc
-    from ..sim.randomize import TRAIN_RANGES, native_view, random_view
-    from .train import train_candidate_stage
+    from ..sim.randomize import native_view, random_view
+    from .train import train_candidate_stage, training_ranges, work_area_record
 
-    ranges_name = "TRAIN_RANGES" if ranges is None or ranges == TRAIN_RANGES else repr(ranges)
-    ranges = TRAIN_RANGES if ranges is None else ranges
+    ranges, ranges_name = training_ranges(ranges)
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    samples, weights, names, real_frames = [], [], [], []
+    samples, weights, names, real_frames, shapes = [], [], [], [], []
 
     def add(image, res, ins, wgt):
+        shapes.append(image.shape)
         x = cnn_input(image)
         samples.append((x, label_map(res, ins, x[3] > 0.5)))
         weights.append(wgt)
@@ -188,10 +188,8 @@ def train_cnn_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndar
     torch.onnx.export(net, dummy, buf, input_names=["image"], output_names=["logits"],
                       dynamic_axes={"image": {2: "h", 3: "w"}, "logits": {2: "h", 3: "w"}}, opset_version=17,
                       dynamo=False)
-    # The frame sizes it learns from are the sizes it can judge (``DetectorConfig.work_area_px``).
-    areas = [float(f[0].shape[0] * f[0].shape[1]) for f in real_frames] + ([768.0 * 576.0] if synthetic or native else [])
     info = {"architecture": "unet", "widths": list(widths), "real_frames": names, "synthetic_views": synthetic,
-            "work_area_px": [min(areas), max(areas)],
+            "work_area_px": work_area_record(shapes),
             "synthetic_ranges": ranges_name, "native_views": native, "real_weight": real_weight, "steps": steps,
             "batch": batch, "crop": crop, "seed": seed, "final_loss": round(float(np.mean(losses[-100:])), 4),
             "class_weights": [round(float(c), 3) for c in class_w], "data_s": round(t_data, 1),

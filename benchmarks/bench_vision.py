@@ -121,6 +121,29 @@ def resized(view, f: float):
         cv2.resize(view.glints.astype(np.uint8), size, interpolation=near) > 0
 
 
+def real_resized_rows(root: Path, seqs, f: float, configs) -> list[list]:
+    """Real frames resized by ``f``: union IoU and false regions, per (sequences, config)."""
+    rows = []
+    for name, config in configs:
+        unions, fps, n_frames = [], 0, 0
+        for seq in seqs:
+            for p in sorted((root / "img" / seq).glob("*.png")):
+                img = cv2.imread(str(p))
+                size = (int(round(img.shape[1] * f)), int(round(img.shape[0] * f)))
+                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+                lab = cv2.imread(str(root / "annot" / seq / p.name), cv2.IMREAD_UNCHANGED)
+                truth = cv2.resize((lab == 4).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+                det = regions_to_labels(detect(img, config).regions, truth.shape)
+                _, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
+                fps += match_regions(det, truth_lbl).false_positives
+                n_frames += 1
+                if truth.any():
+                    unions.append(((det > 0) & truth).sum() / max(((det > 0) | truth).sum(), 1))
+        rows.append([" + ".join(seqs), name, n_frames, f"{np.mean(unions):.3f}" if unions else "-",
+                     f"{fps / max(n_frames, 1):.2f}"])
+    return rows
+
+
 def real_rows(root: Path, seqs, model) -> tuple[list[list], dict]:
     rows, summary = [], {}
     for method in METHODS:
@@ -220,6 +243,11 @@ def main() -> None:
             print(f"\nReal frames, {name}\n")
             print(table(["method", "frames", "union IoU (lesion frames)", "false regions", "false regions per frame",
                          "instrument IoU"], rows))
+        print("\nReal frames at twice their size (1024x1024), learned method\n")
+        configs = [("default", DetectorConfig()), ("judged as it is (before)", DetectorConfig(work_area_px=(1.0, 1e9)))]
+        print(table(["sequences", "detector", "frames", "union IoU (lesion frames)", "false regions per frame"],
+                    real_resized_rows(args.vocalfolds, ["patient1/seq1"], 2.0, configs) +
+                    real_resized_rows(args.vocalfolds, ["patient2/seq5", "patient2/seq6"], 2.0, configs)))
     # Spot precision.
     spot_err, miss = [], 0
     for k in range(60):

@@ -252,15 +252,19 @@ def test_a_residue_against_an_instrument_is_kept_and_the_instrument_stays_keep_o
     strict, _ = plan_with_detection(v.image, start=(50.0, 50.0), detector_config=DetectorConfig(sure_score=1.01))
     beside = [c for c in det.candidates if c.kept and abs(c.area_px - 578) < 60]
     assert beside and len(plan.regions) == len(strict.regions) + 1
-    # Every scan point lies off the true instrument and at least the spot's radius (2.5 px) from
-    # the detected one.
-    away = cv2.distanceTransform((~det.instruments).astype(np.uint8), cv2.DIST_L2, 5)
+    # Every scan point lies off the true instrument, and the spot's disc (radius 2.5 px) off every
+    # detected instrument pixel by half a pixel more. (Without the keep-out the nearest scan
+    # point here comes within 2.0 px of the instrument; with it, 4.5 px.)
+    from scipy.spatial import cKDTree
+
+    ys, xs = np.nonzero(det.instruments)
+    nearest = cKDTree(np.c_[xs, ys])
     scans = [seg for seg in plan.segments if seg.kind == "scan"]
     assert scans
     for seg in scans:
         xy = np.round(seg.points).astype(int)
         assert not v.tools[xy[:, 1], xy[:, 0]].any()
-        assert away[xy[:, 1], xy[:, 0]].min() >= 2.0
+        assert nearest.query(seg.points)[0].min() >= 3.0
 
 
 def test_a_frame_of_another_size_is_judged_at_the_size_the_detector_learnt():

@@ -111,14 +111,16 @@ def rule_rows(frames, configs) -> list[list]:
     return rows
 
 
+def scaled(image: np.ndarray, f: float, labels: bool = False) -> np.ndarray:
+    """``image`` at ``f`` times its size: a frame area-averaged down and linear up, labels nearest."""
+    size = (int(round(image.shape[1] * f)), int(round(image.shape[0] * f)))
+    interp = cv2.INTER_NEAREST if labels else (cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+    return cv2.resize(image, size, interpolation=interp)
+
+
 def resized(view, f: float):
-    """A view (image, labels, glints) at ``f`` times its size (area-averaged down, linear up)."""
-    h, w = view.labels.shape
-    size = (int(round(w * f)), int(round(h * f)))
-    img = cv2.resize(view.image, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
-    near = cv2.INTER_NEAREST
-    return img, cv2.resize(view.labels, size, interpolation=near), \
-        cv2.resize(view.glints.astype(np.uint8), size, interpolation=near) > 0
+    """A view (image, labels, glints) at ``f`` times its size."""
+    return scaled(view.image, f), scaled(view.labels, f, True), scaled(view.glints.astype(np.uint8), f, True) > 0
 
 
 def real_resized_rows(root: Path, seqs, f: float, configs) -> list[list]:
@@ -128,11 +130,9 @@ def real_resized_rows(root: Path, seqs, f: float, configs) -> list[list]:
         unions, fps, n_frames = [], 0, 0
         for seq in seqs:
             for p in sorted((root / "img" / seq).glob("*.png")):
-                img = cv2.imread(str(p))
-                size = (int(round(img.shape[1] * f)), int(round(img.shape[0] * f)))
-                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+                img = scaled(cv2.imread(str(p)), f)
                 lab = cv2.imread(str(root / "annot" / seq / p.name), cv2.IMREAD_UNCHANGED)
-                truth = cv2.resize((lab == 4).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+                truth = scaled((lab == 4).astype(np.uint8), f, True) > 0
                 det = regions_to_labels(detect(img, config).regions, truth.shape)
                 _, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
                 fps += match_regions(det, truth_lbl).false_positives

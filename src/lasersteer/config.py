@@ -203,7 +203,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("detector", "min_confidence"): ("0-1", "candidates scoring less are dropped (review picture shows them)"),
     ("detector", "cnn_veto"): ("probability", "a candidate the U-Net gives less mean residue probability is dropped (0: off)"),
     ("detector", "sure_score"): ("0-1", "a candidate scoring this is kept though mostly saturated or partly on an instrument"),
-    ("detector", "work_area_px"): ("px", "frames outside this area range are resampled for detection (unset: the model's training sizes)"),
+    ("detector", "work_area_px"): ("px (area, [smallest, largest])", "frames outside this area range are resampled for detection (unset: the model's training sizes)"),
     ("detector", "instrument_threshold"): ("probability", "a pixel is instrument or tube above an even chance"),
     ("detector", "min_instrument_area_px"): ("px", "smaller instrument blobs are noise, not keep-out"),
     ("detector", "instrument_grow_px"): ("px", "margin added round instruments before the spot's own d/2"),

@@ -126,7 +126,7 @@ def detect(image: np.ndarray, config: DetectorConfig = DetectorConfig(), model=N
     # pixels of the frames it learnt from: a frame of another size is judged at theirs.
     size = (max(1, int(round(w * g))), max(1, int(round(h * g))))
     work = cv2.resize(image, size, interpolation=cv2.INTER_AREA if g < 1 else cv2.INTER_LINEAR)
-    return _to_frame(_detect(work, config, model, method, threshold, shipped, veto_model), (h, w), g)
+    return _to_frame(_detect(work, config, model, method, threshold, shipped, veto_model), image, g, config)
 
 
 #: Frame areas (px) the shipped models learnt from: the real frames' 512x512 and the synthetic 768x576.
@@ -150,11 +150,11 @@ def work_scale(shape_hw: tuple[int, int], config: DetectorConfig = DetectorConfi
     return float(np.sqrt((lo if area < lo else hi) / area))
 
 
-def _to_frame(det: Detection, shape_hw: tuple[int, int], g: float) -> Detection:
-    """A detection made on a frame resampled by ``g``, in the pixels of the original frame."""
+def _to_frame(det: Detection, image: np.ndarray, g: float, config: DetectorConfig) -> Detection:
+    """A detection made on ``image`` resampled by ``g``, in the pixels of ``image`` itself."""
     import dataclasses
 
-    h, w = shape_hw
+    h, w = image.shape[:2]
     interp = cv2.INTER_LINEAR if g < 1 else cv2.INTER_AREA
 
     def back(mask: np.ndarray) -> np.ndarray:
@@ -163,12 +163,23 @@ def _to_frame(det: Detection, shape_hw: tuple[int, int], g: float) -> Detection:
     regions: list[Region] = []
     if det.regions:
         work_hw = det.instruments.shape
+        lab = np.zeros((h, w), np.int32)
         for r in det.regions:
-            own = back(regions_to_labels([r.with_id(1)], work_hw) > 0)
-            if own.any():
-                regions += [dataclasses.replace(q, score=r.score) for q in regions_from_labels(own.astype(np.uint8))]
-        regions.sort(key=lambda r: (r.centroid[1], r.centroid[0]))
-        regions = [r.with_id(i + 1) for i, r in enumerate(regions)]
+            lab[back(regions_to_labels([r.with_id(1)], work_hw) > 0)] = r.id
+        mask = lab > 0
+        if config.refine_edges and g < 1 and mask.any():
+            # Mapped back from a smaller image, an outline is only as sharp as that image: it
+            # moves to the frame's own half-contrast edge (areas in the frame's pixels).
+            mask = refine_outlines(mask, image, _glints(image, config), _lit(image, config),
+                                   dataclasses.replace(config, min_area_px=config.min_area_px / g ** 2))
+        if mask.any():
+            score = {r.id: r.score for r in det.regions}
+            # Each region takes the score of the detected region most of its pixels came from.
+            for q in regions_from_labels(mask.astype(np.uint8)):
+                ids = _component_ids(q, lab)
+                ids = ids[ids > 0]
+                src = int(np.bincount(ids).argmax()) if len(ids) else max(score, key=lambda k: score[k] or 0.0)
+                regions.append(dataclasses.replace(q, score=score[src]))
     cands = [dataclasses.replace(c, centroid=((c.centroid[0] + 0.5) / g - 0.5, (c.centroid[1] + 0.5) / g - 0.5),
                                  area_px=c.area_px / g ** 2) for c in det.candidates]
     prob = None if det.residue_probability is None else \
@@ -253,29 +264,8 @@ def _detect(image: np.ndarray, config: DetectorConfig, model, method: str, thres
     keep[0] = False
     mask = keep[lab]
     if config.refine_edges and mask.any():
-        # The probability map is made at half size and is soft at the edge: each kept outline moves
-        # to where the whiteness is halfway between the residue's inside and the tissue around it.
-        from .detect import _as_float_bgr, _half_contrast_edges
-
-        im = _as_float_bgr(image)
-        white_raw = (im[..., 1] + im[..., 0]) / (2 * im[..., 2] + 0.02)
-        refined = _half_contrast_edges(mask, white_raw, lit & ~glint, config)
-        # The refinement may only move an outline, not merge or drop residues, and never out into
-        # the glare round a glint: where a glint crosses the edge the halfway level is lost in it,
-        # and the outline followed the glint onto healthy tissue (a 3 px bulge, bench seed 102).
-        ell5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-        glare = cv2.dilate(glint.astype(np.uint8), ell5) > 0
-        refined = refined & ~(glare & ~mask)
-        # Slivers the glare cut off a residue are not residues of their own; a residue the
-        # refinement would lose altogether keeps its first outline.
-        _, lab_r, stats_r, _ = _components(refined)
-        big = stats_r[:, cv2.CC_STAT_AREA] >= config.min_area_px
-        big[0] = False
-        refined = big[lab_r]
-        n_m, lab_m, _, _ = _components(mask)
-        kept = np.bincount(lab_m[refined], minlength=n_m) > 0
-        refined = refined | ((~kept)[lab_m] & (lab_m > 0))
-        mask = refined if refined.any() else mask
+        # The probability map is made at half size and is soft at the edge.
+        mask = refine_outlines(mask, image, glint, lit, config)
     regions: list[Region] = []
     if mask.any():
         import dataclasses
@@ -286,6 +276,33 @@ def _detect(image: np.ndarray, config: DetectorConfig, model, method: str, thres
                    for r in regions]
     return Detection(regions, cands, instruments, p_res, method,
                      {"model": getattr(model, "info", {}).get("name", "custom")})
+
+
+def refine_outlines(mask: np.ndarray, image: np.ndarray, glint: np.ndarray, lit: np.ndarray,
+                    config: DetectorConfig) -> np.ndarray:
+    """Each outline of ``mask`` moved to where the whiteness is halfway between the residue's inside
+    and the tissue around it (within ``config.edge_band_px``), never out into a glint's glare."""
+    from .detect import _as_float_bgr, _half_contrast_edges
+
+    im = _as_float_bgr(image)
+    white_raw = (im[..., 1] + im[..., 0]) / (2 * im[..., 2] + 0.02)
+    refined = _half_contrast_edges(mask, white_raw, lit & ~glint, config)
+    # The refinement may only move an outline, not merge or drop residues, and never out into
+    # the glare round a glint: where a glint crosses the edge the halfway level is lost in it,
+    # and the outline followed the glint onto healthy tissue (a 3 px bulge, bench seed 102).
+    ell5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    glare = cv2.dilate(glint.astype(np.uint8), ell5) > 0
+    refined = refined & ~(glare & ~mask)
+    # Slivers the glare cut off a residue are not residues of their own; a residue the
+    # refinement would lose altogether keeps its first outline.
+    _, lab_r, stats_r, _ = _components(refined)
+    big = stats_r[:, cv2.CC_STAT_AREA] >= config.min_area_px
+    big[0] = False
+    refined = big[lab_r]
+    n_m, lab_m, _, _ = _components(mask)
+    kept = np.bincount(lab_m[refined], minlength=n_m) > 0
+    refined = refined | ((~kept)[lab_m] & (lab_m > 0))
+    return refined if refined.any() else mask
 
 
 def pixel_stage(image: np.ndarray, model, config: DetectorConfig = DetectorConfig()):

@@ -173,13 +173,15 @@ def _to_frame(det: Detection, image: np.ndarray, g: float, config: DetectorConfi
             mask = refine_outlines(mask, image, _glints(image, config), _lit(image, config),
                                    dataclasses.replace(config, min_area_px=config.min_area_px / g ** 2))
         if mask.any():
+            # Each pixel keeps the id of the region it came from, or, where the refinement grew an
+            # outline (by at most its band), of the region beside it: regions that touch stay apart.
+            k = 2 * int(config.edge_band_px) + 1
+            near = cv2.dilate(lab.astype(np.uint16), np.ones((k, k), np.uint8)).astype(np.int32)
+            ids = np.where(mask, np.where(lab > 0, lab, near), 0)
             score = {r.id: r.score for r in det.regions}
-            # Each region takes the score of the detected region most of its pixels came from.
-            for q in regions_from_labels(mask.astype(np.uint8)):
-                ids = _component_ids(q, lab)
-                ids = ids[ids > 0]
-                src = int(np.bincount(ids).argmax()) if len(ids) else max(score, key=lambda k: score[k] or 0.0)
-                regions.append(dataclasses.replace(q, score=score[src]))
+            for q in regions_from_labels(ids) if ids.any() else []:
+                src = np.bincount(_component_ids(q, ids)).argmax()
+                regions.append(dataclasses.replace(q, score=score.get(int(src))))
     cands = [dataclasses.replace(c, centroid=((c.centroid[0] + 0.5) / g - 0.5, (c.centroid[1] + 0.5) / g - 0.5),
                                  area_px=c.area_px / g ** 2) for c in det.candidates]
     prob = None if det.residue_probability is None else \

@@ -82,8 +82,9 @@ class DetectorConfig:
         drop every such candidate, as before.
     work_area_px: (smallest, largest) frame area in pixels judged as it is; a frame outside is
         resampled to the nearest end for detection and the result mapped back (the detector's
-        sizes are pixels of the frames it learnt from: on 1536x1152 views the shipped one raised
-        103 false regions in 20, on 384x288 it found 55 % of the residues). None: the model's
+        sizes are pixels of the frames it learnt from: judged as they were, 1536x1152 views made
+        the shipped one raise 111 false regions in 20, and on 384x288 views it found 64 % of the
+        residues; RESULTS.md, vision, 2026-12-17 late). None: the model's
         record of its training frames, else 512x512 to 768x576 (the shipped models').
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """

@@ -1,3 +1,5 @@
+import time
+
 import cv2
 import numpy as np
 import pytest
@@ -136,10 +138,11 @@ def test_a_spot_partly_behind_a_glint_is_measured_right_or_flagged(laser):
     assert len(errors) >= 0.3 * seen  # not by flagging every spot on a glint
 
 
-def test_tracking_keeps_ids_and_follows_motion():
+@pytest.mark.parametrize("background", [False, True])
+def test_tracking_keeps_ids_and_follows_motion(background):
     scene = make_scene(2, n_regions=5)
     first = scene.render((300.0, 300.0))
-    tracker = Tracker(first.image, config=CLASSIC)
+    tracker = Tracker(first.image, config=CLASSIC, background=background)
     ids = [r.id for r in tracker.update(first.image).regions]
     assert len(ids) == 5
     start = {r.id: r.contour.mean(axis=0) for r in tracker.update(first.image).regions}
@@ -154,6 +157,43 @@ def test_tracking_keeps_ids_and_follows_motion():
         moved = r.contour.mean(axis=0) - start[r.id]
         assert not r.lost
         assert np.hypot(*(moved - np.array(offset))) < 2.0
+
+
+def test_background_tracker_never_runs_csrt_in_the_frame(monkeypatch):
+    # A CSRT call costs 10-25 ms: in a live loop (background=True) none may run on the thread
+    # that answers the frame, or that frame misses its period.
+    import threading
+
+    import lasersteer.vision.track as track
+
+    calls = []
+
+    class Spy:
+        def __init__(self):
+            self.inner = track.cv2.TrackerCSRT_create()
+
+        def init(self, frame, box):
+            calls.append(("init", threading.current_thread()))
+            return self.inner.init(frame, box)
+
+        def update(self, frame):
+            calls.append(("update", threading.current_thread()))
+            return self.inner.update(frame)
+
+    monkeypatch.setattr(track, "_csrt", Spy)
+    scene = make_scene(2, n_regions=3)
+    first = scene.render(None)
+    tracker = Tracker(first.image, config=CLASSIC, background=True, region_every=1)
+    start = {r.id: r.contour.mean(axis=0) for r in tracker.update(first.image).regions}
+    for i in range(1, 13):
+        state = tracker.update(scene.render(None, offset_px=(0.3 * i, 0.0)).image)
+        time.sleep(0.03)  # a frame period: the worker's jobs finish and are taken up
+    assert {kind for kind, _ in calls} == {"init", "update"}
+    assert all(thread is not threading.main_thread() for _, thread in calls)
+    assert sum(np.any(t.shift_at_update != 0) for t in tracker._tracks) >= 2  # their results were taken up
+    for r in state.regions:
+        assert not r.lost
+        assert np.hypot(*(r.contour.mean(axis=0) - start[r.id] - (3.6, 0.0))) < 1.5
 
 
 def test_tracker_recovers_a_lost_region_by_redetection():

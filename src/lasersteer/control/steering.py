@@ -225,8 +225,9 @@ class LaserSteering:
         tracking: track the tissue and the regions (:class:`lasersteer.vision.Tracker`): the plan
             follows the tissue when it moves, and a region whose tracker is lost is not lased.
             The first frame given to :meth:`step` is the plan's reference.
-        background_detection: run the re-detections of lost regions in a worker thread, so that no
-            frame waits for one (a live camera); off, a run repeats exactly (a simulation).
+        background_detection: run the re-detections of lost regions and the region trackers'
+            CSRT calls (10-25 ms each) in a worker thread, so that no frame waits for one (a live
+            camera); off, a run repeats exactly (a simulation).
 
     Call :meth:`step` once per frame; apply ``Command.velocity`` until the next frame.
     Faults (see :mod:`lasersteer.control.monitor`) pause the procedure: the reference

@@ -11,7 +11,9 @@ frame would not fit a 40 ms frame, let alone leave time for control. So:
   region; :meth:`Tracker.precise_shift` refines it at half size when it matters;
 * region trackers (OpenCV's CSRT, as in the paper) are updated round-robin,
   one every ``region_every`` frames, and correct their region's local motion:
-  a region sits at its last CSRT box plus the global shift since that update;
+  a region sits at its last CSRT box plus the global shift since that update
+  (with ``background=True`` the CSRT calls run in a worker thread, OpenCV releasing the GIL,
+  and a frame never waits for one);
 * when a tracker reports failure the region is flagged lost; every
   ``redetect_every`` frames while any region is lost, the detector runs and
   detections are associated with lost regions by centroid distance (Hungarian
@@ -91,22 +93,57 @@ def _centre(box) -> np.ndarray:
 
 
 class _RegionTrack:
-    def __init__(self, region_id: int, contour: np.ndarray, frame: np.ndarray, pad: int, shift: np.ndarray):
+    """One region's CSRT tracker. With a ``pool`` its init and updates run in that worker (a
+    CSRT call takes 10-25 ms, several frame periods' worth of a control budget) and their result
+    is taken up by :meth:`poll` on a later frame; without one they run at once."""
+
+    def __init__(self, region_id: int, contour: np.ndarray, frame: np.ndarray, pad: int, shift: np.ndarray,
+                 pool=None):
         self.id = region_id
         self.pad = pad
-        self.reset(contour, frame, shift)
+        self.reset(contour, frame, shift, pool)
 
-    def reset(self, contour: np.ndarray, frame: np.ndarray, shift: np.ndarray) -> None:
+    def reset(self, contour: np.ndarray, frame: np.ndarray, shift: np.ndarray, pool=None) -> None:
         self.contour0 = np.asarray(contour, float)
         self.box0 = _bbox(self.contour0, self.pad, frame.shape)
         self.tracker = _csrt()
-        self.tracker.init(frame, self.box0)
+        # A job still running on the tracker this replaces is forgotten with it.
+        self._job = None
+        if pool is None:
+            self.tracker.init(frame, self.box0)
+        else:
+            self._job = (pool.submit(self.tracker.init, frame.copy(), self.box0), None)
         self.offset = np.zeros(2)  # displacement measured by CSRT at its last update
         self.shift_at_update = shift.copy()
         self.lost = False
 
-    def update(self, frame: np.ndarray, shift: np.ndarray) -> None:
-        ok, box = self.tracker.update(frame)
+    @property
+    def busy(self) -> bool:
+        """An init or update is still running in the worker."""
+        return self._job is not None
+
+    def update(self, frame: np.ndarray, shift: np.ndarray, pool=None) -> None:
+        if self._job is not None:
+            return
+        if pool is None:
+            self._take(self.tracker.update(frame), shift)
+        else:
+            self._job = (pool.submit(self.tracker.update, frame.copy()), shift.copy())
+
+    def poll(self) -> None:
+        """Take up a finished background job's result (the tissue shift recorded is the one of
+        the frame it ran on, so the region lands where that frame saw it plus the motion since)."""
+        if self._job is None or not self._job[0].done():
+            return
+        fut, shift = self._job
+        self._job = None
+        if shift is not None:
+            self._take(fut.result(), shift)
+        else:
+            fut.result()  # an init: raises here if OpenCV refused the box
+
+    def _take(self, result, shift: np.ndarray) -> None:
+        ok, box = result
         if not ok:
             self.lost = True
             return
@@ -131,8 +168,10 @@ class Tracker:
         spot_diameter_px: laser spot diameter d.
         region_every: update one region tracker every this many frames.
         redetect_every: while a region is lost, run the detector this often (frames).
-        background: run those detections in a worker thread (a live camera's frames are never
-            held up); off, they run in the frame that asks (simulations repeat exactly).
+        background: run those detections, and every CSRT init and update, in one worker thread
+            (a live camera's frames are never held up: their results are taken up on the first
+            frame after they finish); off, they run in the frame that asks (simulations repeat
+            exactly).
         association_gate_px: largest centroid distance for re-associating a detection.
         shift_every: measure the tissue's global shift every this many frames.
     """
@@ -165,7 +204,7 @@ class Tracker:
         self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
         self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
         self._shift = np.zeros(2)
-        self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift) for r in regions]
+        self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift, self._pool) for r in regions]
         self._next = 0
         self._frame = 0
         self._spot: tuple[float, float] | None = None
@@ -221,6 +260,8 @@ class Tracker:
         self._spot = None if m is None else m.xy
         if self._frame % self.shift_every == 0:
             self._shift = self._global_shift(frame)
+        for t in self._tracks:
+            t.poll()
         live = [t for t in self._tracks if not t.lost]
         if live and self._frame % self.region_every == 0:
             slot = self._frame // self.region_every
@@ -230,7 +271,7 @@ class Tracker:
             else:
                 t = live[self._next % len(live)]
                 self._next += 1
-            t.update(frame, self._shift)
+            t.update(frame, self._shift, self._pool)
         if any(t.lost for t in self._tracks):
             self._since_redetect += 1
             if self._pending is not None and self._pending[0].done():
@@ -272,4 +313,4 @@ class Tracker:
         rows, cols = linear_sum_assignment(cost)
         for i, j in zip(rows, cols):
             if cost[i, j] <= self.gate:
-                lost[i].reset(cand[j].contour, frame, self._shift)
+                lost[i].reset(cand[j].contour, frame, self._shift, self._pool)

@@ -8,7 +8,8 @@ Detection, each method on the same frames:
   (5000..), and from ``HELD_OUT_RANGES`` (seeds 6000..: a cooler light, darker exposure, a redder
   mucosa, fainter residues, harsher JPEG; never seen in training), with instruments and the tube,
   and from ``BRIGHT_RANGES`` (seeds 7000..: white residues in light strong enough to saturate
-  much of them, as a glint is);
+  much of them, as a glint is), and from ``SOFT_RANGES`` (seeds 7500..: every frame blurred after
+  the sensor clipped it, sigma 1.5-3 px, so that glints are soft white blobs);
 * real vocal-fold frames split by sequence: patient1/seq1 (lesion), patient1/seq2 (three lesion
   frames beside the tube), patient2/seq5 and patient2/seq6 (eight frames each with instruments
   and the tube and no lesion). Each heading says whether the model trained on that sequence,
@@ -37,7 +38,7 @@ from _common import git_rev, machine, table  # noqa: E402
 
 from lasersteer.regions import regions_to_labels  # noqa: E402
 from lasersteer.sim.endoscope import make_scene  # noqa: E402
-from lasersteer.sim.randomize import BRIGHT_RANGES, HELD_OUT_RANGES, TRAIN_RANGES, random_view  # noqa: E402
+from lasersteer.sim.randomize import BRIGHT_RANGES, HELD_OUT_RANGES, SOFT_RANGES, TRAIN_RANGES, random_view  # noqa: E402
 from lasersteer.vision.detect import DetectorConfig, detect_spot, find_spot  # noqa: E402
 from lasersteer.vision.evaluate import match_regions  # noqa: E402
 from lasersteer.vision.residues import detect  # noqa: E402
@@ -194,7 +195,9 @@ def main() -> None:
     for name, ranges, base in (("randomised, training ranges, unseen seeds (5000..)", TRAIN_RANGES, 5000),
                                ("randomised, HELD-OUT ranges (6000..)", HELD_OUT_RANGES, 6000),
                                ("randomised, BRIGHT: white residues in strong light, never trained on (7000..)",
-                                BRIGHT_RANGES, 7000)):
+                                BRIGHT_RANGES, 7000),
+                               ("randomised, SOFT: frames softened after clipping, sigma 1.5-3 px (7500..)",
+                                SOFT_RANGES, 7500)):
         views = [random_view(base + k, ranges) for k in range(args.views)]
         sets.append((name, [(v.image, v.labels, v.glints, v.tools) for v in views]))
     for name, frames in sets:

@@ -36,7 +36,7 @@ def main() -> None:
         print(f"  {100 * share:5.1f} %  loss {loss:.4f}  {time.perf_counter() - t0:.0f} s", flush=True)
 
     model = train_cnn_detector(real, synthetic=a.synthetic, native=a.native, seed=a.seed, steps=a.steps,
-                               progress=progress, ranges=view_ranges(a.radius))
+                               progress=progress, ranges=view_ranges(a.radius, a.soft))
     model.info.update({"name": "lasersteer cnn", "train_sequences": list(sequences),
                        "total_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

@@ -43,19 +43,24 @@ def training_arguments(description: str, out: Path) -> argparse.ArgumentParser:
                     help="real sequences to train on, comma-separated (default: %(default)s)")
     ap.add_argument("--radius", default=None, metavar="MIN,MAX",
                     help="residue radii of the randomised views in px (default: TRAIN_RANGES's)")
+    ap.add_argument("--soft", type=float, default=0.0, metavar="SHARE",
+                    help="share of the randomised views softened after clipping (ViewRanges.soft; default 0)")
     return ap
 
 
-def view_ranges(radius_text: str | None):
-    """The randomised views' ranges: TRAIN_RANGES, with ``--radius MIN,MAX`` if given."""
+def view_ranges(radius_text: str | None, soft: float = 0.0):
+    """The randomised views' ranges: TRAIN_RANGES, with ``--radius MIN,MAX`` and ``--soft`` if given."""
     from dataclasses import replace
 
     from lasersteer.sim.randomize import TRAIN_RANGES
 
-    if not radius_text:
-        return TRAIN_RANGES
-    lo, hi = (float(v) for v in radius_text.split(","))
-    return replace(TRAIN_RANGES, radius_px=(lo, hi))
+    ranges = TRAIN_RANGES
+    if radius_text:
+        lo, hi = (float(v) for v in radius_text.split(","))
+        ranges = replace(ranges, radius_px=(lo, hi))
+    if soft:
+        ranges = replace(ranges, soft=float(soft))
+    return ranges
 
 
 def real_frames(vocalfolds: Path, sequences_text: str) -> tuple[tuple[str, ...], list]:
@@ -75,7 +80,7 @@ def main() -> None:
     sequences, real = real_frames(a.vocalfolds, a.sequences)
     print(f"{len(real)} real frames ({', '.join(sequences)}), {a.synthetic} synthetic views")
     model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
-                           native=a.native, ranges=view_ranges(a.radius))
+                           native=a.native, ranges=view_ranges(a.radius, a.soft))
     model.info.update({"name": "lasersteer default", "train_sequences": list(sequences),
                        "train_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

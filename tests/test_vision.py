@@ -280,6 +280,24 @@ def test_a_white_residue_that_strong_light_saturates_is_still_found():
     assert false == 0
 
 
+def test_softened_views_blur_after_clipping_and_leave_every_other_range_as_it_was():
+    """``ViewRanges.soft`` blurs after the sensor clipped the frame (glints lose their saturated
+    cores, as another renderer's post-blur makes them); at 0 it draws nothing, so the benchmark
+    sets drawn before the field existed are unchanged."""
+    from dataclasses import replace
+
+    from lasersteer.sim.randomize import SOFT_RANGES, TRAIN_RANGES, random_view
+
+    for seed in (5, 6):
+        plain = random_view(seed, TRAIN_RANGES)
+        assert np.array_equal(plain.image, random_view(seed, replace(TRAIN_RANGES, soft_sigma_px=(4.0, 5.0))).image)
+        soft = random_view(seed, SOFT_RANGES)
+        assert np.array_equal(plain.labels, soft.labels)
+        assert plain.glints.sum() > 100
+        peak = [v.image.max(axis=2)[plain.glints].astype(float).mean() for v in (plain, soft)]
+        assert peak[1] < peak[0] - 20  # glints spread into the tissue round them: their peaks fall
+
+
 def test_a_residue_against_an_instrument_is_kept_and_the_instrument_stays_keep_out():
     """The instrument mask is grown into the edge of a residue right against it; where the second
     stage is sure, the residue is planned, but never on the instrument (seed 8005: before, the

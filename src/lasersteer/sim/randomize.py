@@ -13,7 +13,8 @@ instrument/tube mask.
 :data:`TRAIN_RANGES` is what the shipped detector was trained on;
 :data:`HELD_OUT_RANGES` are ranges it never saw (a cooler light, darker
 exposure, a redder mucosa, lower-contrast residues), used only to test it, and
-:data:`BRIGHT_RANGES` white residues in light strong enough to saturate them.
+:data:`BRIGHT_RANGES` white residues in light strong enough to saturate them, and
+:data:`SOFT_RANGES` frames softened after the sensor clipped them (soft glints).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ import numpy as np
 
 from .endoscope import make_scene
 
-__all__ = ["ViewRanges", "RandomView", "random_view", "native_view", "TRAIN_RANGES", "HELD_OUT_RANGES", "BRIGHT_RANGES"]
+__all__ = ["ViewRanges", "RandomView", "random_view", "native_view", "TRAIN_RANGES", "HELD_OUT_RANGES", "BRIGHT_RANGES",
+           "SOFT_RANGES"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,12 @@ class ViewRanges:
     spot: float = 0.5
     field_stop: float = 0.6
     striations: float = 0.4  # chance of whitish fibres over the mucosa (pale folds have them)
+    #: Chance of a frame softened after the sensor clipped it (an image pipeline's smoothing or
+    #: scaling, another renderer's post-blur): glints lose their saturated cores and become soft
+    #: white blobs, which the optical blur above never makes. 0: no draw at all, so the views of
+    #: ranges without it are the same as before the field existed.
+    soft: float = 0.0
+    soft_sigma_px: tuple[float, float] = (1.0, 3.0)
 
 
 TRAIN_RANGES = ViewRanges()
@@ -68,6 +76,10 @@ HELD_OUT_RANGES = ViewRanges(tissue_red=(0.80, 0.95), tissue_green_share=(0.30, 
 #: White residues in strong light (exposure beyond the training range): much of each residue
 #: saturates, as a glint does. A stress set for the detector, never trained on.
 BRIGHT_RANGES = ViewRanges(residue_whiteness=(0.85, 1.0), exposure=(1.2, 1.5), pale_tissue=0.0)
+
+#: Every frame softened after clipping (Gaussian, sigma 1.5-3 px): soft glints beside the
+#: residues. A stress set for the detector.
+SOFT_RANGES = ViewRanges(soft=1.0, soft_sigma_px=(1.5, 3.0))
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,6 +242,8 @@ def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANG
         img = img * frame.fov[..., None]
     out = np.clip(img[..., ::-1] * 255.0, 0, 255).astype(np.uint8)
     q = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
+    if ranges.soft > 0 and rng.uniform() < ranges.soft:
+        out = cv2.GaussianBlur(out, (0, 0), _u(rng, ranges.soft_sigma_px))
     if q < 100:
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, q])
         out = cv2.imdecode(buf, cv2.IMREAD_COLOR)

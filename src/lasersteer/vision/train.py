@@ -13,6 +13,7 @@ which needs nothing but NumPy to run.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -23,7 +24,12 @@ from ..errors import InputError, NotAvailableError
 from .features import FEATURE_NAMES, WORK_SCALE, pixel_features
 from .learned import CLASSES, PixelModel
 
-__all__ = ["sample_pixels", "train_pixel_model", "annotated_frames", "train_detector", "train_candidate_stage"]
+__all__ = ["sample_pixels", "train_pixel_model", "annotated_frames", "train_detector", "train_candidate_stage",
+           "refit_second_stage"]
+
+#: Views of each extra look (softened frames, small residues) added to the second stage's material
+#: (at most as many as the synthetic views asked for).
+STAGE2_EXTRA_VIEWS = 60
 
 
 def _small(mask: np.ndarray, shape_hw) -> np.ndarray:
@@ -96,8 +102,6 @@ def train_pixel_model(X: np.ndarray, y: np.ndarray, weights: np.ndarray | None =
 def train_candidate_stage(model: PixelModel, frames, seed: int = 0) -> PixelModel:
     """Fit the second stage (a logistic model on whole candidates) on frames (image, residue mask,
     instrument mask): a candidate at least half on residue is one, one under a tenth is not."""
-    import dataclasses
-
     try:
         from sklearn.linear_model import LogisticRegression
     except ImportError as exc:
@@ -126,7 +130,7 @@ def train_candidate_stage(model: PixelModel, frames, seed: int = 0) -> PixelMode
     clf = LogisticRegression(C=1.0, class_weight="balanced", max_iter=2000, random_state=seed)
     clf.fit((X - m) / sc, y)
     info = dict(model.info, candidates=int(len(y)), candidates_positive=int(y.sum()))
-    return dataclasses.replace(model, candidate=(m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0])),
+    return replace(model, candidate=(m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0])),
                                info=info)
 
 
@@ -184,7 +188,9 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     ``real_weight`` times a synthetic one (real frames are few, and what matters).
     ``native``: views of the simulator's own renderer in its own colours, added to the randomised
     ones (seeds from 500 000 on, never those the benchmarks score on). ``ranges``: the randomised
-    views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``).
+    views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``). The second
+    stage also learns from :data:`STAGE2_EXTRA_VIEWS` views of ``ranges`` softened after clipping
+    and as many with 5-12 px residues.
     """
     from ..sim.randomize import native_view, random_view
 
@@ -222,13 +228,45 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
             "native_views": native,
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
     model = train_pixel_model(X, y, w, hidden=hidden, seed=seed, info=info)
+    return refit_second_stage(model, real_frames, synthetic=synthetic, native=native, seed=seed, ranges=ranges)
+
+
+def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, native: int = 0, seed: int = 0,
+                       ranges=None) -> PixelModel:
+    """``model`` with its second stage fitted again, on the material :func:`train_detector` gives it.
+
+    ``real_frames``: (image, residue mask, instrument mask) of the annotated frames; ``synthetic``,
+    ``native``, ``seed``, ``ranges``: as for :func:`train_detector` (the same seeds, so the views
+    are the ones the pixel stage learnt from). The pixel stage is kept as it is: a change to the
+    second stage's material is measured on one pixel stage, not mixed with a retraining's spread.
+    """
+    from ..sim.randomize import native_view, random_view
+
+    ranges, _ = training_ranges(ranges)
+    real_frames = [tuple(f[-3:]) for f in real_frames]
     # The second stage learns from the first stage's candidates on the same material (the synthetic
     # views drawn again from their seeds; real frames repeated, as they are few).
-    stage2 = [(im, res, ins) for im, res, ins in real_frames] * 3
+    stage2 = list(real_frames) * 3
     for k in range(min(synthetic, 120)):
         v = random_view(np.random.default_rng(seed * 100_003 + k), ranges)
         stage2.append((v.image, v.labels > 0, v.tools))
     for k in range(min(native, 60)):
         v = native_view(500_000 + seed * 1_000 + k)
         stage2.append((v.image, v.labels > 0, v.tools))
-    return train_candidate_stage(model, stage2, seed)
+    # Two looks for the second stage alone (it judges whole candidates, the pixel stage keeps its
+    # material): frames softened after clipping, whose glints are soft white blobs without a
+    # saturated core, and residues of 5-12 px radius, which such a glint resembles in size. Taught
+    # the first without the second it drops small residues with the glints; with both it keeps
+    # them (RESULTS.md, vision, 2026-12-18: soft-glint false regions 26 -> 4 on development views).
+    soft = replace(ranges, soft=1.0, soft_sigma_px=(1.0, 3.0))
+    small = replace(ranges, radius_px=(5.0, 12.0))
+    n_extra = min(synthetic, STAGE2_EXTRA_VIEWS)
+    for k in range(n_extra):
+        v = random_view(np.random.default_rng(seed * 100_003 + k), soft)
+        stage2.append((v.image, v.labels > 0, v.tools))
+    for k in range(n_extra):
+        v = random_view(np.random.default_rng(seed * 100_003 + 1_000 + k), small)
+        stage2.append((v.image, v.labels > 0, v.tools))
+    model = train_candidate_stage(model, stage2, seed)
+    model.info.update(stage2_soft_views=n_extra, stage2_small_views=n_extra)
+    return model

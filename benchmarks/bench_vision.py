@@ -57,6 +57,18 @@ def _model_for(method: str, model):
     return model if kind == method else None
 
 
+def run(image: np.ndarray, config: DetectorConfig, model):
+    """``detect`` as the default detector runs, with ``--model`` in place of the shipped model of
+    its kind: a per-pixel model keeps the shipped U-Net's second opinion, as the default does."""
+    m = _model_for(config.method, model)
+    veto = None
+    if m is not None and config.method == "learned":
+        from lasersteer.vision.cnn import default_cnn
+
+        veto = default_cnn()
+    return detect(image, config, m, veto_model=veto)
+
+
 def pct(ts, q):
     return f"{1e3 * np.percentile(ts, q):.1f}"
 
@@ -77,7 +89,7 @@ def synthetic_rows(frames, model) -> list[list]:
         ious, n_true, n_det, n_match, fp, fp_glint, fp_tool, t = [], 0, 0, 0, 0, 0, 0, []
         for image, labels, glints, tools in frames:
             t0 = time.perf_counter()
-            found = detect(image, DetectorConfig(method=method), _model_for(method, model)).regions
+            found = run(image, DetectorConfig(method=method), model).regions
             t.append(time.perf_counter() - t0)
             det = regions_to_labels(found, labels.shape)
             m = match_regions(det, labels)
@@ -91,7 +103,7 @@ def synthetic_rows(frames, model) -> list[list]:
     return rows
 
 
-def rule_rows(frames, configs) -> list[list]:
+def rule_rows(frames, configs, model=None) -> list[list]:
     """frames: (label, image, truth labels, glints); configs: (name, DetectorConfig). One row per
     (frame set, config): the default detector beside the rule it replaced, in one run."""
     rows = []
@@ -100,7 +112,7 @@ def rule_rows(frames, configs) -> list[list]:
             ious, n_true, n_match, fp, fp_glint, t = [], 0, 0, 0, 0, []
             for image, labels, glints in items:
                 t0 = time.perf_counter()
-                found = detect(image, config).regions
+                found = run(image, config, model).regions
                 t.append(time.perf_counter() - t0)
                 det = regions_to_labels(found, labels.shape)
                 m = match_regions(det, labels)
@@ -124,7 +136,7 @@ def resized(view, f: float):
     return scaled(view.image, f), scaled(view.labels, f, True), scaled(view.glints.astype(np.uint8), f, True) > 0
 
 
-def real_resized_rows(root: Path, seqs, f: float, configs) -> list[list]:
+def real_resized_rows(root: Path, seqs, f: float, configs, model=None) -> list[list]:
     """Real frames resized by ``f``: union IoU and false regions, per (sequences, config)."""
     rows = []
     for name, config in configs:
@@ -134,7 +146,7 @@ def real_resized_rows(root: Path, seqs, f: float, configs) -> list[list]:
                 img = scaled(cv2.imread(str(p)), f)
                 lab = cv2.imread(str(root / "annot" / seq / p.name), cv2.IMREAD_UNCHANGED)
                 truth = scaled((lab == 4).astype(np.uint8), f, True) > 0
-                det = regions_to_labels(detect(img, config).regions, truth.shape)
+                det = regions_to_labels(run(img, config, model).regions, truth.shape)
                 _, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
                 fps += match_regions(det, truth_lbl).false_positives
                 n_frames += 1
@@ -155,7 +167,7 @@ def real_rows(root: Path, seqs, model) -> tuple[list[list], dict]:
                 lab = cv2.imread(str(root / "annot" / seq / p.name), cv2.IMREAD_UNCHANGED)
                 truth = lab == 4
                 tools = np.isin(lab, (5, 6))
-                d = detect(img, DetectorConfig(method=method), _model_for(method, model))
+                d = run(img, DetectorConfig(method=method), model)
                 det = regions_to_labels(d.regions, truth.shape)
                 _, truth_lbl = cv2.connectedComponents(truth.astype(np.uint8), connectivity=8)
                 m = match_regions(det, truth_lbl)
@@ -176,7 +188,9 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=40)
     ap.add_argument("--vocalfolds", type=Path,
                     default=Path(__file__).resolve().parents[2] / "shared" / "data" / "vocalfolds")
-    ap.add_argument("--model", type=Path, default=None, help="a detector model (default: the shipped one)")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="a detector model in place of the shipped one of its kind (a per-pixel .npz keeps "
+                         "the shipped U-Net's second opinion, as the default does)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     model = None
@@ -219,11 +233,11 @@ def main() -> None:
                            ("HELD-OUT (6000..)", [(v.image, v.labels, v.glints) for v in held])],
                           [("default", DetectorConfig()),
                            ("saturated = glint, on an instrument = dropped (before)",
-                            DetectorConfig(sure_score=1.01))]) +
+                            DetectorConfig(sure_score=1.01))], model) +
                 rule_rows([(f"training ranges (5000..) at {f:g}x ({int(round(768 * f))}x{int(round(576 * f))})",
                             [resized(v, f) for v in plain]) for f in (0.5, 0.75, 1.5, 2.0)],
                           [("default", DetectorConfig()),
-                           ("judged as it is (before)", DetectorConfig(work_area_px=(1.0, 1e9)))])))
+                           ("judged as it is (before)", DetectorConfig(work_area_px=(1.0, 1e9)))], model)))
     if args.vocalfolds.exists():
         # Which sequences the model learnt from is read from the model itself, so a retrained model
         # can never be scored on its own training frames under a "never trained on" heading.
@@ -249,8 +263,8 @@ def main() -> None:
         print("\nReal frames at twice their size (1024x1024), learned method\n")
         configs = [("default", DetectorConfig()), ("judged as it is (before)", DetectorConfig(work_area_px=(1.0, 1e9)))]
         print(table(["sequences", "detector", "frames", "union IoU (lesion frames)", "false regions per frame"],
-                    real_resized_rows(args.vocalfolds, ["patient1/seq1"], 2.0, configs) +
-                    real_resized_rows(args.vocalfolds, ["patient2/seq5", "patient2/seq6"], 2.0, configs)))
+                    real_resized_rows(args.vocalfolds, ["patient1/seq1"], 2.0, configs, model) +
+                    real_resized_rows(args.vocalfolds, ["patient2/seq5", "patient2/seq6"], 2.0, configs, model)))
     # Spot precision.
     spot_err, miss = [], 0
     for k in range(60):
@@ -275,7 +289,7 @@ def main() -> None:
     for f in frames[:20]:
         for m in METHODS:
             t0 = time.perf_counter()
-            detect(f, DetectorConfig(method=m), _model_for(m, model))
+            run(f, DetectorConfig(method=m), model)
             t_det[m].append(time.perf_counter() - t0)
     t_near, t_track = [], []
     for i, f in enumerate(frames):

@@ -550,7 +550,9 @@ def test_train_detector_refuses_a_cnn_without_an_onnx_name(tmp_path):
                  "--architecture", "cnn", "--out", str(tmp_path / "m.npz")]) == 2
 
 
-@pytest.mark.parametrize("seed,tools", [(6320, False), (7128, True)])
+# Views where the per-pixel model alone keeps a false region (found by search; the second stage
+# refitted on 2026-12-18 drops the ones of seeds 6320 and 7128 by itself).
+@pytest.mark.parametrize("seed,tools", [(7208, True), (7343, True)])
 def test_the_unets_second_opinion_drops_a_false_region_the_pixel_model_keeps(seed, tools):
     import dataclasses
 

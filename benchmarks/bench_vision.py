@@ -38,7 +38,8 @@ from _common import git_rev, machine, table  # noqa: E402
 
 from lasersteer.regions import regions_to_labels  # noqa: E402
 from lasersteer.sim.endoscope import make_scene  # noqa: E402
-from lasersteer.sim.randomize import BRIGHT_RANGES, HELD_OUT_RANGES, SOFT_RANGES, TRAIN_RANGES, random_view  # noqa: E402
+from lasersteer.sim.randomize import (BRIGHT_RANGES, HELD_OUT_RANGES, SOFT_RANGES, TRAIN_RANGES,  # noqa: E402
+                                      random_view)
 from lasersteer.vision.detect import DetectorConfig, detect_spot, find_spot  # noqa: E402
 from lasersteer.vision.evaluate import match_regions  # noqa: E402
 from lasersteer.vision.residues import detect  # noqa: E402

@@ -117,11 +117,6 @@ class _RegionTrack:
         self.shift_at_update = shift.copy()
         self.lost = False
 
-    @property
-    def busy(self) -> bool:
-        """An init or update is still running in the worker."""
-        return self._job is not None
-
     def update(self, frame: np.ndarray, shift: np.ndarray, pool=None) -> None:
         if self._job is not None:
             return

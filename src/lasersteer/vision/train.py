@@ -130,8 +130,7 @@ def train_candidate_stage(model: PixelModel, frames, seed: int = 0) -> PixelMode
     clf = LogisticRegression(C=1.0, class_weight="balanced", max_iter=2000, random_state=seed)
     clf.fit((X - m) / sc, y)
     info = dict(model.info, candidates=int(len(y)), candidates_positive=int(y.sum()))
-    return replace(model, candidate=(m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0])),
-                               info=info)
+    return replace(model, candidate=(m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0])), info=info)
 
 
 def annotated_frames(images: str | Path, masks: str | Path, lesion_classes: Sequence[int] = (4,),
@@ -235,7 +234,8 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
                        ranges=None) -> PixelModel:
     """``model`` with its second stage fitted again, on the material :func:`train_detector` gives it.
 
-    ``real_frames``: (image, residue mask, instrument mask) of the annotated frames; ``synthetic``,
+    ``real_frames``: (image, residue mask, instrument mask) of the annotated frames (or
+    :func:`annotated_frames`' (name, image, residue mask, instrument mask)); ``synthetic``,
     ``native``, ``seed``, ``ranges``: as for :func:`train_detector` (the same seeds, so the views
     are the ones the pixel stage learnt from). The pixel stage is kept as it is: a change to the
     second stage's material is measured on one pixel stage, not mixed with a retraining's spread.

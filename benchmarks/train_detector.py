@@ -2,12 +2,14 @@
 
     python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 300] [--native 80] [--seed 0]
         [--sequences patient1/seq1] [--radius MIN,MAX] [--soft SHARE] [--second-stage-of MODEL]
-        [--out src/lasersteer/vision/models/detector.npz]
+        [--stage2-extra N] [--out src/lasersteer/vision/models/detector.npz]
 
-The shipped model: its pixel stage from this script as it was before 2026-12-18 (the git history
-of the model file), its second stage from ``--second-stage-of`` that model (2026-12-18: softened
-views and small residues added to the second stage's material); from scratch, the script trains
-both stages in one go (RESULTS.md, vision, 2026-12-18, compares the two).
+The shipped model was trained by an earlier version of this script (its pixel sampling has
+changed since; the script is deterministic, but does not give that pixel stage back).
+``--second-stage-of MODEL`` keeps MODEL's pixel stage and fits only its second stage again;
+``--stage2-extra N`` adds N softened and N small-residue views to the second stage's material
+(RESULTS.md, vision, 2026-12-18: fewer false regions on soft glints, but a textured residue lost;
+not shipped).
 
 Training material, split by sequence (never by frame: neighbouring frames are near copies):
 the vocal-fold frames of patient1/seq1 (class 4 residue-like lesion, classes 5 and 6
@@ -82,8 +84,9 @@ def main() -> None:
     ap = training_arguments(__doc__, DEFAULT_MODEL_PATH)
     ap.add_argument("--per-class", type=int, default=1000)
     ap.add_argument("--second-stage-of", type=Path, default=None, metavar="MODEL",
-                    help="keep MODEL's pixel stage and fit only its second stage again (how the shipped "
-                         "model's second stage was made on 2026-12-18, from the pixel stage shipped before)")
+                    help="keep MODEL's pixel stage and fit only its second stage again")
+    ap.add_argument("--stage2-extra", type=int, default=0, metavar="N",
+                    help="N softened and N small-residue views added to the second stage's material (default 0)")
     a = ap.parse_args()
     t0 = time.perf_counter()
     sequences, real = real_frames(a.vocalfolds, a.sequences)
@@ -93,7 +96,7 @@ def main() -> None:
         from lasersteer.vision.train import refit_second_stage
 
         model = refit_second_stage(load_model(a.second_stage_of), real, synthetic=a.synthetic, native=a.native,
-                                   seed=a.seed, ranges=view_ranges(a.radius, a.soft))
+                                   seed=a.seed, ranges=view_ranges(a.radius, a.soft), extra_views=a.stage2_extra)
         model.info.update({"second_stage_refit_s": round(time.perf_counter() - t0, 1),
                            "train_sequences": sorted(set(model.info.get("train_sequences", [])) | set(sequences))})
         model.save(a.out)
@@ -101,7 +104,7 @@ def main() -> None:
               f"candidates, in {time.perf_counter() - t0:.0f} s")
         return
     model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
-                           native=a.native, ranges=view_ranges(a.radius, a.soft))
+                           native=a.native, ranges=view_ranges(a.radius, a.soft), stage2_extra=a.stage2_extra)
     model.info.update({"name": "lasersteer default", "train_sequences": list(sequences),
                        "train_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

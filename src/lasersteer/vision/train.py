@@ -27,9 +27,6 @@ from .learned import CLASSES, PixelModel
 __all__ = ["sample_pixels", "train_pixel_model", "annotated_frames", "train_detector", "train_candidate_stage",
            "refit_second_stage"]
 
-#: Views of each extra look (softened frames, small residues) added to the second stage's material
-#: (at most as many as the synthetic views asked for).
-STAGE2_EXTRA_VIEWS = 60
 
 
 def _small(mask: np.ndarray, shape_hw) -> np.ndarray:
@@ -180,16 +177,15 @@ def work_area_record(shapes) -> list[float]:
 
 def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = (), synthetic: int = 200,
                    seed: int = 0, real_weight: float = 3.0, per_class: int = 1500, progress=None,
-                   hidden=(32, 16), native: int = 0, ranges=None) -> PixelModel:
+                   hidden=(32, 16), native: int = 0, ranges=None, stage2_extra: int = 0) -> PixelModel:
     """A detector trained on annotated frames and ``synthetic`` domain-randomised views (seeded).
 
     ``real`` yields (name, image, residue mask, instrument mask); each real pixel counts
     ``real_weight`` times a synthetic one (real frames are few, and what matters).
     ``native``: views of the simulator's own renderer in its own colours, added to the randomised
     ones (seeds from 500 000 on, never those the benchmarks score on). ``ranges``: the randomised
-    views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``). The second
-    stage also learns from :data:`STAGE2_EXTRA_VIEWS` views of ``ranges`` softened after clipping
-    and as many with 5-12 px residues.
+    views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``).
+    ``stage2_extra``: see :func:`refit_second_stage` (default 0: not shipped, see there).
     """
     from ..sim.randomize import native_view, random_view
 
@@ -227,11 +223,12 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
             "native_views": native,
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
     model = train_pixel_model(X, y, w, hidden=hidden, seed=seed, info=info)
-    return refit_second_stage(model, real_frames, synthetic=synthetic, native=native, seed=seed, ranges=ranges)
+    return refit_second_stage(model, real_frames, synthetic=synthetic, native=native, seed=seed, ranges=ranges,
+                              extra_views=stage2_extra)
 
 
 def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, native: int = 0, seed: int = 0,
-                       ranges=None) -> PixelModel:
+                       ranges=None, extra_views: int = 0) -> PixelModel:
     """``model`` with its second stage fitted again, on the material :func:`train_detector` gives it.
 
     ``real_frames``: (image, residue mask, instrument mask) of the annotated frames (or
@@ -239,6 +236,11 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
     ``native``, ``seed``, ``ranges``: as for :func:`train_detector` (the same seeds, so the views
     are the ones the pixel stage learnt from). The pixel stage is kept as it is: a change to the
     second stage's material is measured on one pixel stage, not mixed with a retraining's spread.
+
+    ``extra_views``: that many views softened after clipping and as many with 5-12 px residues
+    added to the material. Measured (RESULTS.md, vision, 2026-12-18) with 60: soft-glint false
+    regions 38 -> 5, but the logistic model then leans on "texture inside" so hard that a large,
+    strongly textured residue on the bench (seed 109) fell from 0.999 to 0.43; so 0 by default.
     """
     from ..sim.randomize import native_view, random_view
 
@@ -256,11 +258,10 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
     # Two looks for the second stage alone (it judges whole candidates, the pixel stage keeps its
     # material): frames softened after clipping, whose glints are soft white blobs without a
     # saturated core, and residues of 5-12 px radius, which such a glint resembles in size. Taught
-    # the first without the second it drops small residues with the glints; with both it keeps
-    # them (RESULTS.md, vision, 2026-12-18: soft-glint false regions 26 -> 4 on development views).
+    # the first without the second it drops small residues with the glints.
     soft = replace(ranges, soft=1.0, soft_sigma_px=(1.0, 3.0))
     small = replace(ranges, radius_px=(5.0, 12.0))
-    n_extra = min(synthetic, STAGE2_EXTRA_VIEWS)
+    n_extra = max(0, int(extra_views))
     for k in range(n_extra):
         v = random_view(np.random.default_rng(seed * 100_003 + k), soft)
         stage2.append((v.image, v.labels > 0, v.tools))
@@ -268,5 +269,6 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
         v = random_view(np.random.default_rng(seed * 100_003 + 1_000 + k), small)
         stage2.append((v.image, v.labels > 0, v.tools))
     model = train_candidate_stage(model, stage2, seed)
-    model.info.update(stage2_soft_views=n_extra, stage2_small_views=n_extra)
+    if n_extra:
+        model.info.update(stage2_soft_views=n_extra, stage2_small_views=n_extra)
     return model

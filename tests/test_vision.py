@@ -552,3 +552,29 @@ def test_the_unets_second_opinion_drops_a_false_region_the_pixel_model_keeps(see
     both = detect(v.image)
     assert false_regions(alone) >= 1 and false_regions(both) == 0
     assert any("convolutional model disagrees" in c.reason for c in both.candidates)
+
+
+def test_the_bench_scenes_first_frames_show_every_residue_to_the_detector():
+    """The closed-loop bench's ten scenes (`lasersteer bench`, seeds 100-109), their first frames
+    as the simulation renders them: the default detector finds every residue. A second stage
+    refitted on softened views (2026-12-18, withdrawn) scored seed 109's textured residue 0.43 and
+    cost the bench 4 points of cover; this fails on it before the bench does."""
+    from lasersteer.cli import _sim_config
+    from lasersteer.sim.endoscope import make_scene
+    from lasersteer.sim.loop import make_drive
+
+    missed = []
+    for seed in range(100, 110):
+        cfg = _sim_config(seed, 3 + (seed - 100) % 3, "follow", "model", "detection")
+        pc = cfg.plant
+        drive = make_drive(cfg.drive, pc, pc.size_wh, arm_weight=cfg.arm_weight, arm_hold_gain=cfg.arm_hold_gain)
+        # As sim.loop builds the scene and its first frame.
+        scene = make_scene(seed, n_regions=cfg.n_regions, size_wh=pc.size_wh, radius_px=cfg.region_radius_px,
+                           spot_diameter_px=cfg.spot_diameter_px, noise_sigma=pc.noise_sigma,
+                           keep_clear_xy=drive.spot_px(), keep_clear_px=40.0)
+        first = scene.render(drive.spot_px().copy(), laser="aim", rng=np.random.default_rng(seed + 7919))
+        m = match_regions(regions_to_labels(detect_regions(first.image, cfg.detector), scene.labels.shape),
+                          scene.labels)
+        if len(m.ious) < m.n_true:
+            missed.append(seed)
+    assert missed == []

@@ -28,7 +28,6 @@ __all__ = ["sample_pixels", "train_pixel_model", "annotated_frames", "train_dete
            "refit_second_stage"]
 
 
-
 def _small(mask: np.ndarray, shape_hw) -> np.ndarray:
     return cv2.resize(mask.astype(np.uint8), (shape_hw[1], shape_hw[0]), interpolation=cv2.INTER_NEAREST) > 0
 
@@ -248,27 +247,24 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
     real_frames = [tuple(f[-3:]) for f in real_frames]
     # The second stage learns from the first stage's candidates on the same material (the synthetic
     # views drawn again from their seeds; real frames repeated, as they are few).
-    stage2 = list(real_frames) * 3
-    for k in range(min(synthetic, 120)):
-        v = random_view(np.random.default_rng(seed * 100_003 + k), ranges)
-        stage2.append((v.image, v.labels > 0, v.tools))
-    for k in range(min(native, 60)):
-        v = native_view(500_000 + seed * 1_000 + k)
-        stage2.append((v.image, v.labels > 0, v.tools))
-    # Two looks for the second stage alone (it judges whole candidates, the pixel stage keeps its
-    # material): frames softened after clipping, whose glints are soft white blobs without a
-    # saturated core, and residues of 5-12 px radius, which such a glint resembles in size. Taught
+    # Two looks can be added for the second stage alone (it judges whole candidates, the pixel stage
+    # keeps its material): frames softened after clipping, whose glints are soft white blobs without
+    # a saturated core, and residues of 5-12 px radius, which such a glint resembles in size. Taught
     # the first without the second it drops small residues with the glints.
+    n_extra = max(0, int(extra_views))
     soft = replace(ranges, soft=1.0, soft_sigma_px=(1.0, 3.0))
     small = replace(ranges, radius_px=(5.0, 12.0))
-    n_extra = max(0, int(extra_views))
-    for k in range(n_extra):
-        v = random_view(np.random.default_rng(seed * 100_003 + k), soft)
-        stage2.append((v.image, v.labels > 0, v.tools))
-    for k in range(n_extra):
-        v = random_view(np.random.default_rng(seed * 100_003 + 1_000 + k), small)
+    views = [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), ranges)
+             for k in range(min(synthetic, 120))]
+    views += [lambda k=k: native_view(500_000 + seed * 1_000 + k) for k in range(min(native, 60))]
+    views += [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), soft) for k in range(n_extra)]
+    views += [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + 1_000 + k), small)
+              for k in range(n_extra)]
+    stage2 = list(real_frames) * 3
+    for make in views:
+        v = make()
         stage2.append((v.image, v.labels > 0, v.tools))
     model = train_candidate_stage(model, stage2, seed)
     if n_extra:
-        model.info.update(stage2_soft_views=n_extra, stage2_small_views=n_extra)
+        model = replace(model, info=dict(model.info, stage2_soft_views=n_extra, stage2_small_views=n_extra))
     return model

@@ -1,7 +1,7 @@
 """ROS 2 benchmark: one procedure through the two nodes against the same procedure in process.
 
     unshare -rn sh -c 'ip link set lo up; python benchmarks/bench_ros.py [--seed 0] [--regions 3] [--time-scale 1]
-        [--free-running]'
+        [--free-running] [--recheck 0.2]'
 
 DDS discovery multicasts: run it in its own network namespace with loopback only, as above
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` is set too). ``lasersteer ros demo`` starts the
@@ -40,6 +40,9 @@ def main() -> None:
     ap.add_argument("--free-running", action="store_true",
                     help="the simulator publishes at 25 Hz x time scale whether or not a frame was answered")
     ap.add_argument("--out", type=Path, default=None, help="keep the ROS run's files here")
+    ap.add_argument("--recheck", type=float, default=0.0, metavar="S",
+                    help="the steering looks for residues again every S seconds (a full detection in its "
+                         "worker thread, control.recheck_every_s), so that frames are answered while one runs")
     a = ap.parse_args()
 
     from lasersteer.cli import _ros_sim_config
@@ -47,7 +50,13 @@ def main() -> None:
     from lasersteer.sim import simulate
 
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_ros."))
-    ros = run_demo(out, seed=a.seed, regions=a.regions, time_scale=a.time_scale, free_running=a.free_running)
+    params = None
+    if a.recheck > 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "steer.toml").write_text(f"[control]\nrecheck_every_s = {a.recheck}\n")
+        params = {"config": str(out / "steer.toml")}
+    ros = run_demo(out, seed=a.seed, regions=a.regions, time_scale=a.time_scale, free_running=a.free_running,
+                   steer_params=params)
     local = simulate(_ros_sim_config(a.seed, a.regions, "panda")).metrics
     mode = "free-running camera" if a.free_running else "lockstep (each frame waits for its answer)"
     print(f"ROS 2 against in-process, seed {a.seed}, {a.regions} regions, time scale {a.time_scale:g}, {mode} -- "
@@ -60,6 +69,16 @@ def main() -> None:
     print(f"| completed | {ros['completed']} | {local['completed']} | |")
     print(f"\nimage received to command published: {ros['image_to_command_ms_median']:.2f} ms median, "
           f"{ros['image_to_command_ms_p99']:.2f} ms p99 ({ros['frames']} frames)")
+    busy = ros.get("frames_answered_while_detecting") or 0
+    if busy:
+        print(f"of which answered while a full detection ran in the background: "
+              f"{ros['image_to_command_ms_median_while_detecting']:.2f} ms median, "
+              f"{ros['image_to_command_ms_p99_while_detecting']:.2f} ms p99 ({busy} frames)")
+    else:
+        print("no frame was answered while a full detection ran in the background (see --recheck)")
+    unplanned = ros.get("unplanned_residues")
+    if a.recheck > 0 and unplanned is not None:
+        print(f"residues the rechecks found outside the plan: {len(unplanned)}")
 
 
 if __name__ == "__main__":

@@ -2,14 +2,15 @@
 
     python benchmarks/train_detector.py [--vocalfolds ../shared/data/vocalfolds] [--synthetic 300] [--native 80] [--seed 0]
         [--sequences patient1/seq1] [--radius MIN,MAX] [--soft SHARE] [--second-stage-of MODEL]
-        [--stage2-extra N] [--out src/lasersteer/vision/models/detector.npz]
+        [--stage2-extra 60] [--stage2-squash 2] [--out src/lasersteer/vision/models/detector.npz]
 
-The shipped model was trained by an earlier version of this script (its pixel sampling has
-changed since; the script is deterministic, but does not give that pixel stage back).
-``--second-stage-of MODEL`` keeps MODEL's pixel stage and fits only its second stage again;
-``--stage2-extra N`` adds N softened and N small-residue views to the second stage's material
-(RESULTS.md, vision, 2026-12-18: fewer false regions on soft glints, but a textured residue lost;
-not shipped).
+The shipped model's pixel stage was trained by an earlier version of this script (its pixel
+sampling has changed since; the script is deterministic, but does not give that pixel stage
+back). Its second stage is ``--second-stage-of MODEL`` (keep MODEL's pixel stage, fit only the
+second stage again, from nothing: the shipped file itself gives it back) with the defaults: ``--stage2-extra 60`` softened and
+60 small-residue views added to the second stage's material, each feature bounded by
+``--stage2-squash 2`` (RESULTS.md, vision, 2026-12-18: soft-glint false regions 38 -> 5 on the
+report seeds, the closed-loop bench unchanged).
 
 Training material, split by sequence (never by frame: neighbouring frames are near copies):
 the vocal-fold frames of patient1/seq1 (class 4 residue-like lesion, classes 5 and 6
@@ -85,8 +86,12 @@ def main() -> None:
     ap.add_argument("--per-class", type=int, default=1000)
     ap.add_argument("--second-stage-of", type=Path, default=None, metavar="MODEL",
                     help="keep MODEL's pixel stage and fit only its second stage again")
-    ap.add_argument("--stage2-extra", type=int, default=0, metavar="N",
-                    help="N softened and N small-residue views added to the second stage's material (default 0)")
+    ap.add_argument("--stage2-extra", type=int, default=60, metavar="N",
+                    help="N softened and N small-residue views added to the second stage's material "
+                         "(default: %(default)s, as shipped)")
+    ap.add_argument("--stage2-squash", type=float, default=2.0, metavar="C",
+                    help="each standardised feature enters the second stage as C tanh(z / C), bounding what "
+                         "one feature can do; 0: linear (default: %(default)s, as shipped)")
     a = ap.parse_args()
     t0 = time.perf_counter()
     sequences, real = real_frames(a.vocalfolds, a.sequences)
@@ -96,7 +101,8 @@ def main() -> None:
         from lasersteer.vision.train import refit_second_stage
 
         model = refit_second_stage(load_model(a.second_stage_of), real, synthetic=a.synthetic, native=a.native,
-                                   seed=a.seed, ranges=view_ranges(a.radius, a.soft), extra_views=a.stage2_extra)
+                                   seed=a.seed, ranges=view_ranges(a.radius, a.soft), extra_views=a.stage2_extra,
+                                   squash=a.stage2_squash)
         model.info.update({"second_stage_refit_s": round(time.perf_counter() - t0, 1),
                            "train_sequences": sorted(set(model.info.get("train_sequences", [])) | set(sequences))})
         model.save(a.out)
@@ -104,7 +110,8 @@ def main() -> None:
               f"candidates, in {time.perf_counter() - t0:.0f} s")
         return
     model = train_detector(real, synthetic=a.synthetic, seed=a.seed, per_class=a.per_class, hidden=(48, 24),
-                           native=a.native, ranges=view_ranges(a.radius, a.soft), stage2_extra=a.stage2_extra)
+                           native=a.native, ranges=view_ranges(a.radius, a.soft), stage2_extra=a.stage2_extra,
+                           stage2_squash=a.stage2_squash)
     model.info.update({"name": "lasersteer default", "train_sequences": list(sequences),
                        "train_s": round(time.perf_counter() - t0, 1)})
     model.save(a.out)

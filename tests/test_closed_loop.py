@@ -439,3 +439,37 @@ def test_the_laser_power_is_in_the_trajectory_file(dose_runs, tmp_path):
     rows = list(csv.DictReader(text.splitlines()))
     assert "laser_power" in rows[0]
     assert any(float(r["laser_power"]) > 0 for r in rows if r["laser"] == "surgical")
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_a_recheck_reports_a_residue_the_plan_left_out_and_never_treats_it(background):
+    """``ControlConfig.recheck_every_s``: a full detection every so often (in the worker thread
+    with ``background_detection``) finds a residue the plan left out; it is reported once as
+    'unplanned', in the report and the events, and the laser never burns it."""
+    import time
+
+    scene = make_scene(11, n_regions=2, radius_px=(12.0, 14.0))
+    rng = np.random.default_rng(0)
+    A = np.array([[30.0, 0.0], [0.0, 30.0]])
+    s0 = np.array([40.0, 40.0])
+    q = np.zeros(2)
+    frame = scene.render(s0, rng=rng)
+    keep = scene.labels == 1  # the plan treats residue 1 only
+    plan = plan_scan(frame.image, labels=keep.astype(np.uint8), start=s0)
+    other = np.argwhere(scene.labels == 2).mean(axis=0)[::-1]  # (x, y) of the residue left out
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, background_detection=background,
+                          config=ControlConfig(recheck_every_s=2.0, latency_frames=0))
+    laser, busy = "aim", 0
+    for _ in range(400):  # 16 s: the identification-free start, a recheck every 2 s
+        s = s0 + A @ q
+        assert not (laser == "surgical" and scene.labels[int(round(s[1])), int(round(s[0]))] == 2)
+        cmd = steer.step(scene.render(s, laser=laser, rng=rng).image)
+        busy += steer.detecting
+        laser = cmd.laser if cmd.laser != "off" else "aim"
+        q = q + cmd.velocity * 0.04
+        if background:
+            time.sleep(0.002)  # a camera's period leaves the worker time; this loop runs faster
+    found = steer.report()["unplanned_residues"]
+    assert len(found) == 1 and np.hypot(*(np.array(found[0]["at_px"]) - other)) < 5.0
+    assert sum(e["event"] == "unplanned" for e in steer.report()["events"]) == 1
+    assert (busy > 0) == background  # in the worker it spans frames; in the frame it never does

@@ -410,6 +410,56 @@ def test_a_model_file_round_trips_and_bad_ones_are_named(tmp_path):
         load_model(tmp_path / "missing.npz")
 
 
+def test_a_squashed_second_stage_bounds_what_one_feature_can_do_and_round_trips(tmp_path):
+    """With ``squash`` c, a feature however far outside what the second stage learnt from moves
+    the logit by at most c * |w| (a linear stage's unbounded extrapolation cost a textured residue
+    on the bench, 2026-12-18); the file keeps it; a stage fitted on fewer features (the shipped
+    U-Net's, made before the last two were added) reads the first ones."""
+    from dataclasses import replace
+
+    from lasersteer.vision.learned import candidate_scores, default_model, load_model
+    from lasersteer.vision.residues import CANDIDATE_FEATURES
+
+    nf = len(CANDIDATE_FEATURES)
+    m, sc, w, b = np.zeros(nf), np.ones(nf), np.zeros(nf), 1.0
+    w[8] = -2.0
+    far = np.zeros((1, nf))
+    far[0, 8] = 50.0  # 50 standard deviations out
+    logit = lambda cand: float(np.log(1 / candidate_scores(cand, far)[0] - 1) * -1)  # noqa: E731
+    assert logit((m, sc, w, b)) == pytest.approx(1.0 - 100.0)
+    assert logit((m, sc, w, b, 2.0)) >= 1.0 - 2.0 * 2.0 - 1e-9
+    near = np.zeros((1, nf))
+    near[0, 8] = 0.1  # inside, the squash is nearly the identity
+    assert candidate_scores((m, sc, w, b, 2.0), near)[0] == pytest.approx(candidate_scores((m, sc, w, b), near)[0],
+                                                                            abs=1e-3)
+    model = default_model()
+    squashed = replace(model, candidate=(m, sc, w, b, 2.0))
+    again = load_model(squashed.save(tmp_path / "sq.npz"))
+    assert len(again.candidate) == 5 and again.candidate[4] == 2.0
+    assert again.candidate_scores(far)[0] == pytest.approx(squashed.candidate_scores(far)[0])
+    short = (m[:13], sc[:13], w[:13], b)
+    rows = np.random.default_rng(0).normal(size=(4, nf))
+    assert np.allclose(candidate_scores(short, rows), candidate_scores(short, rows[:, :13]))
+
+
+def test_a_candidates_variation_splits_into_along_and_across_its_depth():
+    """A smooth bump (a glint blurred after clipping) varies along the distance to its edge; a
+    mottled disc of the same spread varies across it."""
+    from lasersteer.vision.residues import _depth_split
+
+    yy, xx = np.mgrid[-20:21, -20:21]
+    r = np.hypot(xx, yy)
+    own = r <= 18
+    depth = cv2.distanceTransform(own.astype(np.uint8), cv2.DIST_L2, 3)[own]
+    bump = (0.4 + 0.5 * np.exp(-(r / 9.0) ** 2))[own]
+    mottled = 0.6 + np.random.default_rng(1).normal(0, 0.08, own.shape)[own]
+    along, across = _depth_split(bump, depth)
+    assert along > 5 * across and along > 0.1
+    along, across = _depth_split(mottled, depth)
+    assert across > 5 * along and across > 0.1
+    assert _depth_split(np.full(50, 0.7), np.arange(50.0)) == (0.0, 0.0)
+
+
 def test_train_detector_command_trains_a_usable_model(tmp_path):
     import cv2
 
@@ -535,7 +585,9 @@ def test_train_detector_refuses_a_cnn_without_an_onnx_name(tmp_path):
                  "--architecture", "cnn", "--out", str(tmp_path / "m.npz")]) == 2
 
 
-@pytest.mark.parametrize("seed,tools", [(6320, False), (7128, True)])
+# Views where the pixel model alone keeps a false region (2026-12-18: the second stage with
+# bounded features rejects the held-out view 6320's by itself, so two views with instruments).
+@pytest.mark.parametrize("seed,tools", [(7128, True), (7343, True)])
 def test_the_unets_second_opinion_drops_a_false_region_the_pixel_model_keeps(seed, tools):
     import dataclasses
 

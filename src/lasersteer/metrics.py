@@ -290,6 +290,7 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
         "stop_reason": report.get("stop_reason"),
         "untreated_regions": report.get("untreated_regions", []),
         "untreated_stretches": report.get("untreated_stretches", []),
+        "unplanned_residues": report.get("unplanned_residues", []),
         "fault_events": len(fault_events),
         "faults": detected,
         "injected_faults": injected_out,

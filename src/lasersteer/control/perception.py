@@ -71,6 +71,21 @@ class Perception:
         return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset(),
                     m is not None and m.partial)
 
+    def detect_now(self) -> None:
+        """Ask the tracker for a full detection (see :meth:`lasersteer.vision.Tracker.detect_now`)."""
+        if self.tracker is not None:
+            self.tracker.detect_now()
+
+    @property
+    def detecting(self) -> bool:
+        """Whether a full detection runs in the background now."""
+        return self.tracker is not None and self.tracker.detecting
+
+    @property
+    def last_detection(self):
+        """The tracker's last full detection (:class:`lasersteer.vision.track.Redetection`) or None."""
+        return None if self.tracker is None else self.tracker.last_detection
+
     def precise_shift(self, frame: np.ndarray) -> np.ndarray | None:
         """The tissue's shift since the first frame to ~0.1 px (None without tracking)."""
         return None if self.tracker is None else self.tracker.precise_shift(frame)

@@ -109,6 +109,10 @@ class ControlConfig:
         None); with an estimated Jacobian None means: measure the loop's delay.
     lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
     track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
+    recheck_every_s: look for residues again every this many seconds (a full detection, in the
+        worker thread with ``background_detection``; 0: only while a region's tracker is lost);
+        a residue that no planned region covers is reported (event 'unplanned',
+        :attr:`LaserSteering.unplanned`), never treated: the plan is the surgeon's.
     period_tolerance: a frame stamped more than this share of a period late on the last one (a
         frame the controller missed) teaches nothing: no identification pulse, no Jacobian update,
         no actuation check is measured over it. With the controller's own clock
@@ -173,6 +177,7 @@ class ControlConfig:
     lag_s: float | None = None
     track_every_frames: int = 100
     shift_every_frames: int = 2
+    recheck_every_s: float = 0.0
     period_tolerance: float = 0.25
     missed_period_drive: str = "hold"
     dose_control: bool = True
@@ -274,6 +279,9 @@ class LaserSteering:
         self.path = PathReference(plan)
         self._plan0 = plan
         self._plan_shift = np.zeros(2)
+        #: Residues a recheck found that no planned region covers (``ControlConfig.recheck_every_s``).
+        self.unplanned: list[dict] = []
+        self._rechecked = None
         self._drift_checked = np.zeros(2)
         self._jac_source = jacobian
         self.estimating = jacobian is None
@@ -389,6 +397,7 @@ class LaserSteering:
                 "progress": self.progress, "untreated_regions": sorted(untreated),
                 "skipped_regions": {str(k): v for k, v in sorted(self.sup.skipped.items())},
                 "untreated_stretches": list(self.sup.untreated_stretches), "events": list(self.sup.events),
+                "unplanned_residues": [dict(u) for u in self.unplanned],
                 "identified_backlash": None if ident is None else [float(b) for b in ident.backlash],
                 "identified_stiction": None if ident is None else [float(f) for f in ident.stiction],
                 "identified_delay_frames": None if ident is None else ident.delay_frames,
@@ -459,6 +468,7 @@ class LaserSteering:
             if not (mon.active() & {"stale-frame", "occlusion", "glare"}):
                 seen = self.perception.measure(frame, self.current_region())
                 self._tissue(frame, seen.shift)
+            self._recheck()
         meas = None if seen is None else seen.spot
         if self.estimating and not self._id.finished:
             if meas is not None:
@@ -562,6 +572,39 @@ class LaserSteering:
         phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
         return self._emit(u, phase, meas, desired, region, laser)
+
+    @property
+    def detecting(self) -> bool:
+        """Whether a full detection runs in the background now (a re-detection, or a recheck)."""
+        return self.perception.detecting
+
+    def _recheck(self) -> None:
+        """Schedule the periodic look for residues, and report those no planned region covers."""
+        every = int(round(self.config.recheck_every_s / self.dt)) if self.config.recheck_every_s > 0 else 0
+        if every and self._frames % every == 0:
+            self.perception.detect_now()
+        det = self.perception.last_detection
+        if det is None or det is self._rechecked:
+            return
+        self._rechecked = det
+        import cv2
+
+        margin = float(self._plan0.spot_diameter_px)
+        for r in det.regions:
+            c = np.asarray(r.centroid, float)
+            at_plan = c - np.asarray(det.shift_px)  # in the first frame, where the plan was made
+            covered = any(cv2.pointPolygonTest(np.asarray(q.contour, np.float32).reshape(-1, 1, 2),
+                                               (float(at_plan[0]), float(at_plan[1])), True) >= -margin
+                          for q in self._plan0.regions)
+            known = any(np.hypot(*(at_plan - u["at_first_frame_px"])) < margin for u in self.unplanned)
+            if covered or known:
+                continue
+            score = None if r.score is None else float(r.score)
+            self.unplanned.append({"t_s": self._t, "at_px": (float(c[0]), float(c[1])),
+                                   "at_first_frame_px": (float(at_plan[0]), float(at_plan[1])),
+                                   "area_px": float(r.area_px), "score": score})
+            self.sup.event("unplanned", f"a residue at ({c[0]:.0f}, {c[1]:.0f}) px, {r.area_px:.0f} px"
+                           + ("" if score is None else f", score {score:.2f}") + ", is not in the plan")
 
     def _missed_periods(self, stamp_s: float | None, received_s: float | None) -> bool:
         """Whether periods were missed or answered late before this step; the drive model then

@@ -62,6 +62,7 @@ class SimNode:
         self.inject = FaultInjector(cfg.faults, self.drive, np.random.default_rng(cfg.seed + 104729))
         self.history = [self.drive.spot_px().copy()]
         self.first = self.scene.render(self.history[-1], laser="aim", rng=self.rng)
+        self._plan_frame = True  # the first frame sent is this one, for the steering to plan from
         # The plan the steering node will make from the first frame, made here too only to score.
         self.plan = None
         self._plan_scan = plan_scan
@@ -82,6 +83,7 @@ class SimNode:
         self.done = False
         self.report = None
         self.latencies_ms: list[float] = []
+        self.detecting: list[bool] = []  # per answered frame: a full detection ran in the background
         self.recorder = None
         if record and self.out is not None:
             from ..record import Recorder
@@ -120,6 +122,12 @@ class SimNode:
 
     def _on_state(self, msg) -> None:
         state = json.loads(msg.data)
+        if state.get("phase") == "planned" and self._waiting is not None and \
+                abs(state.get("stamp", np.nan) - self._waiting) < 1e-6:
+            # The plan is made from the first frame: the procedure starts on the next one.
+            self._waiting, self._resend, self._retries = None, False, 0
+            self._publish_frame()
+            return
         if state.get("phase") in ("planning", "event", "waiting for start") or "stamp" not in state:
             if state.get("phase") in ("planning", "waiting for start") and self._waiting is not None:
                 self._answer(state, planning=True)
@@ -169,9 +177,14 @@ class SimNode:
         lag = self.drive.latency_frames + self.inject.extra_latency(t_f)
         i = max(0, len(self.history) - 1 - lag)
         shown = self.laser if self.laser != "off" else "aim"
-        frame = self.scene.render(self.history[i], laser=shown, rng=self.rng)
-        image = self.inject.camera(frame, t_f, self.scene, self.history[i], shown)
-        stamp = (i - 1) * dt
+        if self._plan_frame:
+            # As simulate() plans: from the first frame, captured a period before the loop's first.
+            self._plan_frame = False
+            image, stamp = self.first.image, (i - 2) * dt
+        else:
+            frame = self.scene.render(self.history[i], laser=shown, rng=self.rng)
+            image = self.inject.camera(frame, t_f, self.scene, self.history[i], shown)
+            stamp = (i - 1) * dt
         self._pending = {"k": k, "true": true, "t_f": t_f, "stamp": stamp, "image": image}
         self._waiting = stamp
         self._sent_wall = time.monotonic()
@@ -223,6 +236,7 @@ class SimNode:
             self.t_id_end = p["k"] * dt
         if state is not None and state.get("latency_ms") is not None:
             self.latencies_ms.append(float(state["latency_ms"]))
+            self.detecting.append(bool(state.get("detecting")))
         desired, measured = (state or {}).get("desired"), (state or {}).get("measured")
         row = {"t_s": p["k"] * dt, "frame": p["k"], "phase": phase, "region": (state or {}).get("region"),
                "desired_x": None if desired is None else desired[0], "desired_y": None if desired is None else desired[1],
@@ -275,8 +289,13 @@ class SimNode:
                                  report=report, injected=cfg.faults)
         metrics.update(scored)
         lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        busy = lat[np.array(self.detecting, bool)] if self.detecting else np.zeros(0)
         metrics.update({"config": config_dict(cfg), "image_to_command_ms_median": float(np.median(lat)),
-                        "image_to_command_ms_p99": float(np.percentile(lat, 99))})
+                        "image_to_command_ms_p99": float(np.percentile(lat, 99)),
+                        "frames_answered_while_detecting": int(len(busy)),
+                        "image_to_command_ms_median_while_detecting": float(np.median(busy)) if len(busy) else None,
+                        "image_to_command_ms_p99_while_detecting":
+                            float(np.percentile(busy, 99)) if len(busy) else None})
         self.result = RunResult(cfg, self.plan, self.rows, metrics, self.scene.labels, self.first.image, None, dose)
         if self.out is not None:
             from ..io import write_run

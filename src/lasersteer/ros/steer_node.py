@@ -16,7 +16,9 @@ Topics (defaults; every name is a parameter):
 
 Everything is timed from the frames' ``header.stamp``. The plan comes from ``plan`` (a plan
 file) or is detected from the first frame in a worker thread, as are re-detections of lost
-regions: every frame is answered within its period. No image for ``image_timeout_s``, an abort,
+regions: every frame is answered within its period (phase ``planning`` meanwhile; the frame the
+plan was made from, if it comes again, is answered ``planned`` and the procedure starts on the
+next one, as ``lasersteer simulate`` starts it). No image for ``image_timeout_s``, an abort,
 a stop, or shutdown: zero velocity and the laser off, at once.
 """
 
@@ -150,6 +152,7 @@ class SteeringNode:
         self.plan = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lasersteer-plan")
         self._planning = None
+        self._plan_stamp = -np.inf  # the stamp of the frame the plan is made from
         self._t0: float | None = None
         self._last_image = None
         self._interlock = False
@@ -216,6 +219,7 @@ class SteeringNode:
         if self.steer is None:
             if self._planning is None:
                 self._planning = self._pool.submit(self._plan_from, frame.copy())
+                self._plan_stamp = stamp
             if self._planning.done():
                 try:
                     self._set_plan(self._planning.result())
@@ -227,6 +231,13 @@ class SteeringNode:
                 self._publish_command(np.zeros(int(self.p["n_actuators"])), "aim")
                 self._publish_state({"phase": "planning", "stamp": stamp})
                 return
+            if stamp <= self._plan_stamp:
+                # The frame the plan was made from (sent again while the plan was made): the loop
+                # starts on the next one, as in simulate(), where the plan's frame is not stepped on.
+                self._t0 = None
+                self._publish_command(np.zeros(self.steer.n), "aim")
+                self._publish_state({"phase": "planned", "stamp": stamp})
+                return
         if self._finished:
             self._safe("done")
             return
@@ -237,7 +248,9 @@ class SteeringNode:
         received = None
         if self.p["drive_clock"] == "real":
             received = time.monotonic() * float(self.p["time_scale"]) - self._t0
+        busy = self.steer.detecting  # a full detection shares the cores while this frame is answered
         cmd = self.steer.step(frame, stamp_s=stamp - self._t0, interlock=self._interlock, received_s=received)
+        busy = busy or self.steer.detecting
         laser, power = cmd.laser, cmd.laser_power
         if cmd.done:
             self._finished = True
@@ -260,7 +273,7 @@ class SteeringNode:
                              "desired": cmd.desired_px, "measured": cmd.measured_px,
                              "velocity": [float(v) for v in cmd.velocity], "laser": laser,
                              "laser_power": power,
-                             "latency_ms": round(latency, 3),
+                             "latency_ms": round(latency, 3), "detecting": bool(busy),
                              "report": self.steer.report() if cmd.done else None})
 
     def _watchdog(self) -> None:

@@ -66,7 +66,7 @@ class CnnModel:
 
     session: object
     info: dict = field(default_factory=dict)
-    candidate: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+    candidate: tuple | None = None  # as PixelModel.candidate
     onnx_bytes: bytes = b""
 
     def candidate_scores(self, feats: np.ndarray) -> np.ndarray | None:
@@ -170,9 +170,10 @@ class CnnModel:
         del m.metadata_props[:]
         meta = {"lasersteer_info": json.dumps(self.info)}
         if self.candidate is not None:
-            cm, cs, cw, cb = self.candidate
+            cm, cs, cw, cb = self.candidate[:4]
+            squash = {"squash": float(self.candidate[4])} if len(self.candidate) > 4 else {}
             meta["lasersteer_candidate"] = json.dumps({"mean": list(map(float, cm)), "scale": list(map(float, cs)),
-                                                       "w": list(map(float, cw)), "b": float(cb)})
+                                                       "w": list(map(float, cw)), "b": float(cb), **squash})
         for k, v in meta.items():
             p = m.metadata_props.add()
             p.key, p.value = k, v
@@ -265,6 +266,8 @@ def cnn_from_bytes(data: bytes, info: dict | None = None, candidate=None) -> Cnn
     if candidate is None and "lasersteer_candidate" in meta:
         c = json.loads(meta["lasersteer_candidate"])
         candidate = (np.array(c["mean"]), np.array(c["scale"]), np.array(c["w"]), float(c["b"]))
+        if "squash" in c:
+            candidate += (float(c["squash"]),)
     inp = sess.get_inputs()[0]
     if inp.name != "image" or inp.shape[1] != CNN_CHANNELS:
         raise InputError(f"the ONNX model takes {inp.name!r} {inp.shape}, not a lasersteer detector's "

@@ -14,6 +14,7 @@ record of what it was trained on). The shipped model lives beside this module
 from __future__ import annotations
 
 import json
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -34,13 +35,39 @@ _CHUNK_ROWS = 16384
 
 
 def candidate_scores(candidate, feats: np.ndarray) -> np.ndarray | None:
-    """The second stage, a logistic model (mean, scale, weights, bias), on candidates' feature rows:
-    their confidence (0-1), or None without a second stage."""
+    """The second stage, a logistic model (mean, scale, weights, bias[, squash]), on candidates'
+    feature rows: their confidence (0-1), or None without a second stage.
+
+    ``squash`` c > 0: each standardised feature z enters as c * tanh(z / c), so that no feature,
+    however far outside what the model learnt from, moves the logit by more than c * |w|.
+    """
     if candidate is None or len(feats) == 0:
         return None
-    m, sc, w, b = candidate
-    z = ((np.asarray(feats, float) - m) / sc) @ w + b
-    return 1.0 / (1.0 + np.exp(-z))
+    m, sc, w, b = candidate[:4]
+    # A second stage fitted before later features were added reads the ones it knows (new ones
+    # are appended to the end).
+    z = (np.asarray(feats, float)[:, :len(w)] - m) / sc
+    squash = float(candidate[4]) if len(candidate) > 4 else 0.0
+    if squash > 0:
+        z = squash * np.tanh(z / squash)
+    return 1.0 / (1.0 + np.exp(-(z @ w + b)))
+
+
+@lru_cache(maxsize=1)
+def _blas_controller():
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover - a core dependency; without it BLAS keeps its threads
+        return None
+    return ThreadpoolController()
+
+
+def _one_blas_thread():
+    """BLAS on one thread for the network's small matrix products: a second thread saved nothing
+    (156 against 162 ms a frame) but spun a second core for the whole detection (285 against
+    178 ms of CPU a frame, 2026-12-18), which a loop answering frames beside it needs."""
+    ctl = _blas_controller()
+    return nullcontext() if ctl is None else ctl.limit(limits=1, user_api="blas")
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,10 +82,10 @@ class PixelModel:
     scale: np.ndarray
     layers: tuple[tuple[np.ndarray, np.ndarray], ...]
     info: dict = field(default_factory=dict)
-    #: The second stage, on whole candidates: (mean, scale, weights, bias) of a logistic model on
-    #: :func:`lasersteer.vision.residues.candidate_features`; None: a candidate's score is its mean
-    #: residue probability.
-    candidate: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+    #: The second stage, on whole candidates: (mean, scale, weights, bias[, squash]) of a logistic
+    #: model on :func:`lasersteer.vision.residues.candidate_features` (see :func:`candidate_scores`);
+    #: None: a candidate's score is its mean residue probability.
+    candidate: tuple | None = None
 
     def candidate_scores(self, feats: np.ndarray) -> np.ndarray | None:
         """Second-stage confidence (0-1) of each candidate's feature row, or None without a second stage."""
@@ -81,14 +108,15 @@ class PixelModel:
         lit_rows = lit.ravel()
         rows = np.concatenate([feats.reshape(-1, nf)[lit_rows], np.zeros((1, nf), np.float32)])
         x = np.empty((len(rows), self.layers[-1][0].shape[1]), np.float32)
-        for i in range(0, len(rows), _CHUNK_ROWS):  # a block of rows stays in cache through every layer
-            a = rows[i:i + _CHUNK_ROWS] @ W0n
-            a += b0n
-            for W, b in self.layers[1:]:
-                np.maximum(a, 0.0, out=a)
-                a = a @ W
-                a += b
-            x[i:i + _CHUNK_ROWS] = a
+        with _one_blas_thread():
+            for i in range(0, len(rows), _CHUNK_ROWS):  # a block of rows stays in cache through every layer
+                a = rows[i:i + _CHUNK_ROWS] @ W0n
+                a += b0n
+                for W, b in self.layers[1:]:
+                    np.maximum(a, 0.0, out=a)
+                    a = a @ W
+                    a += b
+                x[i:i + _CHUNK_ROWS] = a
         # The softmax over a few classes runs class by class on contiguous columns (a narrow
         # last axis makes NumPy's row reductions several times slower).
         z = np.ascontiguousarray(x.T)
@@ -115,8 +143,10 @@ class PixelModel:
         for i, (W, b) in enumerate(self.layers):
             arrays[f"W{i}"], arrays[f"b{i}"] = W.astype(np.float32), b.astype(np.float32)
         if self.candidate is not None:
-            cm, cs, cw, cb = self.candidate
+            cm, cs, cw, cb = self.candidate[:4]
             arrays.update(cand_mean=cm, cand_scale=cs, cand_w=cw, cand_b=np.array(cb))
+            if len(self.candidate) > 4:
+                arrays["cand_squash"] = np.array(float(self.candidate[4]))
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
         with OutputSet() as out:
@@ -143,6 +173,8 @@ def load_model(path: str | Path):
             if "cand_w" in z:
                 cand = (z["cand_mean"].astype(float), z["cand_scale"].astype(float), z["cand_w"].astype(float),
                         float(z["cand_b"]))
+                if "cand_squash" in z:
+                    cand += (float(z["cand_squash"]),)
             model = PixelModel(z["mean"].astype(np.float32), z["scale"].astype(np.float32), layers, info, cand)
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
         raise InputError(f"{p} is not a lasersteer detector model ({exc}); train one with "

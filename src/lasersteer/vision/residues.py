@@ -29,7 +29,7 @@ __all__ = ["Candidate", "Detection", "detect", "detect_regions", "METHODS", "can
 CANDIDATE_FEATURES = ("mean residue probability", "low residue probability (25 %)", "log area", "solidity",
                       "elongation", "thickness / sqrt(area)", "whiteness contrast to ring", "brightness to ring",
                       "texture inside", "residue probability at the edge", "glint share", "instrument probability",
-                      "edge sharpness")
+                      "edge sharpness", "variation inside along the depth", "variation inside across the depth")
 
 #: A candidate with more than this share of its pixels on an instrument is dropped.
 _MAX_ON_INSTRUMENT = 0.3
@@ -364,7 +364,8 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
         cnts, _ = cv2.findContours(own8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         hull = cv2.convexHull(np.vstack(cnts)) if cnts else None
         hull_area = float(cv2.contourArea(hull)) if hull is not None else float(area)
-        thick = float(depth[y0:y1, x0:x1][own].max())
+        d_own = depth[y0:y1, x0:x1][own]
+        thick = float(d_own.max())
         ring_w = float(wv[ring].mean()) if ring.any() else float(np.median(white))
         ring_v = float(vv[ring].mean()) if ring.any() else float(np.median(value)) + 1e-3
         out[i] = [float(pr.mean()), float(np.percentile(pr, 25)), float(np.log(area + 1.0)),
@@ -373,8 +374,25 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
                   float(vv[own].std()) / (float(vv[own].mean()) + 1e-3),
                   float(p_res[y0:y1, x0:x1][edge].mean()) if edge.any() else 0.0,
                   float(glint[y0:y1, x0:x1][own].mean()), float(p_ins[y0:y1, x0:x1][own].mean()),
-                  float(grad[edge].mean()) / (ring_v + 1e-3) if edge.any() else 0.0]
+                  float(grad[edge].mean()) / (ring_v + 1e-3) if edge.any() else 0.0,
+                  *_depth_split(vv[own], d_own)]
     return out
+
+
+def _depth_split(value: np.ndarray, depth_px: np.ndarray) -> tuple[float, float]:
+    """A candidate's brightness variation (its coefficient of variation) split into the part that
+    follows the distance to its edge and the rest: a glint blurred after clipping is a smooth
+    bump (all of it along the depth), a mottled residue varies across it."""
+    mean = float(value.mean()) + 1e-3
+    total = float(((value - value.mean()) ** 2).sum())
+    if total <= 1e-12 * value.size:  # flat: no variation to split
+        return 0.0, 0.0
+    ring = np.minimum(np.round(depth_px).astype(int), 64)  # rings one pixel deep
+    n = np.bincount(ring)
+    means = np.bincount(ring, weights=value) / np.maximum(n, 1)
+    along = float((n * (means - value.mean()) ** 2).sum()) / total  # share of the variance between rings
+    cv = float(value.std()) / mean
+    return cv * along, cv * (1.0 - along)
 
 
 def _component_ids(region: Region, lab: np.ndarray) -> np.ndarray:

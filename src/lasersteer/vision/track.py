@@ -33,7 +33,7 @@ from ..regions import Region
 from .detect import DetectorConfig, find_spot
 from .residues import detect_regions
 
-__all__ = ["TrackedRegion", "TrackState", "Tracker", "check_frame"]
+__all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "check_frame"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,6 +62,16 @@ class TrackState:
     regions: tuple[TrackedRegion, ...]
     shift_px: tuple[float, float] = (0.0, 0.0)
     spot_partial: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class Redetection:
+    """A full detection during tracking: the frame index it ran on, the regions found (that
+    frame's coordinates, px) and the tissue's shift (dx, dy) px since the first frame then."""
+
+    frame: int
+    regions: tuple[Region, ...]
+    shift_px: tuple[float, float]
 
 
 def check_frame(frame) -> None:
@@ -204,6 +214,10 @@ class Tracker:
         self._frame = 0
         self._spot: tuple[float, float] | None = None
         self._since_redetect = 0
+        self._asked = False
+        #: The last full detection after the first (the frame it ran on, its regions, the
+        #: tissue's shift then), or None.
+        self.last_detection: Redetection | None = None
 
 
     _SCALE = 4
@@ -267,22 +281,44 @@ class Tracker:
                 t = live[self._next % len(live)]
                 self._next += 1
             t.update(frame, self._shift, self._pool)
-        if any(t.lost for t in self._tracks):
+        lost = any(t.lost for t in self._tracks)
+        if lost:
             self._since_redetect += 1
-            if self._pending is not None and self._pending[0].done():
-                fut, shot = self._pending
-                self._pending = None
-                self._reassociate(shot, fut.result())
-            elif self._since_redetect >= self.redetect_every and self._pending is None:
-                self._since_redetect = 0
-                if self._pool is None:
-                    self._reassociate(frame)
-                else:
-                    shot = frame.copy()
-                    self._pending = (self._pool.submit(detect_regions, shot, self.config), shot)
+        if self._pending is not None and self._pending[0].done():
+            fut, shot, k, shift = self._pending
+            self._pending = None
+            self._found(shot, fut.result(), k, shift)
+        elif lost and self._since_redetect >= self.redetect_every and self._pending is None:
+            self._since_redetect = 0
+            self._detect(frame)
+        if self._asked and self._pending is None:
+            self._asked = False
+            self._detect(frame)
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
         return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions,
                           (float(self._shift[0]), float(self._shift[1])), m is not None and m.partial)
+
+    def detect_now(self) -> None:
+        """Ask for a full detection on the next frame (in the worker with ``background``); its
+        regions are then :attr:`last_detection`, and lost regions are re-associated with them."""
+        self._asked = True
+
+    @property
+    def detecting(self) -> bool:
+        """Whether a full detection is running in the worker now."""
+        return self._pending is not None
+
+    def _detect(self, frame: np.ndarray) -> None:
+        shift = (float(self._shift[0]), float(self._shift[1]))
+        if self._pool is None:
+            self._found(frame, detect_regions(frame, self.config), self._frame, shift)
+        else:
+            shot = frame.copy()
+            self._pending = (self._pool.submit(detect_regions, shot, self.config), shot, self._frame, shift)
+
+    def _found(self, frame: np.ndarray, found, frame_index: int, shift) -> None:
+        self.last_detection = Redetection(frame_index, tuple(found), shift)
+        self._reassociate(frame, found)
 
     def mark_lost(self, region_id: int) -> None:
         """Flag a region's tracker as failed (an operator's call, or fault injection): it is

@@ -25,7 +25,7 @@ from .features import FEATURE_NAMES, WORK_SCALE, pixel_features
 from .learned import CLASSES, PixelModel
 
 __all__ = ["sample_pixels", "train_pixel_model", "annotated_frames", "train_detector", "train_candidate_stage",
-           "refit_second_stage"]
+           "candidate_material", "fit_candidate_stage", "refit_second_stage"]
 
 
 def _small(mask: np.ndarray, shape_hw) -> np.ndarray:
@@ -95,14 +95,11 @@ def train_pixel_model(X: np.ndarray, y: np.ndarray, weights: np.ndarray | None =
     return PixelModel(mean.astype(np.float32), scale.astype(np.float32), layers, meta)
 
 
-def train_candidate_stage(model: PixelModel, frames, seed: int = 0) -> PixelModel:
-    """Fit the second stage (a logistic model on whole candidates) on frames (image, residue mask,
-    instrument mask): a candidate at least half on residue is one, one under a tenth is not."""
-    try:
-        from sklearn.linear_model import LogisticRegression
-    except ImportError as exc:
-        raise NotAvailableError("training a detector needs the train extra: pip install 'lasersteer[train]'") from exc
-    from .residues import _components, candidate_features, pixel_stage
+def candidate_material(model: PixelModel, frames) -> tuple[np.ndarray, np.ndarray]:
+    """The second stage's training rows: the features (:func:`~.residues.candidate_features`) of the
+    first stage's candidates on frames (image, residue mask, instrument mask), and their labels (1: at
+    least half on residue, 0: under a tenth; the rest, and candidates under 20 px, are left out)."""
+    from .residues import CANDIDATE_FEATURES, _components, candidate_features, pixel_stage
 
     X, y = [], []
     for image, residue, _ in frames:
@@ -119,14 +116,39 @@ def train_candidate_stage(model: PixelModel, frames, seed: int = 0) -> PixelMode
             if on[i] >= 0.5 or on[i] < 0.1:
                 X.append(feats[i])
                 y.append(int(on[i] >= 0.5))
-    X, y = np.array(X), np.array(y)
+    return np.array(X, float).reshape(-1, len(CANDIDATE_FEATURES)), np.array(y, int)
+
+
+def fit_candidate_stage(X: np.ndarray, y: np.ndarray, seed: int = 0, squash: float = 0.0):
+    """The second stage (mean, scale, weights, bias[, squash]): a balanced logistic model on
+    standardised rows, each entering as ``squash`` * tanh(z / ``squash``) when ``squash`` > 0 (see
+    :func:`.learned.candidate_scores`); None when the rows hold one class only."""
+    try:
+        from sklearn.linear_model import LogisticRegression
+    except ImportError as exc:
+        raise NotAvailableError("training a detector needs the train extra: pip install 'lasersteer[train]'") from exc
     if len(np.unique(y)) < 2:
-        return model
+        return None
     m, sc = X.mean(axis=0), X.std(axis=0) + 1e-6
+    z = (X - m) / sc
+    if squash > 0:
+        z = squash * np.tanh(z / squash)
     clf = LogisticRegression(C=1.0, class_weight="balanced", max_iter=2000, random_state=seed)
-    clf.fit((X - m) / sc, y)
+    clf.fit(z, y)
+    cand = (m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0]))
+    return cand + (float(squash),) if squash > 0 else cand
+
+
+def train_candidate_stage(model: PixelModel, frames, seed: int = 0, squash: float = 0.0) -> PixelModel:
+    """Fit the second stage (a logistic model on whole candidates) on frames (image, residue mask,
+    instrument mask): a candidate at least half on residue is one, one under a tenth is not;
+    ``squash``: see :func:`fit_candidate_stage`."""
+    X, y = candidate_material(model, frames)
+    cand = fit_candidate_stage(X, y, seed, squash)
+    if cand is None:
+        return model
     info = dict(model.info, candidates=int(len(y)), candidates_positive=int(y.sum()))
-    return replace(model, candidate=(m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0])), info=info)
+    return replace(model, candidate=cand, info=info)
 
 
 def annotated_frames(images: str | Path, masks: str | Path, lesion_classes: Sequence[int] = (4,),
@@ -176,7 +198,8 @@ def work_area_record(shapes) -> list[float]:
 
 def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = (), synthetic: int = 200,
                    seed: int = 0, real_weight: float = 3.0, per_class: int = 1500, progress=None,
-                   hidden=(32, 16), native: int = 0, ranges=None, stage2_extra: int = 0) -> PixelModel:
+                   hidden=(32, 16), native: int = 0, ranges=None, stage2_extra: int | None = None,
+                   stage2_squash: float = 2.0) -> PixelModel:
     """A detector trained on annotated frames and ``synthetic`` domain-randomised views (seeded).
 
     ``real`` yields (name, image, residue mask, instrument mask); each real pixel counts
@@ -184,7 +207,8 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
     ``native``: views of the simulator's own renderer in its own colours, added to the randomised
     ones (seeds from 500 000 on, never those the benchmarks score on). ``ranges``: the randomised
     views' :class:`~lasersteer.sim.randomize.ViewRanges` (default ``TRAIN_RANGES``).
-    ``stage2_extra``: see :func:`refit_second_stage` (default 0: not shipped, see there).
+    ``stage2_extra``, ``stage2_squash``: the second stage's extra views and squash, see
+    :func:`refit_second_stage` (default: as the shipped model, a fifth of ``synthetic`` and 2).
     """
     from ..sim.randomize import native_view, random_view
 
@@ -223,11 +247,12 @@ def train_detector(real: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray]
             "real_weight": real_weight, "sampling_s": round(time.perf_counter() - t0, 1)}
     model = train_pixel_model(X, y, w, hidden=hidden, seed=seed, info=info)
     return refit_second_stage(model, real_frames, synthetic=synthetic, native=native, seed=seed, ranges=ranges,
-                              extra_views=stage2_extra)
+                              extra_views=stage2_extra, squash=stage2_squash)
 
 
 def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, native: int = 0, seed: int = 0,
-                       ranges=None, extra_views: int = 0) -> PixelModel:
+                       ranges=None, extra_views: int | None = None, squash: float = 2.0,
+                       material_out: list | None = None) -> PixelModel:
     """``model`` with its second stage fitted again, on the material :func:`train_detector` gives it.
 
     ``real_frames``: (image, residue mask, instrument mask) of the annotated frames (or
@@ -237,9 +262,13 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
     second stage's material is measured on one pixel stage, not mixed with a retraining's spread.
 
     ``extra_views``: that many views softened after clipping and as many with 5-12 px residues
-    added to the material. Measured (RESULTS.md, vision, 2026-12-18) with 60: soft-glint false
-    regions 38 -> 5, but the logistic model then leans on "texture inside" so hard that a large,
-    strongly textured residue on the bench (seed 109) fell from 0.999 to 0.43; so 0 by default.
+    added to the material (default: a fifth of ``synthetic``); ``squash``: see
+    :func:`fit_candidate_stage`; ``material_out``: a list that receives the second stage's frames
+    (image, residue mask, instrument mask). Measured
+    (RESULTS.md, vision, 2026-12-18): 60 views cut the soft-glint false regions from 26 to 4 on
+    the development views, but a linear stage then leaned so hard on "texture inside" that a
+    large mottled residue on the closed-loop bench fell from 0.999 to 0.43; with the variation
+    split along and across the depth and the squash of 2 (shipped), 2 false regions and 0.986.
     """
     from ..sim.randomize import native_view, random_view
 
@@ -251,7 +280,7 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
     # keeps its material): frames softened after clipping, whose glints are soft white blobs without
     # a saturated core, and residues of 5-12 px radius, which such a glint resembles in size. Taught
     # the first without the second it drops small residues with the glints.
-    n_extra = max(0, int(extra_views))
+    n_extra = max(0, int(synthetic // 5 if extra_views is None else extra_views))
     soft = replace(ranges, soft=1.0, soft_sigma_px=(1.0, 3.0))
     small = replace(ranges, radius_px=(5.0, 12.0))
     views = [lambda k=k: random_view(np.random.default_rng(seed * 100_003 + k), ranges)
@@ -264,7 +293,8 @@ def refit_second_stage(model: PixelModel, real_frames, synthetic: int = 200, nat
     for make in views:
         v = make()
         stage2.append((v.image, v.labels > 0, v.tools))
-    model = train_candidate_stage(model, stage2, seed)
-    if n_extra:
-        model = replace(model, info=dict(model.info, stage2_soft_views=n_extra, stage2_small_views=n_extra))
-    return model
+    if material_out is not None:
+        material_out.extend(stage2)
+    model = train_candidate_stage(model, stage2, seed, squash)
+    return replace(model, info=dict(model.info, stage2_soft_views=n_extra, stage2_small_views=n_extra,
+                                    stage2_squash=float(squash)))

@@ -155,10 +155,12 @@ class SimNode:
         if self._waiting is not None:
             if not self.lockstep:
                 self._answer(None)
-            elif time.monotonic() - self._sent_wall > max(0.1, 5 * self.period):
+            elif time.monotonic() - self._sent_wall > max(0.25, 5 * self.period):
                 self._retries += 1
-                if self._retries <= 3 and self._last_msg is not None:
-                    # A best-effort image can be lost on the way: send it again before giving up on it.
+                if self._retries <= 20 and self._last_msg is not None:
+                    # A best-effort image can be lost on the way: send it again before giving up on it
+                    # (after about 5 s: lockstep waits for a slow answer, a loaded machine's first
+                    # steps among them; the steering answers a frame it got twice with the same answer).
                     self._sent_wall = time.monotonic()
                     self.pub_image.publish(self._last_msg)
                 else:

@@ -153,6 +153,7 @@ class SteeringNode:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lasersteer-plan")
         self._planning = None
         self._plan_stamp = -np.inf  # the stamp of the frame the plan is made from
+        self._answered = None  # (stamp, velocity, laser, power, state) of the last frame stepped on
         self._t0: float | None = None
         self._last_image = None
         self._interlock = False
@@ -245,6 +246,13 @@ class SteeringNode:
             self._publish_command(np.zeros(self.steer.n), "aim")
             self._publish_state({"phase": "waiting for start", "stamp": stamp})
             return
+        if self._answered is not None and stamp <= self._answered[0]:
+            # A frame answered already, delivered again (a publisher's retry, a duplicate): the same
+            # answer again. Stepping on it would run the controller a period its drive never ran.
+            _, velocity, laser, power, state = self._answered
+            self._publish_command(velocity, laser, power)
+            self._publish_state(state)
+            return
         received = None
         if self.p["drive_clock"] == "real":
             received = time.monotonic() * float(self.p["time_scale"]) - self._t0
@@ -268,13 +276,16 @@ class SteeringNode:
             self._publish_point(self.pub_desired, cmd.desired_px, msg.header.stamp)
         latency = 1000.0 * (time.perf_counter() - t_in)
         self.latencies_ms.append(latency)
-        self._publish_state({"phase": cmd.phase, "stamp": stamp, "progress": self.steer.progress,
-                             "faults": list(cmd.faults), "done": cmd.done, "region": cmd.region,
-                             "desired": cmd.desired_px, "measured": cmd.measured_px,
-                             "velocity": [float(v) for v in cmd.velocity], "laser": laser,
-                             "laser_power": power,
-                             "latency_ms": round(latency, 3), "detecting": bool(busy),
-                             "report": self.steer.report() if cmd.done else None})
+        state = {"phase": cmd.phase, "stamp": stamp, "progress": self.steer.progress,
+                 "faults": list(cmd.faults), "done": cmd.done, "region": cmd.region,
+                 "desired": cmd.desired_px, "measured": cmd.measured_px,
+                 "velocity": [float(v) for v in cmd.velocity], "laser": laser,
+                 "laser_power": power,
+                 "latency_ms": round(latency, 3), "detecting": bool(busy),
+                 "report": self.steer.report() if cmd.done else None}
+        self._publish_state(state)
+        self._answered = (stamp, cmd.velocity if not cmd.done else np.zeros(self.steer.n), laser, power,
+                          {**state, "latency_ms": None})
 
     def _watchdog(self) -> None:
         if not self.started or self._last_image is None or self._safe_sent:

@@ -587,15 +587,13 @@ class LaserSteering:
         if det is None or det is self._rechecked:
             return
         self._rechecked = det
-        import cv2
+        from shapely.geometry import Point
 
         margin = float(self._plan0.spot_diameter_px)
         for r in det.regions:
             c = np.asarray(r.centroid, float)
             at_plan = c - np.asarray(det.shift_px)  # in the first frame, where the plan was made
-            covered = any(cv2.pointPolygonTest(np.asarray(q.contour, np.float32).reshape(-1, 1, 2),
-                                               (float(at_plan[0]), float(at_plan[1])), True) >= -margin
-                          for q in self._plan0.regions)
+            covered = any(q.polygon.distance(Point(*at_plan)) <= margin for q in self._plan0.regions)
             known = any(np.hypot(*(at_plan - u["at_first_frame_px"])) < margin for u in self.unplanned)
             if covered or known:
                 continue

@@ -381,8 +381,11 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
 
 def _depth_split(value: np.ndarray, depth_px: np.ndarray) -> tuple[float, float]:
     """A candidate's brightness variation (its coefficient of variation) split into the part that
-    follows the distance to its edge and the rest: a glint blurred after clipping is a smooth
-    bump (all of it along the depth), a mottled residue varies across it."""
+    follows the distance to its edge (rings one pixel deep) and the rest: a smooth bump varies
+    along the depth, a mottled surface across it. Measured on the second stage's material: a
+    residue's variation is mostly its blurred rim (along), a cluster of soft glints' is across,
+    and a large mottled residue's, which "texture inside" alone took for glints, across only
+    (RESULTS.md, vision, 2026-12-18)."""
     mean = float(value.mean()) + 1e-3
     total = float(((value - value.mean()) ** 2).sum())
     if total <= 1e-12 * value.size:  # flat: no variation to split

@@ -50,13 +50,8 @@ def main() -> None:
     from lasersteer.sim import simulate
 
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_ros."))
-    params = None
-    if a.recheck > 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "steer.toml").write_text(f"[control]\nrecheck_every_s = {a.recheck}\n")
-        params = {"config": str(out / "steer.toml")}
     ros = run_demo(out, seed=a.seed, regions=a.regions, time_scale=a.time_scale, free_running=a.free_running,
-                   steer_params=params)
+                   recheck_every_s=a.recheck)
     local = simulate(_ros_sim_config(a.seed, a.regions, "panda")).metrics
     mode = "free-running camera" if a.free_running else "lockstep (each frame waits for its answer)"
     print(f"ROS 2 against in-process, seed {a.seed}, {a.regions} regions, time scale {a.time_scale:g}, {mode} -- "

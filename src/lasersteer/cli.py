@@ -610,6 +610,8 @@ def ros_demo(
     seed: int = typer.Option(0, "--seed", help="Scene seed."),
     regions: int = typer.Option(3, "--regions", help="Number of residues."),
     time_scale: float = typer.Option(8.0, "--time-scale", help="How much faster than real time the simulator runs."),
+    free_running: bool = typer.Option(False, "--free-running", help="The simulator publishes at its rate whether or not a frame was answered, as a camera does (default: lockstep, which repeats 'simulate')."),
+    recheck: float = typer.Option(0.0, "--recheck", help="The steering looks for residues again every this many seconds, in its worker thread (0: never)."),
 ) -> None:
     """The steering node and the simulator node as two processes: one procedure, metrics.json and run.mcap."""
     from .io import check_writable
@@ -619,7 +621,8 @@ def ros_demo(
     from .ros.demo import run_demo
 
     check_writable(out)
-    m = run_demo(out, seed=seed, regions=regions, time_scale=time_scale)
+    m = run_demo(out, seed=seed, regions=regions, time_scale=time_scale, free_running=free_running,
+                 recheck_every_s=recheck)
     _console().print(_metrics_table([m], f"ROS 2 demo, seed {seed} (two processes)"))
     print(f"  image to command: {m['image_to_command_ms_median']:.2f} ms median, "
           f"{m['image_to_command_ms_p99']:.2f} ms p99; wrote {out / 'metrics.json'} and {out / 'run.mcap'}")

@@ -28,19 +28,23 @@ def panda_steer_params(free_running: bool = False, time_scale: float = 1.0) -> d
 
 
 def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0, timeout_s: float = 900.0,
-             extra_env: dict | None = None, free_running: bool = False, steer_params: dict | None = None) -> dict:
+             extra_env: dict | None = None, free_running: bool = False, recheck_every_s: float = 0.0) -> dict:
     """Run both nodes; return the metrics (raises ProcedureIncomplete when the run did not complete).
 
     ``free_running``: the simulator publishes at its rate whether or not a frame was answered, as a
     real camera does (default: lockstep, each frame waits for its answer: reproducible).
-    ``steer_params``: steering node parameters over :func:`panda_steer_params` (``config``: a
-    settings TOML, for one)."""
+    ``recheck_every_s`` > 0: the steering looks for residues again this often
+    (``control.recheck_every_s``, written to ``steer.toml`` in ``out`` as its config)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, **(extra_env or {}))
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     params = out / "steer_params.json"
-    params.write_text(json.dumps({**panda_steer_params(free_running, time_scale), **(steer_params or {})}))
+    steer_params = panda_steer_params(free_running, time_scale)
+    if recheck_every_s > 0:
+        (out / "steer.toml").write_text(f"[control]\nrecheck_every_s = {float(recheck_every_s)}\n")
+        steer_params["config"] = str(out / "steer.toml")
+    params.write_text(json.dumps(steer_params))
     cmd = [sys.executable, "-m", "lasersteer"]
     steer = subprocess.Popen(cmd + ["-q", "ros", "steer", "--params", str(params)], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -282,6 +282,7 @@ class LaserSteering:
         #: Residues a recheck found that no planned region covers (``ControlConfig.recheck_every_s``).
         self.unplanned: list[dict] = []
         self._rechecked = None
+        self._recheck_every = int(round(config.recheck_every_s / self.dt)) if config.recheck_every_s > 0 else 0
         self._drift_checked = np.zeros(2)
         self._jac_source = jacobian
         self.estimating = jacobian is None
@@ -580,8 +581,7 @@ class LaserSteering:
 
     def _recheck(self) -> None:
         """Schedule the periodic look for residues, and report those no planned region covers."""
-        every = int(round(self.config.recheck_every_s / self.dt)) if self.config.recheck_every_s > 0 else 0
-        if every and self._frames % every == 0:
+        if self._recheck_every and self._frames % self._recheck_every == 0:
             self.perception.detect_now()
         det = self.perception.last_detection
         if det is None or det is self._rechecked:

@@ -46,11 +46,14 @@ def candidate_scores(candidate, feats: np.ndarray) -> np.ndarray | None:
     m, sc, w, b = candidate[:4]
     # A second stage fitted before later features were added reads the ones it knows (new ones
     # are appended to the end).
-    z = (np.asarray(feats, float)[:, :len(w)] - m) / sc
-    squash = float(candidate[4]) if len(candidate) > 4 else 0.0
-    if squash > 0:
-        z = squash * np.tanh(z / squash)
+    z = squashed((np.asarray(feats, float)[:, :len(w)] - m) / sc, float(candidate[4]) if len(candidate) > 4 else 0.0)
     return 1.0 / (1.0 + np.exp(-(z @ w + b)))
+
+
+def squashed(z: np.ndarray, squash: float) -> np.ndarray:
+    """Standardised features as the second stage reads them: c * tanh(z / c) for ``squash`` c > 0
+    (each bounded by c), z itself for 0. The one definition training and inference share."""
+    return squash * np.tanh(z / squash) if squash > 0 else z
 
 
 @lru_cache(maxsize=1)

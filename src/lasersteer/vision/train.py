@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import InputError, NotAvailableError
 from .features import FEATURE_NAMES, WORK_SCALE, pixel_features
-from .learned import CLASSES, PixelModel
+from .learned import CLASSES, PixelModel, squashed
 
 __all__ = ["sample_pixels", "train_pixel_model", "annotated_frames", "train_detector", "train_candidate_stage",
            "candidate_material", "fit_candidate_stage", "refit_second_stage"]
@@ -130,9 +130,7 @@ def fit_candidate_stage(X: np.ndarray, y: np.ndarray, seed: int = 0, squash: flo
     if len(np.unique(y)) < 2:
         return None
     m, sc = X.mean(axis=0), X.std(axis=0) + 1e-6
-    z = (X - m) / sc
-    if squash > 0:
-        z = squash * np.tanh(z / squash)
+    z = squashed((X - m) / sc, squash)
     clf = LogisticRegression(C=1.0, class_weight="balanced", max_iter=2000, random_state=seed)
     clf.fit(z, y)
     cand = (m, sc, clf.coef_[0].astype(float), float(clf.intercept_[0]))

@@ -249,7 +249,12 @@ class SteeringNode:
         if self._answered is not None and stamp <= self._answered[0]:
             # A frame answered already, delivered again (a publisher's retry, a duplicate): the same
             # answer again. Stepping on it would run the controller a period its drive never ran.
+            # The surgical laser is not fired again on it: the gate passed it for the period it
+            # answered, not for whenever the copy arrives.
             _, velocity, laser, power, state = self._answered
+            if laser == "surgical":
+                laser, power = "aim", 0.0
+                state = {**state, "laser": "aim", "laser_power": 0.0}
             self._publish_command(velocity, laser, power)
             self._publish_state(state)
             return

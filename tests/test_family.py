@@ -152,11 +152,14 @@ def test_a_procedure_whose_controller_misses_periods_still_completes():
     assert sum(1 for row in r.trajectory if row.get("missed")) > 10
     wrong = run("zero").metrics
     # (Its mispredictions used to show as spot-lost faults too; a spot unseen in a glint is no
-    # longer one, and the error is what is left: 44 µm against 27 on this member.)
-    assert wrong["fault_events"] >= 3 or wrong["mean_error_um"] > 1.4 * m["mean_error_um"]
+    # longer one, and the error is what is left: 44 µm against 27 on this member with Broyden's
+    # update; with the Kalman update 46 against 34, and the run does not complete. Scenes 4 and 5:
+    # 60 against 30 and 73 against 32.)
+    assert (not wrong["completed"] or wrong["fault_events"] >= 3
+            or wrong["mean_error_um"] > 1.4 * m["mean_error_um"])
 
 
-def test_an_unknown_missed_period_behaviour_is_named():
+def test_an_unknown_missed_period_behaviour_or_jacobian_update_is_named():
     from lasersteer.control.steering import ControlConfig, LaserSteering
     from lasersteer.errors import LaserSteerError
     from lasersteer.planning.plan import plan_from_regions
@@ -167,6 +170,8 @@ def test_an_unknown_missed_period_behaviour_is_named():
     plan = plan_from_regions(regions_from_labels(lab), (300.0, 200.0), (768, 576))
     with pytest.raises(LaserSteerError, match="missed_period_drive"):
         LaserSteering(plan, config=ControlConfig(missed_period_drive="coast"))
+    with pytest.raises(LaserSteerError, match="jacobian_update must be 'kalman' or 'broyden'"):
+        LaserSteering(plan, config=ControlConfig(jacobian_update="rls"))
 
 
 def test_a_spot_the_identification_lost_in_a_glint_is_stepped_out_of_it():
@@ -223,3 +228,49 @@ def test_a_procedure_that_skips_every_region_is_not_completed():
     assert not m["completed"]
     assert "every region was skipped" in (m["stop_reason"] or "")
     assert m["surgical_frames_outside_allowed"] == 0
+
+
+def _learn_jacobian(kalman: bool, spatial: bool, units: float = 1.0, learn: bool = True, steps: int = 3000):
+    """A drive whose Jacobian varies across the view (a bending tool's, a lens's), driven round a
+    scan by the estimate itself: the estimate's median relative error over the second half."""
+    from lasersteer.control.jacobian import Broyden
+
+    rng = np.random.default_rng(0)
+    J0 = np.array([[600.0, 40.0], [-30.0, -650.0]]) / units
+    Jx, Jy = 0.25 * J0, -0.15 * np.array([[0.0, 1.0], [1.0, 0.0]]) * J0.max()
+
+    def J(s):
+        off = (s - [384.0, 288.0]) / 300.0
+        return J0 + off[0] * Jx + off[1] * Jy
+
+    s = np.array([384.0, 288.0])
+    est = Broyden(J(s) * 1.05, origin_px=s.copy(), spatial=spatial, kalman=kalman, secant_noise_px=1.0)
+    errs = []
+    for k in range(steps):
+        target = np.array([384 + 200 * np.cos(k / 80), 288 + 150 * np.sin(k / 53)])
+        dq = np.linalg.solve(est.at(s), np.clip(target - s, -2, 2))
+        ds = J(s + 0.5 * np.clip(target - s, -2, 2)) @ dq + rng.normal(0, 0.1, 2)
+        est.observe(dq, ds, learn=learn, at_px=s + 0.5 * ds)
+        s = s + ds
+        if k > steps // 2:
+            errs.append(np.linalg.norm(est.at(s) - J(s)) / np.linalg.norm(J(s)))
+    return float(np.median(errs)), est
+
+
+@pytest.mark.parametrize("kalman", [True, False])
+def test_the_online_estimate_learns_a_jacobian_that_varies_across_the_view(kalman):
+    # Unlearnt, the estimate is 5 % off at the start and up to ~20 % off across the scan.
+    frozen, _ = _learn_jacobian(kalman, spatial=True, learn=False)
+    assert frozen > 0.08
+    learnt, _ = _learn_jacobian(kalman, spatial=True)
+    assert learnt < 0.05
+    # One matrix for the whole view cannot follow it as closely.
+    assert learnt < _learn_jacobian(kalman, spatial=False)[0]
+
+
+def test_the_online_estimate_does_not_depend_on_the_actuators_units():
+    # The same drive with its actuators in units a thousand times smaller: the same estimate, up to the units.
+    a, est_a = _learn_jacobian(True, spatial=True, steps=600)
+    b, est_b = _learn_jacobian(True, spatial=True, units=1000.0, steps=600)
+    assert a == pytest.approx(b, rel=1e-6)
+    np.testing.assert_allclose(est_b.at([300.0, 200.0]) * 1000.0, est_a.at([300.0, 200.0]), rtol=1e-6)

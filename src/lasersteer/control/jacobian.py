@@ -1,4 +1,4 @@
-"""Estimating the image Jacobian without a model: start-up identification, then Broyden updates.
+"""Estimating the image Jacobian without a model: start-up identification, then online secant updates.
 
 Nothing here knows an actuator's units. The identification is told only each
 actuator's declared velocity limit (units/s) and the frame period; it derives
@@ -17,7 +17,8 @@ actuator in turn it commands one-frame pulses and watches the spot:
   D frames (camera plus drive) and a first-order lag tau, which the latency
   predictor then uses.
 
-:class:`Broyden` then refines J online from the frames with enough motion, and
+:class:`Broyden` then refines J online from the frames with enough motion (a Kalman filter on
+its entries by default, Broyden's fixed-share update as the alternative), and
 keeps a running estimate of its own prediction error (the innovation's scale),
 which the fault monitor uses as its yardstick.
 """
@@ -479,6 +480,15 @@ class Broyden:
     actuators that do the work learn, an expensive arm joint's column hardly moves.
     ``innovation_px`` is a robust running scale (px per frame) of measured-minus-predicted motion,
     the estimate's own uncertainty.
+
+    ``kalman``: each secant is instead a Kalman measurement of the extended matrix (one covariance
+    for both rows, which share the regressor). The prior (``prior_rel``, ``spatial_rel``) and the
+    drift per 100 px of the spot's travel (``drift_rel``) are shares of each column's identified
+    norm, so no actuator unit enters; ``secant_noise_px`` is one secant's measurement error. Where
+    Broyden moves a fixed share of each error along the motion, the filter weighs it by what it
+    already knows: a column measured often moves little, a direction seldom excited learns fast,
+    and the spatial terms converge instead of chasing each secant (on the Panda + tool's tune
+    seeds, mean path error 18.4 -> 16.3 µm; RESULTS.md, closed loop).
     """
 
     J: np.ndarray
@@ -489,7 +499,14 @@ class Broyden:
     origin_px: np.ndarray | None = None
     scale_px: float = 100.0
     spatial: bool = True
+    kalman: bool = False
+    prior_rel: float = 0.1
+    spatial_rel: float = 0.2
+    drift_rel: float = 0.1
+    secant_noise_px: float = 1.0
     _theta: np.ndarray | None = field(default=None, init=False)
+    _P: np.ndarray | None = field(default=None, init=False)
+    _scale2: np.ndarray | None = field(default=None, init=False)
     _phi: np.ndarray | None = field(default=None, init=False)
     _ds: np.ndarray = field(default_factory=lambda: np.zeros(2), init=False)
     _frames: int = field(default=0, init=False)
@@ -497,6 +514,10 @@ class Broyden:
     def __post_init__(self):
         n = self.J.shape[1]
         self._theta = np.hstack([self.J, np.zeros((2, n)), np.zeros((2, n))])
+        norms = np.linalg.norm(self.J, axis=0)
+        # A column identified as not moving the spot still gets a floor: a hundredth of the
+        # largest, so that it can learn if it turns out to move it after all.
+        self._scale2 = np.maximum(norms, 1e-2 * max(float(norms.max()), 1e-12)) ** 2
         if self.origin_px is None:
             self.origin_px = np.zeros(2)
 
@@ -544,6 +565,34 @@ class Broyden:
         nq = float(phi_sum @ dw)
         if nq <= 0 or np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
             return innov
-        self._theta = self._theta + self.gain * np.outer(ds_sum - total, dw) / nq
+        if self.kalman:
+            self._kalman_update(phi_sum, ds_sum - total)
+        else:
+            self._theta = self._theta + self.gain * np.outer(ds_sum - total, dw) / nq
         self.J = self._theta[:, :n].copy()
         return innov
+
+    def _kalman_update(self, phi: np.ndarray, err_px: np.ndarray) -> None:
+        """One secant as a Kalman measurement of [J0 Jx Jy] (both rows share the regressor, so
+        one covariance serves both). The prior and the drift are relative to each column's own
+        norm at identification, so nothing carries an actuator's units: an actuator whose column
+        is uncertain learns fast, one that is known and barely used stays."""
+        if self._P is None:
+            self._P = np.diag(np.tile(self._scale2, 3) * np.repeat([self.prior_rel ** 2] + [self.spatial_rel ** 2] * 2,
+                                                                   len(self._scale2)))
+            if not self.spatial:
+                n = len(self._scale2)
+                self._P[n:, :] = 0
+                self._P[:, n:] = 0
+        travel = float(np.hypot(*(self._theta @ phi)))
+        n = len(self._scale2)
+        q = np.tile(self._scale2, 3) * (self.drift_rel ** 2) * travel / 100.0
+        if not self.spatial:
+            q[n:] = 0
+        P = self._P + np.diag(q)
+        Pphi = P @ phi
+        s = float(phi @ Pphi) + self.secant_noise_px ** 2
+        k = Pphi / s
+        self._theta = self._theta + np.outer(err_px, k)
+        self._P = P - np.outer(k, Pphi)
+        self._P = 0.5 * (self._P + self._P.T)

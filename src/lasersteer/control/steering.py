@@ -96,6 +96,16 @@ class ControlConfig:
         the spot to move ``broyden_min_px``, each correcting J by ``broyden_gain`` of its error.
     spatial_jacobian: the estimated Jacobian varies linearly across the view (a bending tool's and
         a lens's do), learnt online; False: one matrix.
+    jacobian_update: how each secant corrects the estimate: 'kalman' (a Kalman filter on the
+        Jacobian's entries, whose uncertainty and drift are relative to each actuator's identified
+        column, so it weighs a secant by what it already knows) or 'broyden' (a fixed share,
+        ``broyden_gain``, of the secant's error along the motion).
+    kalman_prior_rel, kalman_spatial_rel: the Kalman update's prior uncertainty of each
+        identified column (share of its norm) and of its variation across 100 px of view.
+    kalman_drift_rel: how much a column may change (share of its norm) per 100 px the spot
+        travels: the Jacobian of a bending tool or an arm moves as the robot does.
+    kalman_noise_px: the error of one secant's measured motion, px (the spot fit at both ends
+        plus the play and friction the model leaves).
     backlash, stiction: each actuator's play (full width) and friction (rate lost), when known
         from a calibration, in the actuators' own units; None: none known (with an estimated
         Jacobian the identification measures the play).
@@ -167,7 +177,12 @@ class ControlConfig:
     id_target_px: float = 4.0
     broyden_gain: float = 0.3
     broyden_min_px: float = 6.0
-    spatial_jacobian: bool = False
+    spatial_jacobian: bool = True
+    jacobian_update: str = "kalman"
+    kalman_prior_rel: float = 0.1
+    kalman_spatial_rel: float = 0.2
+    kalman_drift_rel: float = 0.1
+    kalman_noise_px: float = 1.0
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
     backlash_share: float = 1.0
@@ -247,6 +262,8 @@ class LaserSteering:
                  detector: DetectorConfig = DetectorConfig(), monitor: MonitorConfig = MonitorConfig(),
                  tracking: bool = True, max_rate=None, background_detection: bool = False):
         controller = controller or config.controller
+        if config.jacobian_update not in ("kalman", "broyden"):
+            raise PlanningError(f"jacobian_update must be 'kalman' or 'broyden', got {config.jacobian_update!r}")
         if config.missed_period_drive not in ("hold", "zero"):
             raise PlanningError(f"missed_period_drive must be 'hold' or 'zero', got {config.missed_period_drive!r}")
         if controller not in CONTROLLERS:
@@ -767,7 +784,10 @@ class LaserSteering:
         cfg = self.config
         self.identification = result
         self._broyden = Broyden(result.jacobian.copy(), cfg.broyden_gain, cfg.broyden_min_px,
-                                weights=self.weights, origin_px=self._here, spatial=cfg.spatial_jacobian)
+                                weights=self.weights, origin_px=self._here, spatial=cfg.spatial_jacobian,
+                                kalman=cfg.jacobian_update == "kalman", prior_rel=cfg.kalman_prior_rel,
+                                spatial_rel=cfg.kalman_spatial_rel, drift_rel=cfg.kalman_drift_rel,
+                                secant_noise_px=cfg.kalman_noise_px)
         if cfg.stiction is None and cfg.adapt_friction:
             self._friction = FrictionEstimator(self.n)
         delay = result.delay_frames if cfg.latency_frames is None else 1 + int(cfg.latency_frames)

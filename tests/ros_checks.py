@@ -2,7 +2,8 @@
 
     unshare -rn sh -c 'ip link set lo up; python tests/ros_checks.py CASE OUT.json'
 
-Cases: ``safety`` (zero velocity and the laser off after an image loss and after an abort),
+Cases: ``safety`` (zero velocity and the laser off after an image loss and after an abort; a
+frame delivered twice never fires the surgical laser twice),
 ``demo`` (a whole procedure through two processes, compared with the in-process simulation).
 Each writes its measurements as JSON.
 """
@@ -27,7 +28,7 @@ def _spin_until(executor, cond, timeout_s: float) -> bool:
 
 
 def safety() -> dict:
-    """A steering node with a plan; a camera that stops; then an abort."""
+    """A steering node with a plan; a frame it fired on, delivered again; a camera that stops; then an abort."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -45,15 +46,26 @@ def safety() -> dict:
     scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40)
     first = scene.render((384.0, 288.0), laser="aim")
     plan_scan(first.image, labels=scene.labels, start=(384.0, 288.0)).save(tmp)
+    # The plant below shows each command's motion in the next frame: no camera latency.
+    settings = tmp.with_suffix(".toml")
+    settings.write_text("[control]\nlatency_frames = 0\n")
     rclpy.init()
-    steer = SteeringNode({"plan": str(tmp), "n_actuators": 2, "jacobian": [30.0, 0.0, 0.0, 30.0],
-                          "max_rate": [5.0], "image_timeout_s": 0.2, "image_qos": "reliable"})
+    steer = SteeringNode({"plan": str(tmp), "config": str(settings), "n_actuators": 2, "jacobian": [30.0, 0.0, 0.0, 30.0],
+                          "max_rate": [5.0], "image_timeout_s": 0.2, "image_qos": "reliable",
+                          # The plant below runs each command for one period, whenever the frame comes.
+                          "drive_clock": "lockstep"})
     test = Node("test")
     got: list[tuple[float, list, str]] = []
     laser = {"state": None}
     test.create_subscription(Float64MultiArray, "/lasersteer/joint_velocity",
                              lambda m: got.append((time.monotonic(), list(m.data))), 10)
-    test.create_subscription(String, "/lasersteer/laser", lambda m: laser.update(state=m.data, t=time.monotonic()), 10)
+    lasers: list[str] = []
+
+    def on_laser(m) -> None:
+        laser.update(state=m.data, t=time.monotonic())
+        lasers.append(m.data)
+
+    test.create_subscription(String, "/lasersteer/laser", on_laser, 10)
     pub = test.create_publisher(Image, "/camera/image_raw", QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
     abort = test.create_client(Trigger, "/lasersteer/abort")
     ex = SingleThreadedExecutor()
@@ -61,22 +73,37 @@ def safety() -> dict:
     ex.add_node(test)
     _spin_until(ex, lambda: pub.get_subscription_count() > 0, 5.0)
 
-    def send(k: int, xy) -> None:
+    def send(k: int, xy):
         img = scene.render(xy, laser="aim").image
         m = Image()
         m.header.stamp.sec, m.header.stamp.nanosec = 1000 + k // 25, int((k % 25) * 0.04 * 1e9)
         m.height, m.width, m.encoding, m.step = img.shape[0], img.shape[1], "bgr8", 3 * img.shape[1]
         m.data = img.tobytes()
         pub.publish(m)
+        return m
 
     q = np.zeros(2)
-    for k in range(40):  # steer a while: the spot moves as commanded
-        n0 = len(got)
-        send(k, np.array([384.0, 288.0]) + 30.0 * q)
-        _spin_until(ex, lambda: len(got) > n0, 1.0)
+    fired = None
+    for k in range(250):  # steer a while (the spot moves as commanded), until the surgical laser fires
+        n0, l0 = len(got), len(lasers)
+        msg = send(k, np.array([384.0, 288.0]) + 30.0 * q)
+        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 1.0)
         if got:
             q = q + np.asarray(got[-1][1]) * 0.04
+        if k >= 40 and lasers and lasers[-1] == "surgical":
+            fired = msg
+            break
     moving = any(np.any(np.asarray(v) != 0) for _, v in got)
+    out["fired"] = fired is not None
+    if fired is not None:
+        # The same frame delivered again (a publisher's retry): the same motion, never a second shot.
+        n0, l0 = len(got), len(lasers)
+        answered = list(got[-1][1])
+        pub.publish(fired)
+        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 1.0)
+        out["repeat_laser"] = lasers[-1] if len(lasers) > l0 else None
+        out["repeat_velocity_same"] = bool(len(got) > n0 and np.allclose(got[-1][1], answered))
+    k0 = k + 1
     t_last = time.monotonic()
     n0 = len(got)
     _spin_until(ex, lambda: any(t > t_last and not np.any(v) for t, v in got[n0:]) and laser["state"] == "off", 2.0)
@@ -85,7 +112,7 @@ def safety() -> dict:
     out["zero_after_image_loss_s"] = zero_after
     out["laser_after_image_loss"] = laser["state"]
     # Frames again, then an abort.
-    for k in range(40, 50):
+    for k in range(k0, k0 + 10):
         n1 = len(got)
         send(k, np.array([384.0, 288.0]) + 30.0 * q)
         _spin_until(ex, lambda: len(got) > n1, 1.0)
@@ -98,7 +125,7 @@ def safety() -> dict:
     out["laser_after_abort"] = laser["state"]
     # A frame after the abort is answered safely too.
     n3 = len(got)
-    send(60, np.array([384.0, 288.0]) + 30.0 * q)
+    send(k0 + 20, np.array([384.0, 288.0]) + 30.0 * q)
     _spin_until(ex, lambda: len(got) > n3, 1.0)
     out["after_abort_velocity_zero"] = bool(len(got) > n3 and not np.any(got[-1][1]))
     steer.shutdown()

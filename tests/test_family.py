@@ -274,3 +274,44 @@ def test_the_online_estimate_does_not_depend_on_the_actuators_units():
     b, est_b = _learn_jacobian(True, spatial=True, units=1000.0, steps=600)
     assert a == pytest.approx(b, rel=1e-6)
     np.testing.assert_allclose(est_b.at([300.0, 200.0]) * 1000.0, est_a.at([300.0, 200.0]), rtol=1e-6)
+
+
+def _given_jacobian_run(camera_latency_frames: int, told=None, frames: int = 600):
+    """A 2-actuator drive steered with its (exact) Jacobian given, its camera showing the spot
+    ``camera_latency_frames`` late; the steering told that latency (``told``) or not (None)."""
+    from lasersteer.control.steering import ControlConfig, LaserSteering
+    from lasersteer.pipeline import plan_scan
+    from lasersteer.sim.endoscope import make_scene
+
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40)
+    plan = plan_scan(scene.render((384.0, 288.0), laser="aim").image, labels=scene.labels, start=(384.0, 288.0))
+    steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=np.array([[30.0, 0.0], [0.0, 30.0]]),
+                          max_rate=[5.0], config=ControlConfig(latency_frames=told))
+    q = np.zeros(2)
+    history = [q.copy()] * 5
+    for k in range(frames):
+        shown = history[-1 - camera_latency_frames]
+        cmd = steer.step(scene.render(np.array([384.0, 288.0]) + 30.0 * shown, laser="aim").image, stamp_s=k * 0.04)
+        q = q + cmd.velocity * 0.04
+        history.append(q.copy())
+        if cmd.done:
+            break
+    return steer, k
+
+
+@pytest.mark.parametrize("latency", [0, 2])
+def test_a_given_jacobian_with_an_untold_camera_latency_measures_the_loops_delay(latency):
+    # Assuming one frame where there is none, the loop swung the spot 7 px every frame and never
+    # reached the path; two where there are three, it reached 12 % of it in 24 s. The image tells.
+    steer, frames = _given_jacobian_run(latency)
+    assert steer.done and steer.progress == 1.0, steer.report()["events"]
+    assert steer.model.delay == latency + 1
+    told, told_frames = _given_jacobian_run(latency, told=latency)
+    assert frames < 1.7 * told_frames  # the time to find out, and no more
+    assert any(e["event"] == "delay" for e in steer.report()["events"])
+
+
+def test_a_given_jacobian_whose_latency_is_as_assumed_keeps_its_delay():
+    steer, frames = _given_jacobian_run(1)
+    assert steer.done and not any(e["event"] == "delay" for e in steer.report()["events"])
+    assert steer.model.delay == 2

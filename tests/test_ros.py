@@ -41,9 +41,12 @@ def _in_namespace(case: str, tmp_path: Path, timeout_s: float) -> dict:
     return json.loads(out.read_text())
 
 
-def test_zero_velocity_and_laser_off_after_an_image_loss_and_an_abort(tmp_path):
+def test_zero_velocity_and_laser_off_after_an_image_loss_and_an_abort_and_no_second_shot_on_a_repeat(tmp_path):
     r = _in_namespace("safety", tmp_path, 120)
     assert r["moving_before_loss"]
+    # A frame the surgical laser fired on, delivered again: the same motion, the aiming beam only.
+    assert r["fired"]
+    assert r["repeat_laser"] == "aim" and r["repeat_velocity_same"]
     # The watchdog's timeout (0.2 s) plus one frame period at most.
     assert r["zero_after_image_loss_s"] is not None and r["zero_after_image_loss_s"] <= 0.2 + 0.04 + 0.06
     assert r["laser_after_image_loss"] == "off"

@@ -305,7 +305,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "backlash_share"): ("share", "of a calibrated play taken up"),
     ("control", "identified_backlash_share"): ("share", "of a measured play taken up"),
     ("control", "adapt_friction"): ("", "refine friction online (off: it drifted on redundant drives)"),
-    ("control", "latency_frames"): ("frames", "the camera's latency when known; unset: measured"),
+    ("control", "latency_frames"): ("frames", "the camera's latency when known; unset: measured (a given "
+                                               "Jacobian: checked against the image)"),
     ("control", "lag_s"): ("s", "the drive's lag when known; unset: measured"),
     ("control", "track_every_frames"): ("frames", "one region's CSRT update every this many frames"),
     ("control", "shift_every_frames"): ("frames", "the tissue's shift every this many frames"),

@@ -23,7 +23,7 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["DriveModel", "FrictionEstimator"]
+__all__ = ["DriveModel", "FrictionEstimator", "DelayWatch"]
 
 
 class DriveModel:
@@ -202,3 +202,80 @@ class FrictionEstimator:
         delta = np.linalg.solve(A.T @ A + self.ridge * scale * len(self._rows) * np.eye(self.n), A.T @ b)
         model.f = np.clip(model.f + self.gain * delta, 0.0, max_f)
         return True
+
+
+class DelayWatch:
+    """The loop's delay checked against the image, for a drive whose delay nobody measured.
+
+    With a given Jacobian and no ``latency_frames``, the model assumes one frame of camera
+    latency. A loop told one frame too many predicts motion the image already shows, and the
+    feedback fights its own echo: a limit cycle at half the frame rate that raises no fault (a
+    plant without latency: the spot swung 7 px every frame and never reached the path). The
+    watch keeps, per frame, the spot motion the model made (J times the modelled output motion,
+    px) and the motion measured, and every ``every_s`` asks which delay D of ``1..max_delay``
+    explains the last ``window_s`` best: measured motion of frame k against the modelled motion
+    of frame k - D. Only px enter, so nothing depends on the actuators' units.
+    """
+
+    def __init__(self, dt_s: float, max_delay: int = 6, window_s: float = 2.0, every_s: float = 0.5,
+                 min_motion_px: float = 10.0, margin: float = 0.5, cap_px: float = 5.0):
+        self.max_delay = int(max_delay)
+        self.window = max(8, int(round(window_s / dt_s)))
+        self.every = max(1, int(round(every_s / dt_s)))
+        self.min_motion_px = float(min_motion_px)
+        self.margin = float(margin)
+        self.cap_px = float(cap_px)
+        self._made: deque[np.ndarray] = deque(maxlen=self.window + self.max_delay + 2)
+        self._pushes = 0
+        self._seen: deque[tuple[int, np.ndarray]] = deque(maxlen=self.window)
+        self._since = 0
+
+    def pushed(self, motion_px: np.ndarray) -> None:
+        """The spot motion (px) the model made for the frame just commanded."""
+        self._made.append(np.asarray(motion_px, float).copy())
+        self._pushes += 1
+
+    def measured(self, moved_px: np.ndarray | None) -> None:
+        """The spot motion measured between the last two images (None: not measured, or a
+        period that is no evidence: a missed period, a spot partly hidden)."""
+        self._since += 1
+        if moved_px is not None:
+            self._seen.append((self._pushes, np.asarray(moved_px, float).copy()))
+
+    def costs(self) -> np.ndarray | None:
+        """Sum of squared misfit (px^2) of each delay 1..max_delay over the window, or None when
+        the window holds too little motion to tell them apart."""
+        first = self._pushes - len(self._made)  # push index of self._made[0]
+        rows = []
+        for p, m in self._seen:
+            pred = []
+            for d in range(1, self.max_delay + 1):
+                i = p - d - first
+                if i < 0 or i >= len(self._made):
+                    break
+                pred.append(self._made[i])
+            if len(pred) == self.max_delay:
+                rows.append((m, np.array(pred)))
+        if len(rows) < self.window // 2:
+            return None
+        made = sum(float(np.hypot(*pr[0])) for _, pr in rows)
+        if made < self.min_motion_px:
+            return None
+        # Each frame's misfit is capped: a knock's jump counts the same against every delay.
+        cap = self.cap_px ** 2
+        return np.array([sum(min(float(np.sum((m - pr[d]) ** 2)), cap) for m, pr in rows)
+                         for d in range(self.max_delay)])
+
+    def check(self, delay: int) -> int | None:
+        """A better delay than ``delay`` (frames) when the image clearly says so, else None."""
+        if self._since < self.every:
+            return None
+        self._since = 0
+        c = self.costs()
+        if c is None:
+            return None
+        best = int(np.argmin(c)) + 1
+        if best != delay and c[best - 1] < self.margin * c[min(delay, self.max_delay) - 1]:
+            self._seen.clear()  # what follows is judged with the new delay's commands
+            return best
+        return None

@@ -484,7 +484,8 @@ class Broyden:
     ``kalman``: each secant is instead a Kalman measurement of the extended matrix (one covariance
     for both rows, which share the regressor). The prior (``prior_rel``, ``spatial_rel``) and the
     drift per 100 px of the spot's travel (``drift_rel``) are shares of each column's identified
-    norm, so no actuator unit enters; ``secant_noise_px`` is one secant's measurement error. Where
+    norm, so no actuator unit enters (nor ``weights``: the prior spreads the correction);
+    ``secant_noise_px`` is one secant's measurement error. Where
     Broyden moves a fixed share of each error along the motion, the filter weighs it by what it
     already knows: a column measured often moves little, a direction seldom excited learns fast,
     and the spatial terms converge instead of chasing each secant (on the Panda + tool's tune

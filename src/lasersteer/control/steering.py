@@ -41,7 +41,7 @@ from .gate import GateConfig, LaserGate
 from .jacobian import Broyden, Identification, IdentificationResult
 from .monitor import FaultMonitor, MonitorConfig
 from .perception import Perception
-from .drive import DriveModel, FrictionEstimator
+from .drive import DelayWatch, DriveModel, FrictionEstimator
 from .reference import PathReference
 from .supervisor import Supervisor
 from .task import ServoTask
@@ -93,7 +93,8 @@ class ControlConfig:
         back, the target is beyond its reach (skipped, reported); if not, it is a stall.
     id_target_px: a pulse of the identification must move the spot this far.
     broyden_gain, broyden_min_px: the online Jacobian update: secants over the frames it takes
-        the spot to move ``broyden_min_px``, each correcting J by ``broyden_gain`` of its error.
+        the spot to move ``broyden_min_px`` (either update), each correcting J by ``broyden_gain``
+        of its error (``jacobian_update = 'broyden'`` only).
     spatial_jacobian: the estimated Jacobian varies linearly across the view (a bending tool's and
         a lens's do), learnt online; False: one matrix.
     jacobian_update: how each secant corrects the estimate: 'kalman' (a Kalman filter on the
@@ -115,8 +116,11 @@ class ControlConfig:
         cycle), so a measured one is trusted less than a calibrated one (tuned on family seeds 0-39).
     adapt_friction: with an estimated Jacobian and no calibrated friction, refine the friction the
         identification measured from the motion seen while steering.
-    latency_frames: the camera's latency in frames when known (a given Jacobian assumes 1 when
-        None); with an estimated Jacobian None means: measure the loop's delay.
+    latency_frames: the camera's latency in frames when known. None: measured. With an
+        estimated Jacobian the identification measures the loop's delay; with a given one the
+        steering starts from 1 frame and checks it against the image (:class:`.drive.DelayWatch`:
+        which delay explains the spot's motion over the last 2 s; event ``delay`` when it
+        changes), since one frame too many makes the loop swing the spot every frame.
     lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
     track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
     recheck_every_s: look for residues again every this many seconds (a full detection, in the
@@ -312,6 +316,10 @@ class LaserSteering:
         delay = 1 + (1 if config.latency_frames is None else int(config.latency_frames))
         self.model = DriveModel(n, self.dt, delay, config.lag_s or 0.0, self._per_actuator(config.backlash, "backlash"),
                                 self._per_actuator(config.stiction, "stiction"), config.backlash_share)
+        # A given Jacobian with no latency told: the delay the model assumes is checked against
+        # the image (the identification measures it when the Jacobian is estimated).
+        self._delay_watch = DelayWatch(self.dt) if (jacobian is not None and config.latency_frames is None
+                                                    and controller == "follow") else None
         self._profiled = False
         self._cap_J: np.ndarray | None = None
         self._t = 0.0
@@ -534,6 +542,15 @@ class LaserSteering:
         self._last_partial = partial
         mon.motion(None if partial else meas, inc if meas is not None and not irregular and not partial else None)
         self._check_predictions(None if partial else meas, irregular)
+        if self._delay_watch is not None:
+            # Jumps count: a wrong delay makes the spot jump every frame (a knock's is capped).
+            self._delay_watch.measured(moved if not (irregular or doubtful) else None)
+            better = self._delay_watch.check(self.model.delay)
+            if better is not None:
+                self.sup.event("delay", f"the image shows each command {better} frame(s) after it is sent, "
+                                        f"not {self.model.delay}: the latency predictor now uses {better}")
+                self.model.configure(delay_frames=better)
+                self._schedule_gains()
         if self._broyden is not None and moved is not None and shown is not None:
             learn = not mon.jumped and not mon.active() and not irregular and not doubtful
             self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
@@ -643,8 +660,15 @@ class LaserSteering:
         missed = int(round((float(clock) - last) / self.dt)) - 1
         # The drive ran on without a new command (at most a second's worth is modelled).
         for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
-            self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
+            self._push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
         return True
+
+    def _push(self, cmd: np.ndarray) -> None:
+        """Run a frame's command through the drive model (and tell the delay watch what it made)."""
+        moved = self.model.push(cmd)
+        if self._delay_watch is not None:
+            J = self.jacobian
+            self._delay_watch.pushed(J @ moved if J is not None else np.zeros(2))
 
     def _drive(self, v: np.ndarray) -> np.ndarray:
         """The command that makes the outputs move at ``v`` through the drive's lag, friction and
@@ -1189,7 +1213,7 @@ class LaserSteering:
     # -- output ----------------------------------------------------------------------------
     def _emit(self, v, phase, meas, desired, region, laser) -> Command:
         v = np.asarray(v, float).copy()
-        self.model.push(v)  # the drive model runs what is sent; it predicts what the outputs do
+        self._push(v)  # the drive model runs what is sent; it predicts what the outputs do
         self._sent = v
         t = self._t
         self._t += self.dt

@@ -37,10 +37,12 @@ def git_rev() -> str:
 
 def with_variant(config, variant: dict):
     """``config`` (a ``SimConfig``) with a variant's JSON overrides: its fields, and nested
-    ``"control"`` and ``"monitor"`` objects for the ``ControlConfig`` and ``MonitorConfig`` fields."""
+    ``"control"``, ``"monitor"`` and ``"gate"`` objects for the ``ControlConfig``, ``MonitorConfig``
+    and ``GateConfig`` fields."""
     from dataclasses import replace
 
     variant = dict(variant)
     control = replace(config.control, **variant.pop("control", {}))
     monitor = replace(config.monitor, **variant.pop("monitor", {}))
-    return replace(config, control=control, monitor=monitor, **variant)
+    gate = replace(config.gate, **variant.pop("gate", {}))
+    return replace(config, control=control, monitor=monitor, gate=gate, **variant)

@@ -117,8 +117,8 @@ def main() -> None:
     ap.add_argument("--jacobian", default="estimated", choices=("estimated", "model"))
     ap.add_argument("--regions-from", default="truth", choices=("truth", "detection"))
     ap.add_argument("--variant", action="append", default=None,
-                    help="JSON SimConfig overrides, a nested 'control' for ControlConfig and 'monitor' for "
-                         "MonitorConfig (repeatable: one run set each)")
+                    help="JSON SimConfig overrides, a nested 'control' for ControlConfig, 'monitor' for "
+                         "MonitorConfig and 'gate' for GateConfig (repeatable: one run set each)")
     ap.add_argument("--scheduler", default=None, help="address of a dask scheduler (default: a LocalCluster here)")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster workers")
     ap.add_argument("--max-time", type=float, default=400.0, help="time limit of one procedure, s")

@@ -5,7 +5,8 @@
         --variant '{"edge_offset_px": 0.3}'
 
 Each ``--variant`` is a JSON object of ``SimConfig`` fields to override; a nested
-``"control"`` or ``"monitor"`` object overrides ``ControlConfig`` or ``MonitorConfig`` fields. Scenarios are those of
+``"control"``, ``"monitor"`` or ``"gate"`` object overrides ``ControlConfig``, ``MonitorConfig`` or
+``GateConfig`` fields. Scenarios are those of
 ``lasersteer bench`` (seed s, 3 + (s - 100) mod 3 regions), planned on the true regions
 (the controller alone) unless a variant sets ``"regions_from": "detection"``. Prints mean and standard error over the seeds. This is how the
 closed loop's settings were chosen: on seeds 200-209, then reported on the bench's 100-109.

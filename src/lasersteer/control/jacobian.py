@@ -578,15 +578,13 @@ class Broyden:
         one covariance serves both). The prior and the drift are relative to each column's own
         norm at identification, so nothing carries an actuator's units: an actuator whose column
         is uncertain learns fast, one that is known and barely used stays."""
+        n = len(self._scale2)
         if self._P is None:
-            self._P = np.diag(np.tile(self._scale2, 3) * np.repeat([self.prior_rel ** 2] + [self.spatial_rel ** 2] * 2,
-                                                                   len(self._scale2)))
+            self._P = np.diag(np.tile(self._scale2, 3) * np.repeat([self.prior_rel ** 2] + [self.spatial_rel ** 2] * 2, n))
             if not self.spatial:
-                n = len(self._scale2)
                 self._P[n:, :] = 0
                 self._P[:, n:] = 0
         travel = float(np.hypot(*(self._theta @ phi)))
-        n = len(self._scale2)
         q = np.tile(self._scale2, 3) * (self.drift_rel ** 2) * travel / 100.0
         if not self.spatial:
             q[n:] = 0

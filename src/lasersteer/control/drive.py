@@ -130,6 +130,13 @@ class DriveModel:
             return None
         return list(self._motion)[-self.delay]
 
+    def recent_motion(self, frames: int) -> np.ndarray | None:
+        """(frames, n) output motion of the last ``frames`` frames, newest first (row d - 1: the
+        frame a delay of d would show now), or None while fewer are recorded."""
+        if len(self._motion) < frames:
+            return None
+        return np.array(list(self._motion)[::-1][:frames])
+
     def last(self) -> np.ndarray:
         """The output motion modelled for the most recent frame (units)."""
         return self._motion[-1].copy() if self._motion else np.zeros(self.n)
@@ -210,11 +217,11 @@ class DelayWatch:
     With a given Jacobian and no ``latency_frames``, the model assumes one frame of camera
     latency. A loop told one frame too many predicts motion the image already shows, and the
     feedback fights its own echo: a limit cycle at half the frame rate that raises no fault (a
-    plant without latency: the spot swung 7 px every frame and never reached the path). The
-    watch keeps, per frame, the spot motion the model made (J times the modelled output motion,
-    px) and the motion measured, and every ``every_s`` asks which delay D of ``1..max_delay``
-    explains the last ``window_s`` best: measured motion of frame k against the modelled motion
-    of frame k - D. Only px enter, so nothing depends on the actuators' units.
+    plant without latency: the spot swung 7 px every frame and never reached the path). Every
+    frame the watch is given the spot motion measured and, for each delay D of ``1..max_delay``,
+    the motion the model made D frames ago (J times :meth:`DriveModel.recent_motion`, px); every
+    ``every_s`` it asks which D explains the last ``window_s`` best. Only px enter, so nothing
+    depends on the actuators' units.
     """
 
     def __init__(self, dt_s: float, max_delay: int = 6, window_s: float = 2.0, every_s: float = 0.5,
@@ -225,46 +232,29 @@ class DelayWatch:
         self.min_motion_px = float(min_motion_px)
         self.margin = float(margin)
         self.cap_px = float(cap_px)
-        self._made: deque[np.ndarray] = deque(maxlen=self.window + self.max_delay + 2)
-        self._pushes = 0
-        self._seen: deque[tuple[int, np.ndarray]] = deque(maxlen=self.window)
+        self._seen: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.window)
         self._since = 0
 
-    def pushed(self, motion_px: np.ndarray) -> None:
-        """The spot motion (px) the model made for the frame just commanded."""
-        self._made.append(np.asarray(motion_px, float).copy())
-        self._pushes += 1
-
-    def measured(self, moved_px: np.ndarray | None) -> None:
-        """The spot motion measured between the last two images (None: not measured, or a
-        period that is no evidence: a missed period, a spot partly hidden)."""
+    def measured(self, moved_px: np.ndarray | None, made_px: np.ndarray | None) -> None:
+        """The spot motion measured between the last two images and (max_delay, 2) the motion the
+        model made 1..max_delay frames ago (None, either: not measured, or a period that is no
+        evidence: a missed period, a spot partly hidden)."""
         self._since += 1
-        if moved_px is not None:
-            self._seen.append((self._pushes, np.asarray(moved_px, float).copy()))
+        if moved_px is not None and made_px is not None:
+            self._seen.append((np.asarray(moved_px, float).copy(), np.asarray(made_px, float)))
 
     def costs(self) -> np.ndarray | None:
         """Sum of squared misfit (px^2) of each delay 1..max_delay over the window, or None when
         the window holds too little motion to tell them apart."""
-        first = self._pushes - len(self._made)  # push index of self._made[0]
-        rows = []
-        for p, m in self._seen:
-            pred = []
-            for d in range(1, self.max_delay + 1):
-                i = p - d - first
-                if i < 0 or i >= len(self._made):
-                    break
-                pred.append(self._made[i])
-            if len(pred) == self.max_delay:
-                rows.append((m, np.array(pred)))
-        if len(rows) < self.window // 2:
+        if len(self._seen) < self.window // 2:
             return None
-        made = sum(float(np.hypot(*pr[0])) for _, pr in rows)
-        if made < self.min_motion_px:
+        moved = np.array([m for m, _ in self._seen])  # (frames, 2)
+        made = np.array([pr for _, pr in self._seen])  # (frames, max_delay, 2)
+        if float(np.hypot(made[:, 0, 0], made[:, 0, 1]).sum()) < self.min_motion_px:
             return None
         # Each frame's misfit is capped: a knock's jump counts the same against every delay.
-        cap = self.cap_px ** 2
-        return np.array([sum(min(float(np.sum((m - pr[d]) ** 2)), cap) for m, pr in rows)
-                         for d in range(self.max_delay)])
+        misfit = np.minimum(np.sum((moved[:, None, :] - made) ** 2, axis=2), self.cap_px ** 2)
+        return misfit.sum(axis=0)
 
     def check(self, delay: int) -> int | None:
         """A better delay than ``delay`` (frames) when the image clearly says so, else None."""

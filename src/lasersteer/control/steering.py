@@ -544,7 +544,9 @@ class LaserSteering:
         self._check_predictions(None if partial else meas, irregular)
         if self._delay_watch is not None:
             # Jumps count: a wrong delay makes the spot jump every frame (a knock's is capped).
-            self._delay_watch.measured(moved if not (irregular or doubtful) else None)
+            recent = self.model.recent_motion(self._delay_watch.max_delay)
+            self._delay_watch.measured(moved if not (irregular or doubtful) else None,
+                                       None if recent is None else recent @ J.T)
             better = self._delay_watch.check(self.model.delay)
             if better is not None:
                 self.sup.event("delay", f"the image shows each command {better} frame(s) after it is sent, "
@@ -660,15 +662,8 @@ class LaserSteering:
         missed = int(round((float(clock) - last) / self.dt)) - 1
         # The drive ran on without a new command (at most a second's worth is modelled).
         for _ in range(min(max(missed, 0), int(round(1.0 / self.dt)))):
-            self._push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
+            self.model.push(self._sent if cfg.missed_period_drive == "hold" else np.zeros(self.n))
         return True
-
-    def _push(self, cmd: np.ndarray) -> None:
-        """Run a frame's command through the drive model (and tell the delay watch what it made)."""
-        moved = self.model.push(cmd)
-        if self._delay_watch is not None:
-            J = self.jacobian
-            self._delay_watch.pushed(J @ moved if J is not None else np.zeros(2))
 
     def _drive(self, v: np.ndarray) -> np.ndarray:
         """The command that makes the outputs move at ``v`` through the drive's lag, friction and
@@ -1213,7 +1208,7 @@ class LaserSteering:
     # -- output ----------------------------------------------------------------------------
     def _emit(self, v, phase, meas, desired, region, laser) -> Command:
         v = np.asarray(v, float).copy()
-        self._push(v)  # the drive model runs what is sent; it predicts what the outputs do
+        self.model.push(v)  # the drive model runs what is sent; it predicts what the outputs do
         self._sent = v
         t = self._t
         self._t += self.dt

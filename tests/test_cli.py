@@ -22,6 +22,22 @@ def test_plan_command_writes_plan_and_overlay(files):
     assert magenta.sum() > 50  # the magenta path is drawn
 
 
+def test_plan_command_plans_the_dose_unless_asked_for_full_power(files, capsys):
+    tmp, img, lab, start = files
+    args = ["plan", str(img), "--labels", str(lab), "--start", f"{start[0]},{start[1]}"]
+    assert main(args + ["--out", str(tmp / "dose.json")]) == 0
+    assert main(args + ["--full-power", "--out", str(tmp / "full.json")]) == 0
+    dose, full = (json.loads((tmp / n).read_text()) for n in ("dose.json", "full.json"))
+    scans = [s for s in dose["segments"] if s["kind"] == "scan" and len(s["points"]) > 1]
+    assert scans and all(len(s["power"]) == len(s["points"]) for s in scans)
+    assert min(min(s["power"]) for s in scans) < 0.8  # not full power everywhere
+    assert not any("power" in s for s in full["segments"])
+    assert [s["points"] for s in dose["segments"]] == [s["points"] for s in full["segments"]]
+    capsys.readouterr()
+    _one_line_error(capsys, args + ["--spot-profile", "donut", "--out", str(tmp / "x.json")], "spot profile")
+    assert not (tmp / "x.json").exists()
+
+
 def test_help_lists_every_pattern(capsys):
     from typer.testing import CliRunner
     from lasersteer.cli import app

@@ -401,9 +401,12 @@ def dose_runs():
 
     # Residues of the bench's larger sizes: on small ones (radius 10-14 px) the rings' own overlaps
     # rule the dose and the gain is small (52 -> 53 %, one region 53 -> 47 %).
+    # The speed share alone is judged on plans without a dose plan; "plan" adds the plan's.
     cfg = SimConfig(seed=3, controller="follow", regions_from="truth", n_regions=2, region_radius_px=(18.0, 22.0),
-                    max_time_s=120.0)
-    return {on: simulate(replace(cfg, control=ControlConfig(dose_control=on))) for on in (False, True)}
+                    max_time_s=120.0, dose_plan=False)
+    runs = {on: simulate(replace(cfg, control=ControlConfig(dose_control=on))) for on in (False, True)}
+    runs["plan"] = simulate(replace(cfg, dose_plan=True))
+    return runs
 
 
 def test_laser_power_follows_the_spot_speed_and_evens_the_dose(dose_runs):
@@ -430,6 +433,22 @@ def test_laser_power_follows_the_spot_speed_and_evens_the_dose(dose_runs):
                                                                        m_on["dose_uniform_pct"])
     assert m_on["dose_max_j_mm2"] < 0.8 * m_off["dose_max_j_mm2"]
     assert m_on["coverage_pct"] == m_off["coverage_pct"]
+
+
+def test_the_steering_follows_the_plans_dose_plan(dose_runs):
+    # With a dose plan the power is the speed share times the plan's share where the spot is: the
+    # spot moves the same, the laser never runs hotter than the speed share alone, and the residue
+    # is dosed more evenly (a steering that ignored the plan's power gets the speed-only dose).
+    speed, plan = dose_runs[True], dose_runs["plan"]
+    assert [r["true_x"] for r in speed.trajectory] == [r["true_x"] for r in plan.trajectory]
+    a = np.array([r["laser_power"] for r in speed.trajectory])
+    b = np.array([r["laser_power"] for r in plan.trajectory])
+    on = np.array([r["laser"] == "surgical" for r in plan.trajectory])
+    assert np.all(b <= a + 1e-12) and np.all(b[~on] == 0.0)
+    assert np.mean(b[on] < 0.8 * a[on]) > 0.1
+    m_a, m_b = speed.metrics, plan.metrics
+    assert m_b["dose_uniform_pct"] > m_a["dose_uniform_pct"] + 5.0, (m_a["dose_uniform_pct"], m_b["dose_uniform_pct"])
+    assert m_b["coverage_pct"] == m_a["coverage_pct"]
 
 
 def test_the_laser_power_is_in_the_trajectory_file(dose_runs, tmp_path):

@@ -23,7 +23,7 @@ _LAZY = {
     "ORDER_METHODS": "planning.ordering", "OrderResult": "planning.ordering", "solve_order": "planning.ordering",
     "PATTERNS": "planning.patterns", "scan_region": "planning.patterns",
     "SCHEMA": "planning.plan", "Plan": "planning.plan", "Segment": "planning.plan",
-    "plan_from_regions": "planning.plan",
+    "plan_from_regions": "planning.plan", "plan_power": "planning.dose",
     "plan_scan": "pipeline", "check_plan": "pipeline",
     "Region": "regions", "region_from_contour": "regions", "regions_from_labels": "regions",
     "Tracker": "vision", "TrackState": "vision", "detect_regions": "vision", "detect_spot": "vision",

@@ -122,6 +122,8 @@ def plan(
     detector: Optional[Path] = typer.Option(None, "--detector", help="A detector model from 'lasersteer train-detector' (.npz) or benchmarks/train_cnn.py (.onnx) (default: the shipped one)."),
     method: Optional[str] = typer.Option(None, "--method", help="Residue detector: learned | cnn | classic (default learned: the per-pixel model, with the U-Net's veto)."),
     min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="Keep detected residues scoring at least this, 0-1."),
+    dose_plan: Optional[bool] = typer.Option(None, "--dose-plan/--full-power", help="Plan the surgical laser's power along each scan for an even dose (default), or leave every scan at full power."),
+    spot_profile: Optional[str] = typer.Option(None, "--spot-profile", help="The spot's profile the dose is planned for: top-hat | gaussian (default top-hat)."),
 ) -> None:
     """Plan the laser scan path of every region (paper §II-B, §II-C) and write it as JSON."""
     import dataclasses
@@ -129,6 +131,7 @@ def plan(
     from .figures import draw_plan, review_picture
     from .io import OutputSet, read_image, read_labels
     from .pipeline import plan_with_detection
+    from .planning.dose import SPOT_PROFILES
     from .vision.residues import METHODS
 
     st = _settings()
@@ -148,7 +151,8 @@ def plan(
         mm_per_px=pl.mm_per_px if mm_per_px is None else mm_per_px, pattern=pattern, order=order,
         overlap=pl.overlap, edge_offset_px=pl.edge_offset_px if margin is None else margin, no_fire=forbidden,
         small_regions=small_regions or pl.small_regions, detector=detector, min_confidence=min_confidence,
-        detector_config=det_cfg)
+        detector_config=det_cfg, dose_plan=pl.dose_plan if dose_plan is None else dose_plan,
+        spot_profile=_choice(spot_profile or pl.spot_profile, SPOT_PROFILES, "--spot-profile", "spot profile"))
     with OutputSet() as files:
         files.text(out, result.to_json())
         if overlay is not None:

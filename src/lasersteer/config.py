@@ -34,6 +34,8 @@ class PlannerConfig:
     overlap: float = 0.25
     edge_offset_px: float = 0.25
     small_regions: str = "error"
+    dose_plan: bool = True
+    spot_profile: str = "top-hat"
 
     def plan_kwargs(self) -> dict:
         """The keyword arguments of :func:`lasersteer.pipeline.plan_scan`."""
@@ -237,6 +239,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("planner", "overlap"): ("share of d", "neighbouring passes overlap: room for tracking error"),
     ("planner", "edge_offset_px"): ("px", "clinical margin: how far the spot's rim may reach past the edge"),
     ("planner", "small_regions"): ("", "regions under the spot: error, skip or treat (one shot)"),
+    ("planner", "dose_plan"): ("", "plan the laser's power along each scan for an even dose (off: full power)"),
+    ("planner", "spot_profile"): ("", "the spot's profile the dose is planned for: top-hat or gaussian"),
     # gate
     ("gate", "margin_px"): ("px", "the region less this is where the spot centre may burn"),
     ("gate", "max_error_px"): ("px", "the spot must be this close to the path"),

@@ -19,6 +19,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .geometry import distance_to_path, polyline_length, resample_polyline, swept_mask
+from .errors import InputError
+from .planning.dose import SPOT_PROFILES, spot_reach_px, spot_irradiance
 
 __all__ = ["CoverageStats", "coverage_stats", "score_run", "allowed_centre_mask", "surgical_segments",
            "STEERING_PHASES", "DoseStats", "dose_map", "dose_stats", "SPOT_PROFILES"]
@@ -305,8 +307,6 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
 
 # -- dose ------------------------------------------------------------------------------------------
 
-SPOT_PROFILES = ("top-hat", "gaussian")
-
 
 @dataclass(frozen=True, eq=False)
 class DoseStats:
@@ -342,7 +342,7 @@ def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, 
     ``power_share``: per frame, the share of ``power_w`` the laser ran at (None: full power).
     """
     if profile not in SPOT_PROFILES:
-        raise ValueError(f"unknown spot profile {profile!r}; choose one of: {', '.join(SPOT_PROFILES)}")
+        raise InputError(f"unknown spot profile {profile!r}; choose one of: {', '.join(SPOT_PROFILES)}")
     h, w = int(shape_hw[0]), int(shape_hw[1])
     out = np.zeros((h, w))
     xy = np.asarray(xy_px, float).reshape(-1, 2)
@@ -351,21 +351,17 @@ def dose_map(xy_px: np.ndarray, laser: Sequence[str], shape_hw, *, dt_s: float, 
         return out
     t = (np.arange(substeps) + 0.5) / substeps
     pts = (xy[on, None, :] * (1 - t)[None, :, None] + xy[on + 1, None, :] * t[None, :, None]).reshape(-1, 2)
-    r_mm = spot_diameter_px * mm_per_px / 2
     energy = power_w * dt_s / substeps  # J per sub-step at full power
+    px_area_mm2 = mm_per_px * mm_per_px
     shares = np.ones(len(on)) if power_share is None else np.clip(np.asarray(power_share, float)[on], 0.0, 1.0)
     sub_energy = np.repeat(energy * shares, substeps)
-    reach = int(np.ceil(spot_diameter_px / 2 * (1.0 if profile == "top-hat" else 1.6))) + 1
+    reach = spot_reach_px(spot_diameter_px, profile)
     offs = np.arange(-reach, reach + 1)
     oy, ox = np.meshgrid(offs, offs, indexing="ij")
     base = np.round(pts).astype(int)
     for (bx, by), (px, py), e in zip(base, pts, sub_energy):
         ys, xs = by + oy, bx + ox
-        d_mm = np.hypot(xs - px, ys - py) * mm_per_px
-        if profile == "top-hat":
-            irr = np.where(d_mm <= r_mm, 1.0 / (np.pi * r_mm * r_mm), 0.0)
-        else:
-            irr = 2.0 / (np.pi * r_mm * r_mm) * np.exp(-2.0 * d_mm * d_mm / (r_mm * r_mm))
+        irr = spot_irradiance(np.hypot(xs - px, ys - py), spot_diameter_px, profile) / px_area_mm2
         ok = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
         np.add.at(out, (ys[ok], xs[ok]), e * irr[ok])
     return out

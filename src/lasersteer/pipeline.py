@@ -29,7 +29,8 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
               spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
               order: str = "auto", overlap: float = CLOSED_LOOP_OVERLAP, edge_offset_px: float = CLINICAL_MARGIN_PX,
               no_fire: np.ndarray | None = None, small_regions: str = "error", detector=None,
-              min_confidence: float | None = None, detector_config=None) -> Plan:
+              min_confidence: float | None = None, detector_config=None, dose_plan: bool = True,
+              spot_profile: str = "top-hat") -> Plan:
     """Plan a laser scan of every region (paper §II-B and §II-C).
 
     Args:
@@ -57,6 +58,9 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
             None: the shipped one. ``detector_config``: :class:`lasersteer.vision.DetectorConfig`
             (its ``method`` 'classic' selects the hand-set rules).
         min_confidence: keep detected residues scoring at least this (default: the config's).
+        dose_plan, spot_profile: give every scan a power profile (0-1 per point) for an even dose
+            with a spot of that profile ('top-hat' or 'gaussian'; :mod:`lasersteer.planning.dose`);
+            the steering follows it where the laser's power can be set. False: full power.
 
     Raises:
         MaskError: labels empty, all foreground, of another size than the image, or a region
@@ -68,7 +72,8 @@ def plan_scan(image: np.ndarray | None = None, *, labels: np.ndarray | None = No
                                mm_per_px=mm_per_px, pattern=pattern, order=order, overlap=overlap,
                                edge_offset_px=edge_offset_px, no_fire=no_fire, small_regions=small_regions,
                                detector=detector, min_confidence=min_confidence,
-                               detector_config=detector_config)[0]
+                               detector_config=detector_config, dose_plan=dose_plan,
+                               spot_profile=spot_profile)[0]
 
 
 def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray | None = None, start=None,
@@ -76,7 +81,8 @@ def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray |
                         order: str = "auto", overlap: float = CLOSED_LOOP_OVERLAP,
                         edge_offset_px: float = CLINICAL_MARGIN_PX,
                         no_fire: np.ndarray | None = None, small_regions: str = "error", detector=None,
-                        min_confidence: float | None = None, detector_config=None):
+                        min_confidence: float | None = None, detector_config=None, dose_plan: bool = True,
+                        spot_profile: str = "top-hat"):
     """:func:`plan_scan`, and the :class:`lasersteer.vision.Detection` it planned from (None with labels)."""
     from .io import as_color_image
     from .vision.detect import DetectorConfig
@@ -140,7 +146,7 @@ def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray |
                                 "start=(x, y) (--start X,Y)")
     plan = plan_from_regions(regions, start, (w, h), spot_diameter_px=spot_diameter_px, mm_per_px=mm_per_px,
                              pattern=pattern, order=order, overlap=overlap, edge_offset_px=edge_offset_px,
-                             no_fire=keep_geom)
+                             no_fire=keep_geom, dose_plan=dose_plan, spot_profile=spot_profile)
     if image is not None:
         from .vision.view import lit_view_mask
 

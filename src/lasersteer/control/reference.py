@@ -31,15 +31,23 @@ class PathReference:
     """
 
     def __init__(self, plan, step_px: float = 0.5):
-        pts, scan, region, shot = [], [], [], []
+        pts, scan, region, shot, power = [], [], [], [], []
         for seg in plan.segments:
             dense = resample_polyline(seg.points, step_px) if len(seg.points) > 1 else seg.points
             is_shot = seg.kind == "scan" and len(seg.points) == 1
+            share = np.ones(len(dense))
+            if seg.power is not None and len(seg.points) > 1:
+                # The planned power, read at each dense sample's arc length along the segment.
+                c = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(seg.points, axis=0).T))])
+                cd = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+                share = np.interp(cd, c, np.asarray(seg.power, float))
             if pts and not is_shot:
-                dense = dense[1:] if len(dense) > 1 and np.allclose(pts[-1][-1], dense[0]) else dense
+                if len(dense) > 1 and np.allclose(pts[-1][-1], dense[0]):
+                    dense, share = dense[1:], share[1:]
             if len(dense) == 0:
                 continue
             pts.append(dense)
+            power.append(share)
             scan.append(np.full(len(dense), seg.kind == "scan"))
             region.append(np.full(len(dense), -1 if seg.region is None else seg.region))
             shot.append(np.full(len(dense), is_shot))
@@ -50,6 +58,8 @@ class PathReference:
         self.scan = np.concatenate(scan)
         self.region = np.concatenate(region)
         self.is_shot = np.concatenate(shot)
+        #: the plan's power share (0-1) at each sample: its dose plan on scans, 1 elsewhere.
+        self.power = np.concatenate(power)
         seg = np.hypot(*np.diff(self.pts, axis=0).T)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         self.length = float(self.s[-1])

@@ -138,7 +138,8 @@ class ControlConfig:
         runs the same, so that it knows where the spot went meanwhile.
     dose_control: the surgical laser's power follows the spot's speed (``Command.laser_power``,
         the share of the laser's set power): the dose per unit of path stays what it is at the
-        nominal scan speed where the reference slows in curves, waits or the spot lags (the
+        nominal scan speed where the reference slows in curves, waits or the spot lags, times the
+        plan's power profile where the plan has one (its dose plan, ``Segment.power``; the
         follower only; a single shot's dwell is planned at full power). False: full power always
         (a laser that only switches on and off).
     directional_inset: (the follower) the gate's prediction inset (``GateConfig.prediction_sigmas``) towards an
@@ -745,7 +746,7 @@ class LaserSteering:
         J = self.task.J
         step = J @ self.model.preview(v)
         end = pred + step  # where this frame's command takes the spot
-        self._power = self._dose_power(step, idx)
+        self._power = self._dose_power(step, idx, 0.5 * (pred + end), s_ref)
         sweep = np.linspace(pred, end, 5)
         fault = bool(faults) or irregular or (region is not None and region in lost_regions)
         # The prediction spans the frames the image does not show yet and this one: its error is
@@ -789,14 +790,18 @@ class LaserSteering:
         # stick-slip drive's slips are such jumps: the gate's tail bound must see them.
         self.monitor.prediction(np.asarray(meas, float) - xy, typical=not self.monitor.jumped)
 
-    def _dose_power(self, step_px: np.ndarray, idx: int) -> float:
-        """The surgical laser's power share for a frame in which the spot moves ``step_px``: the
-        dose per unit length of path the nominal scan speed gives at full power."""
+    def _dose_power(self, step_px: np.ndarray, idx: int, mid_xy: np.ndarray, s_ref: float) -> float:
+        """The surgical laser's power share for a frame in which the spot moves ``step_px``, its sweep
+        half done at ``mid_xy``: the dose per unit length of path the nominal scan speed gives at
+        the plan's power there (its dose plan, read at the path point nearest the sweep)."""
         cfg = self.config
-        if not cfg.dose_control or self.controller != "follow" or self.path.is_shot[idx]:
+        p = self.path
+        if not cfg.dose_control or self.controller != "follow" or p.is_shot[idx]:
             return 1.0
         speed = float(np.hypot(*step_px)) / self.dt
-        return float(np.clip(speed / cfg.scan_speed_px_s, 0.0, 1.0))
+        _, j = p.nearest(mid_xy, s_ref - cfg.gate_window_px, s_ref + cfg.gate_window_px)
+        planned = float(p.power[j]) if p.scan[j] else float(p.power[idx])
+        return float(np.clip(speed / cfg.scan_speed_px_s, 0.0, 1.0) * planned)
 
     def _identified(self, result: IdentificationResult) -> None:
         """Adopt what the start-up identification measured."""

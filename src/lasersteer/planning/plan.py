@@ -32,11 +32,16 @@ SCHEMA = "lasersteer.plan/1"
 
 @dataclass(frozen=True, eq=False)
 class Segment:
-    """One stretch of the laser path: ``kind`` is 'transit' or 'scan'; ``points`` is (N, 2) pixels."""
+    """One stretch of the laser path: ``kind`` is 'transit' or 'scan'; ``points`` is (N, 2) pixels.
+
+    ``power``: on a scan, the surgical laser's power share (0-1) at each point, planned for an even
+    dose (:func:`lasersteer.planning.dose.plan_power`); None: full power.
+    """
 
     kind: str
     region: int | None
     points: np.ndarray
+    power: np.ndarray | None = None
 
     @property
     def length_px(self) -> float:
@@ -91,7 +96,7 @@ class Plan:
         d = np.array([dx_px, dy_px], float)
         return dataclasses.replace(
             self, start=self.start + d, regions=tuple(r.translated(dx_px, dy_px) for r in self.regions),
-            segments=tuple(Segment(s.kind, s.region, s.points + d) for s in self.segments),
+            segments=tuple(Segment(s.kind, s.region, s.points + d, s.power) for s in self.segments),
             no_fire=None if self.no_fire is None else shapely.affinity.translate(self.no_fire, dx_px, dy_px))
 
     def started_from(self, start_xy) -> "Plan":
@@ -171,7 +176,7 @@ class Plan:
             "scan_length_px": _r(sum(polyline_length(np.round(s.points, 2)) for s in self.segments
                                      if s.kind == "scan")),
             "regions": regions,
-            "segments": [{"kind": s.kind, "region": s.region, "points": _pts(s.points)} for s in self.segments],
+            "segments": [_segment_dict(s) for s in self.segments],
             "no_fire": _geometry_to_json(self.no_fire),
         }
 
@@ -218,6 +223,13 @@ class Plan:
         except OSError as exc:
             raise PlanFormatError(f"cannot read plan file {p}: {exc.strerror}") from exc
         return cls.from_json(text)
+
+
+def _segment_dict(s: Segment) -> dict[str, Any]:
+    d: dict[str, Any] = {"kind": s.kind, "region": s.region, "points": _pts(s.points)}
+    if s.power is not None:
+        d["power"] = np.round(np.asarray(s.power, float), 3).tolist()
+    return d
 
 
 def _r(v: float) -> float:
@@ -370,6 +382,21 @@ def _region_from_dict(rd: Any, where: str, bounds: _Bounds) -> Region:
                                length_px=length, width_px=width, score=score)
 
 
+def _power(raw, kind: str, n: int, where: str) -> np.ndarray | None:
+    """A segment's optional power profile: one share in [0, 1] per point, on scans only."""
+    if raw is None:
+        return None
+    if kind != "scan":
+        raise PlanFormatError(f"plan field {where}.power is given on a transit; the surgical laser is off there")
+    if (not isinstance(raw, list) or len(raw) != n
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in raw)):
+        raise PlanFormatError(f"plan field {where}.power must be a list of {n} numbers, one per point")
+    p = np.asarray(raw, float)
+    if not np.all(np.isfinite(p)) or np.any(p < 0) or np.any(p > 1):
+        raise PlanFormatError(f"plan field {where}.power must hold shares of the laser's power in [0, 1]")
+    return p
+
+
 def _plan_from_dict(data: Any) -> Plan:
     if not isinstance(data, dict):
         raise PlanFormatError("plan JSON must be an object; give a file written by 'lasersteer plan'")
@@ -421,7 +448,7 @@ def _plan_from_dict(data: Any) -> Plan:
         if region is not None and region not in region_ids:
             raise PlanFormatError(f"plan field {where}.region is {region}, which is not one of the plan's regions")
         pts = bounds.check(_arr(_need(sd, "points", where), f"{where}.points"), f"{where}.points")
-        segments.append(Segment(kind, region, pts))
+        segments.append(Segment(kind, region, pts, _power(sd.get("power"), kind, len(pts), where)))
     if regions and not segments:
         raise PlanFormatError("plan field segments is empty, but the plan has regions to treat")
     start = bounds.check(_arr(_need(data, "start", "the plan"), "start"), "start")[0]
@@ -446,7 +473,7 @@ def _plan_from_dict(data: Any) -> Plan:
 def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int, int], *,
                       spot_diameter_px: float = 5.0, mm_per_px: float = 0.12, pattern: str = "contour",
                       order: str = "auto", overlap: float = DEFAULT_OVERLAP, edge_offset_px: float = 0.0,
-                      no_fire=None) -> Plan:
+                      no_fire=None, dose_plan: bool = True, spot_profile: str = "top-hat") -> Plan:
     """Plan the laser path through already extracted regions.
 
     Args:
@@ -462,6 +489,8 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         no_fire: keep-out zone (shapely geometry, pixels; see :mod:`lasersteer.planning.zones`):
             transits go round it where they can, and it is recorded in the plan for the gate.
             The regions must already exclude it (:func:`lasersteer.pipeline.plan_scan` does that).
+        dose_plan: give every scan a power profile for an even dose (:mod:`lasersteer.planning.dose`)
+            for a spot of profile ``spot_profile`` ('top-hat' or 'gaussian'); False: full power.
     """
     from .zones import route_transit
 
@@ -497,8 +526,13 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
         for p in pieces:
             segments.append(Segment(p.kind, reg.id, p.points))
         cur = pieces[-1].points[-1]
-    return Plan((int(image_size[0]), int(image_size[1])), float(mm_per_px), float(spot_diameter_px), pattern,
+    plan = Plan((int(image_size[0]), int(image_size[1])), float(mm_per_px), float(spot_diameter_px), pattern,
                 start, tuple(regions), result.sequence, tuple(segments), result.method, no_fire)
+    if dose_plan:
+        from .dose import plan_power
+
+        plan = plan_power(plan, profile=spot_profile)
+    return plan
 
 
 def _transit_bounds(image_size) -> tuple[float, float, float, float]:

@@ -57,6 +57,8 @@ class SimConfig:
         Panda + tool of ``plant``. ``plant`` always sets the camera (size, scale, frame rate).
     laser_power_w, spot_profile: the surgical laser, for the dose map ('top-hat': a multimode
         fibre's flat output, or 'gaussian'; the spot's diameter is ``spot_diameter_px``).
+    dose_plan: plan the laser's power along each scan for an even dose of that spot profile
+        (:mod:`lasersteer.planning.dose`); False: every scan at full power.
     gate, monitor, detector: the steering's laser gate, fault monitor and detector settings.
     interlock, interlock_latency_s: fit a wire-tension sensor (1 kHz) that sees a knock or a slip
         within this latency and trips the steering's hardware interlock (``step(interlock=True)``):
@@ -91,6 +93,7 @@ class SimConfig:
     drive: DriveConfig | None = None
     laser_power_w: float = 1.0
     spot_profile: str = "top-hat"
+    dose_plan: bool = True
     gate: GateConfig = field(default_factory=GateConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
@@ -188,7 +191,8 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None,
                      spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px, pattern=pattern,
                      overlap=config.overlap, edge_offset_px=config.edge_offset_px, no_fire=no_fire,
-                     small_regions="treat", detector_config=config.detector)  # slivers a no-fire zone cuts off too
+                     small_regions="treat", detector_config=config.detector, spot_profile=config.spot_profile,
+                     dose_plan=config.dose_plan)  # slivers a no-fire zone cuts off too
     control = config.control
     jac = None
     if config.jacobian == "model":

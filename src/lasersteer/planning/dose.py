@@ -29,10 +29,11 @@ __all__ = ["SPOT_PROFILES", "spot_irradiance", "spot_reach_px", "ideal_traversal
 #: (1/e² diameter d).
 SPOT_PROFILES = ("top-hat", "gaussian")
 
-#: The flat dose the fit aims at, as a share of the full-power median: low enough that the
-#: outer pass, which alone doses the boundary pixels, can reach it. Chosen on scenes 200-209
-#: (benchmarks/RESULTS.md, "Dose").
-DOSE_TARGET_SHARE = 0.6
+#: The flat dose the fit aims at, as a share of the full-power median dose. Lower evens the dose a
+#: little more (on scenes 200-209: 78.8 % within ±25 % at 0.6, 78.5 % at 0.8, 76.5 % at 1.0) but
+#: needs a laser with more headroom for the same median dose (1/0.59 of the set power at 0.6,
+#: 1/0.79 at 0.8). Chosen on scenes 200-209 (benchmarks/RESULTS.md, "Dose").
+DOSE_TARGET_SHARE = 0.8
 #: Weight of the slope penalty (per knot, relative to one pixel's squared dose error): chosen on
 #: scenes 200-209 with a spot that wanders 0.15 px off the path.
 DOSE_SMOOTHING = 0.3

@@ -28,7 +28,7 @@ from _common import git_rev, machine, table, with_variant  # noqa: E402
 from lasersteer.sim.loop import SimConfig, simulate  # noqa: E402
 
 KEYS = [("mean error µm", "mean_error_um"), ("cover %", "coverage_pct"), ("collateral %", "collateral_pct"),
-        ("time s", "procedure_time_s")]
+        ("time s", "procedure_time_s"), ("dose within ±25 %, %", "dose_uniform_pct")]
 TOTALS = [("frames outside", "surgical_frames_outside_allowed")]
 
 

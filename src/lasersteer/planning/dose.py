@@ -52,6 +52,8 @@ def spot_irradiance(dist_px: np.ndarray, spot_diameter_px: float, profile: str =
 
 
 def spot_reach_px(spot_diameter_px: float, profile: str) -> int:
+    """How far (whole px) from the spot's centre its irradiance is worth summing: the disc's radius,
+    or 1.6 radii of a Gaussian (the 1/e² radius: beyond 1.6 of it, under 0.6 % of the peak), plus one."""
     return int(np.ceil(spot_diameter_px / 2 * (1.0 if profile == "top-hat" else 1.6))) + 1
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .geometry import distance_to_path, resample_polyline
+from .geometry import arc_length, distance_to_path, resample_polyline
 from .planning.plan import Plan
 
 __all__ = ["RunArrays", "trajectory_arrays", "draw_plan", "draw_run", "label_picture", "error_figure", "review_picture",
@@ -102,7 +102,7 @@ class _Canvas:
         dense = resample_polyline(np.asarray(pts, float).reshape(-1, 2), 0.25)
         if len(dense) < 2:
             return
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+        s = arc_length(dense)
         on = (s % (dash_px + gap_px)) < dash_px
         start = None
         for i, flag in enumerate(on):

@@ -11,7 +11,7 @@ from typing import Iterable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["polyline_length", "resample_polyline", "swept_mask", "point_segment_distance", "distance_to_path"]
+__all__ = ["polyline_length", "arc_length", "resample_polyline", "swept_mask", "point_segment_distance", "distance_to_path"]
 
 
 def polyline_length(points: np.ndarray) -> float:
@@ -20,6 +20,12 @@ def polyline_length(points: np.ndarray) -> float:
     if len(pts) < 2:
         return 0.0
     return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """Cumulative length (px) along a polyline at each of its (N, 2) points, 0 at the first."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
 
 
 def resample_polyline(points: np.ndarray, step_px: float) -> np.ndarray:

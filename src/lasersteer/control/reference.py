@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import PlanningError
-from ..geometry import resample_polyline
+from ..geometry import arc_length, resample_polyline
 
 __all__ = ["PathReference"]
 
@@ -38,8 +38,8 @@ class PathReference:
             share = np.ones(len(dense))
             if seg.power is not None and len(seg.points) > 1:
                 # The planned power, read at each dense sample's arc length along the segment.
-                c = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(seg.points, axis=0).T))])
-                cd = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(dense, axis=0).T))])
+                c = arc_length(seg.points)
+                cd = arc_length(dense)
                 share = np.interp(cd, c, np.asarray(seg.power, float))
             if pts and not is_shot:
                 if len(dense) > 1 and np.allclose(pts[-1][-1], dense[0]):

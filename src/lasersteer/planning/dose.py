@@ -22,6 +22,7 @@ import dataclasses
 import numpy as np
 
 from ..errors import PlanningError
+from ..geometry import arc_length
 
 __all__ = ["SPOT_PROFILES", "spot_irradiance", "spot_reach_px", "ideal_traversal", "plan_power", "DOSE_TARGET_SHARE", "DOSE_SMOOTHING"]
 
@@ -111,7 +112,7 @@ def ideal_traversal(plan, step_px: float = 1.0) -> tuple[np.ndarray, list[str], 
             laser.append("surgical" if seg.kind == "scan" else "aim")
             share.append([1.0])
             continue
-        c = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+        c = arc_length(p)
         m = max(2, int(np.ceil(c[-1] / step_px)) + 1)
         t = np.linspace(0.0, c[-1], m)
         q = np.column_stack([np.interp(t, c, p[:, 0]), np.interp(t, c, p[:, 1])])
@@ -129,7 +130,7 @@ def ideal_traversal(plan, step_px: float = 1.0) -> tuple[np.ndarray, list[str], 
 def _knots(points: np.ndarray, knot_px: float):
     """Knots every ~``knot_px`` along a polyline: (knot points, knot arc lengths, the points' arc lengths)."""
     p = np.asarray(points, float)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+    s = arc_length(p)
     n = max(2, int(np.ceil(s[-1] / knot_px)) + 1)
     ks = np.linspace(0.0, s[-1], n)
     kxy = np.column_stack([np.interp(ks, s, p[:, 0]), np.interp(ks, s, p[:, 1])])

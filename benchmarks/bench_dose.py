@@ -72,19 +72,22 @@ def main() -> None:
     rows = []
     if a.tune:
         plans = list(_scenes(seeds, d, mm, CLOSED_LOOP_OVERLAP, CLINICAL_MARGIN_PX))
-        for target in (0.5, 0.6, 0.7):
-            for smooth in (0.1, 0.3, 1.0, 3.0):
-                uni, wan, secs = [], [], 0.0
-                for seed, scene, plan in plans:
+        full = [_score(plan, scene, a, d, mm).median_j_mm2 for _, scene, plan in plans]
+        for target in (0.5, 0.6, 0.7, 0.8, 0.9, 1.0):
+            for smooth in (0.1, 0.3, 1.0):
+                uni, wan, med, secs = [], [], [], 0.0
+                for (seed, scene, plan), full_median in zip(plans, full):
                     t0 = time.perf_counter()
                     pp = plan_power(plan, profile=a.profile, target_share=target, smoothing=smooth)
                     secs += time.perf_counter() - t0
-                    uni.append(_score(pp, scene, a, d, mm).uniform_pct)
+                    st = _score(pp, scene, a, d, mm)
+                    uni.append(st.uniform_pct)
+                    med.append(st.median_j_mm2 / full_median)
                     wan.append(_score(pp, scene, a, d, mm, a.wander, seed).uniform_pct)
                 rows.append([f"{target:.1f}", f"{smooth:g}", f"{np.mean(uni):.1f}", f"{np.mean(wan):.1f}",
-                             f"{secs / len(plans):.2f}"])
+                             f"{np.mean(med):.2f}", f"{secs / len(plans):.2f}"])
         print(table(["target share", "smoothing", "within ±25 %, mean %", f"spot {a.wander:g} px off, mean %",
-                     "fit s per plan"], rows))
+                     "median dose / full power's", "fit s per plan"], rows))
         return
     for overlap in (0.25, 0.4):
         for edge in (0.0, 0.25, 0.5, 0.75, 1.25):

@@ -103,3 +103,29 @@ def test_spot_profiles_carry_unit_power_and_unknown_ones_are_refused():
         assert total == pytest.approx(1.0, rel=0.02)
     with pytest.raises(PlanningError, match="spot profile"):
         spot_irradiance(np.zeros(1), 5.0, "donut")
+
+
+def test_the_plan_overlay_shades_each_scan_by_its_planned_power(bare):
+    from lasersteer.figures import MAGENTA, draw_plan, power_colour
+
+    scene, plan = bare[0]
+    assert power_colour(1.0) == MAGENTA and sum(power_colour(0.0)) < 0.5 * sum(MAGENTA)
+
+    def with_power(share):
+        return dataclasses.replace(plan, segments=tuple(
+            dataclasses.replace(s, power=np.full(len(s.points), share)) if s.kind == "scan" and len(s.points) > 1
+            else s for s in plan.segments))
+
+    def magenta_level(img):
+        # The scans' own pixels: red and blue high and equal-ish, green low (a magenta shade).
+        b, g, r = (img[..., i].astype(int) for i in range(3))
+        m = (g < 40) & (np.abs(b - r) < 30) & (b > 40)
+        return b[m].mean(), m.sum()
+
+    dark = np.zeros(scene.labels.shape + (3,), np.uint8)
+    full_level, n_full = magenta_level(draw_plan(plan, dark))
+    low_level, n_low = magenta_level(draw_plan(with_power(0.2), dark))
+    # The same path, fainter where the laser is turned down; a broken shading (colour ignoring
+    # the power) draws both alike.
+    assert n_low > 0.5 * n_full
+    assert low_level < 0.7 * full_level, (low_level, full_level)

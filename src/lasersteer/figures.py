@@ -21,7 +21,7 @@ from .geometry import arc_length, distance_to_path, resample_polyline
 from .planning.plan import Plan
 
 __all__ = ["RunArrays", "trajectory_arrays", "draw_plan", "draw_run", "label_picture", "error_figure", "review_picture",
-           "dose_figure", "video_frame", "write_video", "run_title", "MAGENTA"]
+           "dose_figure", "video_frame", "write_video", "run_title", "power_colour", "MAGENTA"]
 
 MAGENTA = (255, 0, 255)  # BGR
 AIM_PINK = (230, 170, 255)  # the plan's aiming-only stretches: pale, dotted
@@ -164,7 +164,8 @@ def _scale_bar(cv: _Canvas, mm_per_px: float, corner_xy) -> None:
 
 
 def _legend(img, items: list[tuple[str, str, tuple]], corner: str = "tr") -> None:
-    """A legend panel: (kind, text, colour) with kind 'line' | 'dots' | 'wide' | 'fill' | 'mark'."""
+    """A legend panel: (kind, text, colour) with kind 'line' | 'dots' | 'wide' | 'fill' | 'mark' | 'ramp'
+    (the scans' shades of power, 0 -> 100 %)."""
     scale = 0.45
     sizes = [cv2.getTextSize(t, _FONT, scale, 1)[0] for _, t, _ in items]
     row_h = max(s[1] for s in sizes) + 10
@@ -183,6 +184,9 @@ def _legend(img, items: list[tuple[str, str, tuple]], corner: str = "tr") -> Non
         elif kind == "wide":
             cv2.line(img, a, b, color, 5, cv2.LINE_AA)
             cv2.line(img, a, b, GREEN, 1, cv2.LINE_AA)
+        elif kind == "ramp":
+            for xs in range(a[0], b[0] + 1):
+                cv2.line(img, (xs, yc - 3), (xs, yc + 3), power_colour((xs - a[0]) / max(b[0] - a[0], 1)), 1)
         elif kind == "dots":
             for xs in range(a[0], b[0], 7):
                 cv2.line(img, (xs, yc), (xs + 3, yc), color, 1, cv2.LINE_AA)
@@ -194,6 +198,32 @@ def _legend(img, items: list[tuple[str, str, tuple]], corner: str = "tr") -> Non
             cv2.circle(img, ((a[0] + b[0]) // 2, yc), 4, color, -1, cv2.LINE_AA)
             cv2.circle(img, ((a[0] + b[0]) // 2, yc), 4, (0, 0, 0), 1, cv2.LINE_AA)
         _text(img, text, (x0 + 44, yc + sizes[i][1] // 2), scale)
+
+
+#: The darkest shade of a scan (power share 0): dim, but still magenta on any tissue.
+_DIM_SHARE = 0.3
+
+
+def power_colour(share: float) -> tuple[int, int, int]:
+    """The desired path's colour (BGR) where the plan sets the surgical laser at ``share`` (0-1) of
+    its power: full magenta at 1, darker towards 0."""
+    k = _DIM_SHARE + (1.0 - _DIM_SHARE) * float(np.clip(share, 0.0, 1.0))
+    return tuple(int(round(c * k)) for c in MAGENTA)
+
+
+def _shaded_scan(cv: _Canvas, points: np.ndarray, power: np.ndarray, thickness: int, levels: int = 10) -> None:
+    """A scan drawn in runs of one shade each (``levels`` shades): the plan's power along it."""
+    pts = np.asarray(points, float)
+    p = np.asarray(power, float)
+    # Each piece between two points takes their mean share, quantised so a run is one polyline.
+    q = np.round(np.clip(0.5 * (p[:-1] + p[1:]), 0.0, 1.0) * (levels - 1)).astype(int)
+    cuts = np.flatnonzero(np.diff(q)) + 1
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(q)]):
+        cv.poly(pts[a:b + 1], power_colour(q[a] / (levels - 1)), thickness)
+
+
+def _has_power_plan(plan: Plan) -> bool:
+    return any(s.power is not None for s in plan.segments if s.kind == "scan")
 
 
 def _overlaps(a, b) -> bool:
@@ -227,9 +257,11 @@ def _draw_paths(cv: _Canvas, plan: Plan, performed: np.ndarray | None, laser: np
     for s in plan.segments:
         if s.kind == "scan":
             if len(s.points) == 1:
-                cv.disc(s.points[0], 0.9, MAGENTA)
-            else:
+                cv.disc(s.points[0], 0.9, power_colour(1.0 if s.power is None else float(s.power[0])))
+            elif s.power is None:
                 cv.poly(s.points, MAGENTA, wide)
+            else:
+                _shaded_scan(cv, s.points, s.power, wide)
         else:
             cv.dotted(s.points, AIM_PINK, 1, dash_px=2.0 if s.region is not None else 4.0)
     if performed is not None and len(performed) > 1:
@@ -364,13 +396,15 @@ def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray
     """The plan drawn over ``image`` (BGR uint8; a dark canvas when None), at ``scale`` x its size.
 
     Region outlines yellow; the desired path magenta, wide where the surgical laser is planned
-    on, pale and dotted where only the aiming laser is (transits, and a sinusoid's excursions
+    on (darker where the plan's dose profile turns its power down: :func:`power_colour`), pale and dotted where only the aiming laser is (transits, and a sinusoid's excursions
     out of the region); the keep-out zone red; node numbers beside small marks (0 is the start);
     a legend, a scale bar in millimetres, and a zoomed inset of the busiest region.
     ``performed`` (N, 2), if given, is drawn in green over the desired path like the paper's Fig. 5.
     """
     items = [("wide", "desired path, surgical laser", MAGENTA), ("dots", "desired path, aiming laser only", AIM_PINK),
              ("outline", "region outline", YELLOW), ("mark", "nodes (0: start)", MAGENTA)]
+    if _has_power_plan(plan):
+        items.insert(1, ("ramp", "planned laser power, 0 -> 100 %", MAGENTA))
     if performed is not None:
         items.insert(2, ("line", "performed (spot)", GREEN))
     if plan.no_fire is not None:
@@ -387,6 +421,8 @@ def draw_run(plan: Plan, image: np.ndarray | None, run: RunArrays, title: str | 
     items = [("wide", "desired, surgical laser", MAGENTA), ("dots", "desired, aiming laser only", AIM_PINK),
              ("line", "performed (true spot)", GREEN), ("line", "performed, surgical laser on", (60, 255, 60)),
              ("outline", "region outline (planned)", YELLOW), ("mark", "nodes (0: start)", MAGENTA)]
+    if _has_power_plan(plan):
+        items.insert(1, ("ramp", "planned laser power, 0 -> 100 %", MAGENTA))
     if plan.no_fire is not None:
         items.append(("fill", "keep-out zone", KEEP_OUT))
     return _compose(plan, image, run.true_px, run.laser, title, items, scale)

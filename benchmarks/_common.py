@@ -37,12 +37,15 @@ def git_rev() -> str:
 
 def with_variant(config, variant: dict):
     """``config`` (a ``SimConfig``) with a variant's JSON overrides: its fields, and nested
-    ``"control"``, ``"monitor"`` and ``"gate"`` objects for the ``ControlConfig``, ``MonitorConfig``
-    and ``GateConfig`` fields."""
+    ``"control"``, ``"monitor"``, ``"gate"`` and ``"plant"`` objects for the ``ControlConfig``,
+    ``MonitorConfig``, ``GateConfig`` and ``PlantConfig`` fields (``{"plant": {"frame_rate_hz": 60}}``:
+    another camera; JSON lists become tuples)."""
     from dataclasses import replace
 
     variant = dict(variant)
     control = replace(config.control, **variant.pop("control", {}))
     monitor = replace(config.monitor, **variant.pop("monitor", {}))
     gate = replace(config.gate, **variant.pop("gate", {}))
-    return replace(config, control=control, monitor=monitor, gate=gate, **variant)
+    plant = replace(config.plant, **{k: tuple(v) if isinstance(v, list) else v
+                                     for k, v in variant.pop("plant", {}).items()})
+    return replace(config, control=control, monitor=monitor, gate=gate, plant=plant, **variant)

@@ -135,6 +135,56 @@ def test_the_identification_measures_again_a_pulse_a_late_command_stretched():
     assert max(broken) > 0.3  # the same drives, not told: the test can fail
 
 
+def _identify_at(frame_rate_hz: float, pulse_s: float | None = None):
+    """The identification of one drive (friction, play, lag, 3 frames of camera latency) at a frame rate."""
+    from lasersteer.control.jacobian import Identification
+    from lasersteer.sim.family import LinearDrive
+
+    cfg = DriveConfig(columns_px=((10.0, 1.5), (-2.0, 12.0)), lag_s=0.053, stiction=(0.34, 0.30),
+                      backlash=(0.07, 0.25), max_rate=(8.8, 9.5), latency_frames=3)
+    drive = LinearDrive(cfg, rng=np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    dt = 1.0 / frame_rate_hz
+    ident = Identification(2, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}))
+    history = [drive.spot_px().copy()]
+    for _ in range(20000):
+        if ident.finished:
+            break
+        v = ident.step(history[max(0, len(history) - 1 - cfg.latency_frames)] + rng.normal(0, 0.03, 2))
+        drive.apply(v, dt)
+        history.append(drive.spot_px().copy())
+    assert ident.finished
+    return ident.result, cfg
+
+
+@pytest.mark.parametrize("frame_rate_hz", [25.0, 60.0])
+def test_the_identification_measures_friction_and_play_whatever_the_frame_rate(frame_rate_hz):
+    # A one-frame pulse at 60 frames/s moves the spot, and loses to friction, 2.4x less than at
+    # 25: family member 4702's friction read as none and as play there, and its loop chattered
+    # at 0.66 px of error (0.22 px at 25 frames/s). Pulses are held a time, not a frame.
+    res, cfg = _identify_at(frame_rate_hz)
+    assert np.allclose(res.stiction, cfg.stiction, rtol=0.25), res.stiction
+    assert np.allclose(res.backlash, cfg.backlash, rtol=0.35, atol=0.02), res.backlash
+    assert abs(res.lag_s - cfg.lag_s) <= 0.02
+    if frame_rate_hz == 60.0:
+        broken, _ = _identify_at(frame_rate_hz, pulse_s=1.0 / frame_rate_hz)  # one-frame pulses, as before
+        assert not np.allclose(broken.stiction, cfg.stiction, rtol=0.25), broken.stiction
+
+
+def test_a_faster_camera_steers_as_well_as_the_papers_25_frames_per_second():
+    # The same drive seen at 60 frames/s: with one-frame pulses its identification lost an
+    # actuator ("no two actuators that move the spot in different directions") and the
+    # procedure did not start; family member 4702 chattered at 0.66 px (0.22 at 25 frames/s).
+    drive = DriveConfig(columns_px=((10.0, 1.5), (-2.0, 12.0)), lag_s=0.053, stiction=(0.34, 0.30),
+                        backlash=(0.07, 0.25), max_rate=(8.8, 9.5), latency_frames=3, rate_noise=0.01)
+    for frame_rate_hz in (25.0, 60.0):
+        m = simulate(SimConfig(drive=drive, jacobian="estimated", plant=PlantConfig(frame_rate_hz=frame_rate_hz),
+                               **QUICK)).metrics
+        assert m["completed"], (frame_rate_hz, m["stop_reason"])
+        assert m["mean_error_px"] < 0.2, (frame_rate_hz, m["mean_error_px"])
+        assert m["coverage_pct"] > 98.0 and m["surgical_frames_outside_allowed"] == 0
+
+
 def test_a_procedure_whose_controller_misses_periods_still_completes():
     # A tenth of the periods missed (a loaded machine): the stamps tell the steering, whose model
     # runs the held command on; told the wrong drive behaviour ("zero"), it mispredicts the spot.

@@ -51,8 +51,10 @@ class DriveModel:
         self._out = np.zeros(self.n)
         self._side = np.zeros(self.n)
         self._scale = np.full(self.n, 1e-300)
-        self._motion: deque[np.ndarray] = deque(maxlen=16)
-        self._sensitivity: deque[np.ndarray] = deque(maxlen=16)
+        # Long enough for the longest delay the identification tries at any frame rate (240 ms).
+        keep = max(16, int(np.ceil(0.3 / self.dt)) + 4)
+        self._motion: deque[np.ndarray] = deque(maxlen=keep)
+        self._sensitivity: deque[np.ndarray] = deque(maxlen=keep)
         self._sens = np.zeros(self.n)
 
     def configure(self, delay_frames: int | None = None, lag_s: float | None = None, backlash=None,
@@ -224,9 +226,10 @@ class DelayWatch:
     depends on the actuators' units.
     """
 
-    def __init__(self, dt_s: float, max_delay: int = 6, window_s: float = 2.0, every_s: float = 0.5,
+    def __init__(self, dt_s: float, max_delay: int | None = None, window_s: float = 2.0, every_s: float = 0.5,
                  min_motion_px: float = 10.0, margin: float = 0.5, cap_px: float = 5.0):
-        self.max_delay = int(max_delay)
+        # Delays up to 240 ms whatever the frame rate (6 frames at 25 frames/s), as the identification tries.
+        self.max_delay = max(6, int(round(0.24 / dt_s))) if max_delay is None else int(max_delay)
         self.window = max(8, int(round(window_s / dt_s)))
         self.every = max(1, int(round(every_s / dt_s)))
         self.min_motion_px = float(min_motion_px)

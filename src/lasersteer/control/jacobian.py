@@ -61,21 +61,23 @@ class IdentificationResult:
 _SUBSTEPS = 4
 
 
-def _lag_response(delay: int, lag_s: float, dt_s: float, frames: int, substeps: int = _SUBSTEPS) -> np.ndarray:
-    """Cumulative share of a one-frame rate pulse seen by the measurement j frames after it, j = 1..frames.
+def _lag_response(delay: int, lag_s: float, dt_s: float, frames: int, substeps: int = _SUBSTEPS,
+                  pulse_frames: int = 1) -> np.ndarray:
+    """Cumulative share of a rate pulse (``pulse_frames`` frames long) seen by the measurement j
+    frames after it starts, j = 1..frames.
 
     The measurement j frames after the command shows the motion up to the end of frame j - delay
-    (frame 0 is the pulse's own), ``delay`` >= 1 counting the frame the command runs in."""
+    (frame 0 is the pulse's first), ``delay`` >= 1 counting the frame the command runs in."""
     h = dt_s / substeps
     a = 1.0 if lag_s <= 0 else 1.0 - np.exp(-h / lag_s)
     rate, pos = 0.0, 0.0
     trace = []
     for k in range(frames + 1):
-        cmd = 1.0 if k == 0 else 0.0
+        cmd = 1.0 if k < pulse_frames else 0.0
         for _ in range(substeps):
             rate += a * (cmd - rate)
             pos += rate * h
-        trace.append(pos / dt_s)
+        trace.append(pos / (dt_s * pulse_frames))
     # The measurement at frame j after the command shows the position at the end of frame j - delay.
     out = np.zeros(frames)
     for j in range(1, frames + 1):
@@ -85,21 +87,23 @@ def _lag_response(delay: int, lag_s: float, dt_s: float, frames: int, substeps: 
 
 
 def _pulse_motion(rate: float, friction: float, lag_s: float, dt_s: float, frames: int = 12,
-                  substeps: int = _SUBSTEPS) -> float:
-    """Output motion (units) of a one-frame command at ``rate`` through a lag and Coulomb friction."""
+                  substeps: int = _SUBSTEPS, pulse_frames: int = 1) -> float:
+    """Output motion (units) of a command at ``rate`` held ``pulse_frames`` frames, through a lag and
+    Coulomb friction (``frames`` frames after the pulse's start per frame of pulse)."""
     h = dt_s / substeps
     a = 1.0 if lag_s <= 0 else 1.0 - np.exp(-h / lag_s)
     r, pos = 0.0, 0.0
-    for k in range(frames * substeps):
-        cmd = rate if k < substeps else 0.0
+    for k in range(frames * pulse_frames * substeps):
+        cmd = rate if k < substeps * pulse_frames else 0.0
         r += a * (cmd - r)
         pos += max(abs(r) - friction, 0.0) * h
     return pos
 
 
 def _pulse_traces(rates: np.ndarray, friction: np.ndarray, lags: np.ndarray, delay: int, dt_s: float,
-                  frames: int, substeps: int = _SUBSTEPS) -> np.ndarray:
-    """Output position seen j = 1..frames after one-frame pulses, for every (lag, friction) pair.
+                  frames: int, substeps: int = _SUBSTEPS, pulse_frames: int = 1) -> np.ndarray:
+    """Output position seen j = 1..frames after the start of pulses held ``pulse_frames`` frames, for
+    every (lag, friction) pair.
 
     Returns (L, F, P, frames): lags L, frictions F (units/s), pulses P at ``rates``.
     """
@@ -110,7 +114,7 @@ def _pulse_traces(rates: np.ndarray, friction: np.ndarray, lags: np.ndarray, del
     pos = np.zeros_like(r)
     ends = []
     for k in range((frames + 1) * substeps):
-        cmd = rates[None, None, :] if k < substeps else 0.0
+        cmd = rates[None, None, :] if k < substeps * pulse_frames else 0.0
         r = r + a * (cmd - r)
         pos = pos + np.maximum(np.abs(r) - f, 0.0) * h
         if (k + 1) % substeps == 0:
@@ -125,17 +129,17 @@ def _pulse_traces(rates: np.ndarray, friction: np.ndarray, lags: np.ndarray, del
 
 
 def fit_gain_friction_lag(rates: np.ndarray, traces: list[np.ndarray], delay: int, dt_s: float,
-                          frictionless: bool = False, with_cost: bool = False):
+                          frictionless: bool = False, with_cost: bool = False, pulse_frames: int = 1):
     """Gain g (px/unit), friction f (units/s) and lag (s) that best explain pulse traces (px, along
-    the actuator's direction, one per pulse at ``rates``), by least squares over a grid
-    (``with_cost``: also the residual sum of squares, px^2)."""
+    the actuator's direction, one per pulse at ``rates`` held ``pulse_frames`` frames), by least
+    squares over a grid (``with_cost``: also the residual sum of squares, px^2)."""
     rates = np.asarray(rates, float)
     frames = min(len(t) for t in traces)
     seen = np.stack([np.asarray(t, float)[:frames] for t in traces])  # (P, frames)
     lags = np.linspace(0.0, 0.3, 61)
 
     def best(fr: np.ndarray):
-        model = _pulse_traces(rates, fr, lags, delay, dt_s, frames)  # (L, F, P, frames)
+        model = _pulse_traces(rates, fr, lags, delay, dt_s, frames, pulse_frames=pulse_frames)  # (L, F, P, frames)
         mm = np.sum(model * model, axis=(2, 3))
         ms = np.sum(model * seen[None, None], axis=(2, 3))
         g = ms / np.maximum(mm, 1e-300)
@@ -157,29 +161,17 @@ def fit_gain_friction_lag(rates: np.ndarray, traces: list[np.ndarray], delay: in
     return out if with_cost else out[:3]
 
 
-def _fit_gain_friction(rates: np.ndarray, seen_px: np.ndarray, lag_s: float, dt_s: float,
-                       frictionless: bool = False) -> tuple[float, float]:
-    """Gain g (px/unit) and friction f (units/s) with seen = g x motion(rate; f), least squares."""
-    best = (float(np.sum(seen_px) / max(np.sum(rates) * dt_s, 1e-300)), 0.0, np.inf)
-    for f in ([0.0] if frictionless else np.linspace(0.0, 0.8 * float(rates.min()), 81)):
-        m = np.array([_pulse_motion(r, f, lag_s, dt_s) for r in rates])
-        g = float(m @ seen_px / max(m @ m, 1e-300))
-        cost = float(np.sum((seen_px - g * m) ** 2))
-        if cost < best[2] - 1e-15:
-            best = (g, float(f), cost)
-    return best[0], best[1]
-
-
 def fit_delay_lag(traces: list[np.ndarray], dt_s: float, max_delay: int = 6,
-                  lags_s: np.ndarray | None = None) -> tuple[int, float]:
-    """Delay (frames) and lag (s) that best explain normalised pulse traces (cumulative share per frame)."""
+                  lags_s: np.ndarray | None = None, pulse_frames: int = 1) -> tuple[int, float]:
+    """Delay (frames) and lag (s) that best explain normalised pulse traces (cumulative share per
+    frame of pulses held ``pulse_frames`` frames)."""
     lags = np.linspace(0.0, 0.3, 61) if lags_s is None else np.asarray(lags_s, float)
     best = (1, 0.0, np.inf)
     for d in range(1, max_delay + 1):
         for tau in lags:
             cost = 0.0
             for tr in traces:
-                model = _lag_response(d, float(tau), dt_s, len(tr))
+                model = _lag_response(d, float(tau), dt_s, len(tr), pulse_frames=pulse_frames)
                 cost += float(np.sum((tr - model) ** 2))
             if cost < best[2] - 1e-12:
                 best = (d, float(tau), cost)
@@ -197,6 +189,12 @@ class Identification:
         still_frames: frames at rest first, to measure the measurement's noise.
         max_wait_frames: longest wait for a pulse's motion to settle.
         give_up_s: a spot unseen this long ends the identification as failed (``failed`` says why).
+        pulse_s: how long each pulse lasts (whole frames, at least one: ``pulse_frames``). Every
+            frame count above, the delays tried and the waits after a lost spot scale with it, so
+            that a faster camera sees the same pulses: a one-frame pulse at 60 frames/s moves the
+            spot and loses to friction 2.4x less than at 25, and its friction went unmeasured
+            (family member 4702 at 60 frames/s: friction 0.34 units/s read as none and as play, a
+            limit cycle at 0.66 px of error against 0.22 px at 25 frames/s).
     """
 
     #: The measured pulses (sign, share of the grown rate): clean ones follow one of the same sign,
@@ -211,13 +209,18 @@ class Identification:
                 (-1.0, 1 / 3), (1.0, 1.0), (1.0, 1 / 3), (-1.0, 1.0))
 
     def __init__(self, n: int, dt_s: float, max_rate, target_px: float = 4.0, still_frames: int = 6,
-                 max_wait_frames: int = 20, give_up_s: float = 15.0):
+                 max_wait_frames: int = 20, give_up_s: float = 15.0, pulse_s: float = 0.04):
         self.n = int(n)
         self.dt = float(dt_s)
         self.max_rate = np.broadcast_to(np.asarray(max_rate, float), (self.n,)).copy()
         self.target_px = float(target_px)
-        self.still_frames = int(still_frames)
-        self.max_wait = int(max_wait_frames)
+        #: Frames each pulse is held (``pulse_s`` in whole frames; 1 at 25 frames/s).
+        self.pulse_frames = max(1, int(round(float(pulse_s) / self.dt)))
+        P = self.pulse_frames
+        self.still_frames = int(still_frames) * P
+        self.max_wait = int(max_wait_frames) * P
+        #: The longest loop delay tried (frames): the same time whatever the frame rate.
+        self.max_delay = self._MAX_DELAY * P
         self.give_up_s = float(give_up_s)
         self.J = np.zeros((2, self.n))
         self.backlash = np.zeros(self.n)
@@ -270,14 +273,16 @@ class Identification:
             return v
         if meas is None:
             self._blind += 1
-            if self._mode == "watch" and self._blind == 8 and not self._undone:
+            P = self.pulse_frames
+            if self._mode == "watch" and 8 * P <= self._blind < 9 * P and not self._undone:
                 v[self._i] = -self._last_cmd
-                self._undone = True
-            elif self._undone and self._blind >= 20 and (self._blind - 20) % 12 == 0 and self._last_cmd:
+                self._undone = self._blind == 9 * P - 1
+            elif self._undone and self._blind >= 20 * P and (self._blind - 20 * P) % (12 * P) < P and self._last_cmd:
                 # Still hidden where the undo left it (the undo falls short by the play and the
                 # friction, often onto the glint that hid it): step along the same actuator, each
                 # time one pulse further the other way (+1, -2, +3 ...), until the spot shows.
-                self._nudges += 1
+                if (self._blind - 20 * P) % (12 * P) == 0:
+                    self._nudges += 1
                 v[self._i] = (-1) ** self._nudges * self._nudges * self._last_cmd
             if self._blind * self.dt > self.give_up_s:
                 self.failed = (f"the spot was not seen for {self.give_up_s:.0f} s during the start-up identification "
@@ -314,9 +319,11 @@ class Identification:
             return v
         self._trace.append(meas - self._pulse_from)
         self._wait += 1
-        # Only while the pulse moves the spot does a period's length matter: the first one is the
+        if self._wait < self.pulse_frames:
+            v[self._i] = self._last_cmd  # the pulse is held for its whole length
+        # Only while the pulse moves the spot does a period's length matter: the first ones are the
         # pulse's own duration, the next few time its motion; once at rest the spot waits as well.
-        moving = (self._delay if self._delay is not None else 3) + 1
+        moving = (self._delay if self._delay is not None else 3 * self.pulse_frames) + self.pulse_frames
         self._spoiled |= bool(irregular) and self._wait <= moving
         if self._settled():
             if self._spoiled:
@@ -336,16 +343,19 @@ class Identification:
         return v
 
     def _settled(self) -> bool:
-        """Whether the spot has stopped moving after the pulse (three quiet frames). Until the
+        """Whether the spot has stopped moving after the pulse (three quiet pulse lengths). Until the
         delay is known, a pulse waits long enough for the slowest loop to show it."""
         tr = self._trace
         if self._wait >= self.max_wait:
             return True
-        min_wait = self._MAX_DELAY + 2 if self._delay is None else self._delay + 2
-        if self._wait < min_wait or len(tr) < 4:
+        min_wait = (self.max_delay if self._delay is None else self._delay) + self.pulse_frames + 1
+        P = self.pulse_frames
+        if self._wait < min_wait or len(tr) < 4 * P:
             return False
         moved = float(np.hypot(*tr[-1]))
-        steps = [float(np.hypot(*(tr[-k] - tr[-k - 1]))) for k in (1, 2, 3)]
+        # Quiet over three pulse lengths, not three frames: at a faster frame rate a lag's tail
+        # creeps less per frame, and a pulse cut short of it spoils the next one's trace.
+        steps = [float(np.hypot(*(tr[-k * P] - tr[-(k + 1) * P]))) for k in (1, 2, 3)]
         return max(steps) < max(2 * self.noise_px, 0.02 * moved)
 
     def _threshold(self) -> float:
@@ -397,8 +407,9 @@ class Identification:
         # all the actuators' fits at the end.
         rates = np.array([d[k][1] * rate for k in clean])
         traces = [np.abs(d[k][3] @ u) for k in clean]
-        costs = [fit_gain_friction_lag(rates, traces, D, self.dt, with_cost=True)[3]
-                 for D in range(1, self._MAX_DELAY + 1)]
+        P = self.pulse_frames
+        costs = [fit_gain_friction_lag(rates, traces, D, self.dt, with_cost=True, pulse_frames=P)[3]
+                 for D in range(1, self.max_delay + 1)]
         self._fits.append({"i": i, "u": u, "rates": rates, "traces": traces, "costs": np.array(costs),
                            "rev": [(d[k][1] * rate, abs(float(d[k][2] @ u))) for k in rev if d[k][1] == 1.0],
                            "rate": rate})
@@ -416,11 +427,12 @@ class Identification:
     def _fit_actuator(self, fit: dict, delay: int):
         """(gain, friction, lag) of one actuator's pulses at ``delay``; (None, ...) when unusable."""
         rates, traces = fit["rates"], fit["traces"]
-        g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt)
-        if g * (f * self.dt) < 4.0 * self.noise_px:
+        P = self.pulse_frames
+        g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, pulse_frames=P)
+        if g * (f * self.dt * P) < 4.0 * self.noise_px:
             # Friction that loses less than the measurement can tell is not friction: refit without.
-            g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, frictionless=True)
-        if not (np.isfinite(g) and g * fit["rate"] * self.dt >= 6.0 * self.noise_px):
+            g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, frictionless=True, pulse_frames=P)
+        if not (np.isfinite(g) and g * fit["rate"] * self.dt * P >= 6.0 * self.noise_px):
             return None, None, None  # the pulses' motion cannot be told from the noise
         return g, f, lag
 
@@ -429,10 +441,11 @@ class Identification:
         self.stiction[i] = f
         fit["lag"] = lag
         # A reversal moves the spot less, by the play it takes up first.
-        lost = [max(0.0, _pulse_motion(r, f, lag, self.dt) - seen / g) for r, seen in fit["rev"]]
+        P = self.pulse_frames
+        lost = [max(0.0, _pulse_motion(r, f, lag, self.dt, pulse_frames=P) - seen / g) for r, seen in fit["rev"]]
         play = float(np.mean(lost)) if lost else 0.0
         # Under 15 % of a pulse, or within the noise, the difference is not play.
-        full = _pulse_motion(fit["rate"], f, lag, self.dt)
+        full = _pulse_motion(fit["rate"], f, lag, self.dt, pulse_frames=P)
         self.backlash[i] = play if play > 0.15 * full and play * g > 4.0 * self.noise_px else 0.0
 
     def _next_actuator(self) -> None:

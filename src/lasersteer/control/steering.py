@@ -79,7 +79,8 @@ class ControlConfig:
         within the first distance of it and stops beyond the second (linearly between).
     stall_release_s: after this long held with no fault, a measured spot on the reference lets it go on.
     drive_headroom: the reference asks at most this share of what the drive can do along the path.
-    dwell_frames: frames the reference waits on a single shot with the spot on it.
+    dwell_s: how long the reference waits on a single shot with the spot on it (whole frames, at
+        least one): a shot's dose is the laser's power times this, whatever the camera's frame rate.
     gate_window_px: how far back along the path the gate looks for the measured spot.
     lost_coast_s, lost_advance_s: when the spot is lost, coast on the model this long, the
         reference advancing for the first ``lost_advance_s`` (out of a glint that hid it); the
@@ -92,6 +93,8 @@ class ControlConfig:
     reach_probe_s: an actuation fault that lasts this long is probed: if the drive moves the spot
         back, the target is beyond its reach (skipped, reported); if not, it is a stall.
     id_target_px: a pulse of the identification must move the spot this far.
+    id_pulse_s: each pulse of the identification is held this long (whole frames, at least one),
+        so that its motion, and what friction takes from it, does not shrink with a faster camera.
     broyden_gain, broyden_min_px: the online Jacobian update: secants over the frames it takes
         the spot to move ``broyden_min_px`` (either update), each correcting J by ``broyden_gain``
         of its error (``jacobian_update = 'broyden'`` only).
@@ -173,13 +176,14 @@ class ControlConfig:
     transit_lag_px: tuple[float, float] = (1.5, 5.0)
     stall_release_s: float = 1.0
     drive_headroom: float = 0.6
-    dwell_frames: int = 2
+    dwell_s: float = 0.08
     gate_window_px: float = 6.0
     lost_coast_s: float = 3.0
     lost_advance_s: float = 1.6
     reidentify_px: float = 25.0
     reach_probe_s: float = 1.0
     id_target_px: float = 4.0
+    id_pulse_s: float = 0.04
     broyden_gain: float = 0.3
     broyden_min_px: float = 6.0
     spatial_jacobian: bool = True
@@ -310,7 +314,8 @@ class LaserSteering:
         self.estimating = jacobian is None
         self._J: np.ndarray | None = None if jacobian is None or callable(jacobian) else \
             self._check_jacobian(np.asarray(jacobian, float))
-        self._id = Identification(n, self.dt, rate, config.id_target_px) if self.estimating else None
+        self._id = Identification(n, self.dt, rate, config.id_target_px, pulse_s=config.id_pulse_s) \
+            if self.estimating else None
         self.identification: IdentificationResult | None = None
         self._broyden: Broyden | None = None
         self._friction: FrictionEstimator | None = None
@@ -598,7 +603,7 @@ class LaserSteering:
         off = self._runaway(meas, desired, idx)
         if self.estimating and not faults and off:
             # The estimate has gone wrong (the spot runs away from the path): identify again, from here.
-            self._id = Identification(self.n, self.dt, self.max_rate, cfg.id_target_px)
+            self._id = Identification(self.n, self.dt, self.max_rate, cfg.id_target_px, pulse_s=cfg.id_pulse_s)
             self._integral[:] = 0
             self._broyden = None
             self._offs.clear()
@@ -1205,7 +1210,7 @@ class LaserSteering:
         self._integral = self._integral + (ref - s) * self.dt
         _, on_shot = p.advance(self.dt, share)
         if on_shot:
-            self._dwell = cfg.dwell_frames
+            self._dwell = max(1, int(round(cfg.dwell_s / self.dt)))
         if p.done and lag < cfg.paper_arrival_px and measured is not None:
             self.done = True  # only on a spot seen at the end, never on one coasted blind
         return v, ref, idx

@@ -300,7 +300,8 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
                              dt_s=dt, keep_out=keep, controller=config.controller, report=report,
                              injected=config.faults, power_w=config.laser_power_w, profile=config.spot_profile)
     metrics.update(scored)
-    metrics.update({k: report.get(k) for k in ("identified_backlash", "identified_delay_frames", "identified_lag_s",
+    metrics.update({k: report.get(k) for k in ("identified_backlash", "identified_stiction", "identified_delay_frames",
+                                                "identified_lag_s",
                                                 "identification_rejected_pulses", "irregular_periods", "gate_refusals",
                                                 "skipped_regions")})
     metrics.update({"sim_wall_s": wall, "realtime_factor": metrics["total_time_s"] / max(wall, 1e-9),

@@ -348,14 +348,15 @@ class Identification:
         tr = self._trace
         if self._wait >= self.max_wait:
             return True
-        min_wait = (self.max_delay if self._delay is None else self._delay) + self.pulse_frames + 1
         P = self.pulse_frames
-        if self._wait < min_wait or len(tr) < 4 * P:
+        # The delay, then two pulse lengths: after a reversal the motor crosses the play first.
+        min_wait = (self.max_delay if self._delay is None else self._delay) + 2 * P
+        if self._wait < min_wait or len(tr) < 3 * P + 1:
             return False
         moved = float(np.hypot(*tr[-1]))
-        # Quiet over three pulse lengths, not three frames: at a faster frame rate a lag's tail
-        # creeps less per frame, and a pulse cut short of it spoils the next one's trace.
-        steps = [float(np.hypot(*(tr[-k * P] - tr[-(k + 1) * P]))) for k in (1, 2, 3)]
+        # Quiet over the last three pulse lengths, not three frames: at a faster frame rate a lag's
+        # tail creeps less per frame, and a pulse cut short of it spoils the next one's trace.
+        steps = [float(np.hypot(*(tr[-1 - (k - 1) * P] - tr[-1 - k * P]))) for k in (1, 2, 3)]
         return max(steps) < max(2 * self.noise_px, 0.02 * moved)
 
     def _threshold(self) -> float:

@@ -2,6 +2,7 @@
 
     python benchmarks/bench_family.py --seeds 4400-4599 [--jacobian estimated] [--regions-from truth]
         [--scheduler ADDRESS] [--workers 2] [--variant '{"control": {"kp": 15}}'] [--out DIR]
+        (another camera: --variant '{"plant": {"frame_rate_hz": 60}}')
 
 Each seed draws one drive from :func:`lasersteer.sim.family.sample_drive` (2-9 actuators, gains
 over 20x, lag, stiction, backlash, nonlinearity, 1-3 frames of latency, noise; 10 % of draws are

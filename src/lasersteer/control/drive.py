@@ -23,7 +23,11 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["DriveModel", "FrictionEstimator", "DelayWatch"]
+__all__ = ["DriveModel", "FrictionEstimator", "DelayWatch", "MAX_LOOP_DELAY_S"]
+
+#: The longest loop delay (camera plus drive) the delay watch tries, and the model keeps motion for:
+#: 6 frames at the paper's 25 frames/s, the same time at any other rate.
+MAX_LOOP_DELAY_S = 0.24
 
 
 class DriveModel:
@@ -51,8 +55,8 @@ class DriveModel:
         self._out = np.zeros(self.n)
         self._side = np.zeros(self.n)
         self._scale = np.full(self.n, 1e-300)
-        # Long enough for the longest delay the identification tries at any frame rate (240 ms).
-        keep = max(16, int(np.ceil(0.3 / self.dt)) + 4)
+        # Long enough for the longest delay tried at any frame rate, with room to spare.
+        keep = max(16, int(np.ceil(MAX_LOOP_DELAY_S / self.dt)) + 8)
         self._motion: deque[np.ndarray] = deque(maxlen=keep)
         self._sensitivity: deque[np.ndarray] = deque(maxlen=keep)
         self._sens = np.zeros(self.n)
@@ -228,8 +232,7 @@ class DelayWatch:
 
     def __init__(self, dt_s: float, max_delay: int | None = None, window_s: float = 2.0, every_s: float = 0.5,
                  min_motion_px: float = 10.0, margin: float = 0.5, cap_px: float = 5.0):
-        # Delays up to 240 ms whatever the frame rate (6 frames at 25 frames/s), as the identification tries.
-        self.max_delay = max(6, int(round(0.24 / dt_s))) if max_delay is None else int(max_delay)
+        self.max_delay = max(6, int(round(MAX_LOOP_DELAY_S / dt_s))) if max_delay is None else int(max_delay)
         self.window = max(8, int(round(window_s / dt_s)))
         self.every = max(1, int(round(every_s / dt_s)))
         self.min_motion_px = float(min_motion_px)

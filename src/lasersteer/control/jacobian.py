@@ -219,7 +219,8 @@ class Identification:
         P = self.pulse_frames
         self.still_frames = int(still_frames) * P
         self.max_wait = int(max_wait_frames) * P
-        #: The longest loop delay tried (frames): the same time whatever the frame rate.
+        #: The longest loop delay tried (frames): six pulse lengths (240 ms at 25 frames/s, 200 ms
+        #: at 60, where a pulse is two frames of 16.7 ms).
         self.max_delay = self._MAX_DELAY * P
         self.give_up_s = float(give_up_s)
         self.J = np.zeros((2, self.n))

@@ -378,6 +378,8 @@ def _inset(main: _Canvas, plan: Plan, image, performed, laser, occupied: list) -
 
 
 def _compose(plan: Plan, image, performed, laser, title: str | None, legend_items, scale: float = 2.0) -> np.ndarray:
+    if _has_power_plan(plan):
+        legend_items = [legend_items[0], ("ramp", "planned laser power, 0 -> 100 %", MAGENTA), *legend_items[1:]]
     cv = _Canvas(image, plan.image_size, scale)
     occupied: list = []
     _draw_paths(cv, plan, performed, laser, node_labels=True, occupied=occupied)
@@ -396,15 +398,14 @@ def draw_plan(plan: Plan, image: np.ndarray | None = None, performed: np.ndarray
     """The plan drawn over ``image`` (BGR uint8; a dark canvas when None), at ``scale`` x its size.
 
     Region outlines yellow; the desired path magenta, wide where the surgical laser is planned
-    on (darker where the plan's dose profile turns its power down: :func:`power_colour`), pale and dotted where only the aiming laser is (transits, and a sinusoid's excursions
+    on (darker where the plan's dose profile turns its power down: :func:`power_colour`), pale and
+    dotted where only the aiming laser is (transits, and a sinusoid's excursions
     out of the region); the keep-out zone red; node numbers beside small marks (0 is the start);
     a legend, a scale bar in millimetres, and a zoomed inset of the busiest region.
     ``performed`` (N, 2), if given, is drawn in green over the desired path like the paper's Fig. 5.
     """
     items = [("wide", "desired path, surgical laser", MAGENTA), ("dots", "desired path, aiming laser only", AIM_PINK),
              ("outline", "region outline", YELLOW), ("mark", "nodes (0: start)", MAGENTA)]
-    if _has_power_plan(plan):
-        items.insert(1, ("ramp", "planned laser power, 0 -> 100 %", MAGENTA))
     if performed is not None:
         items.insert(2, ("line", "performed (spot)", GREEN))
     if plan.no_fire is not None:
@@ -421,8 +422,6 @@ def draw_run(plan: Plan, image: np.ndarray | None, run: RunArrays, title: str | 
     items = [("wide", "desired, surgical laser", MAGENTA), ("dots", "desired, aiming laser only", AIM_PINK),
              ("line", "performed (true spot)", GREEN), ("line", "performed, surgical laser on", (60, 255, 60)),
              ("outline", "region outline (planned)", YELLOW), ("mark", "nodes (0: start)", MAGENTA)]
-    if _has_power_plan(plan):
-        items.insert(1, ("ramp", "planned laser power, 0 -> 100 %", MAGENTA))
     if plan.no_fire is not None:
         items.append(("fill", "keep-out zone", KEEP_OUT))
     return _compose(plan, image, run.true_px, run.laser, title, items, scale)

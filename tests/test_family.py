@@ -135,17 +135,19 @@ def test_the_identification_measures_again_a_pulse_a_late_command_stretched():
     assert max(broken) > 0.3  # the same drives, not told: the test can fail
 
 
-def _identify_at(frame_rate_hz: float, pulse_s: float | None = None):
-    """The identification of one drive (friction, play, lag, 3 frames of camera latency) at a frame rate."""
+def _identify_at(frame_rate_hz: float, pulse_s: float | None = None, cfg: DriveConfig | None = None):
+    """The identification of one drive (by default: friction, play, lag, 3 frames of camera
+    latency) at a frame rate."""
     from lasersteer.control.jacobian import Identification
     from lasersteer.sim.family import LinearDrive
 
-    cfg = DriveConfig(columns_px=((10.0, 1.5), (-2.0, 12.0)), lag_s=0.053, stiction=(0.34, 0.30),
-                      backlash=(0.07, 0.25), max_rate=(8.8, 9.5), latency_frames=3)
+    cfg = cfg or DriveConfig(columns_px=((10.0, 1.5), (-2.0, 12.0)), lag_s=0.053, stiction=(0.34, 0.30),
+                             backlash=(0.07, 0.25), max_rate=(8.8, 9.5), latency_frames=3)
     drive = LinearDrive(cfg, rng=np.random.default_rng(0))
     rng = np.random.default_rng(1)
     dt = 1.0 / frame_rate_hz
-    ident = Identification(2, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}))
+    n = np.asarray(cfg.columns_px).reshape(2, -1).shape[1]
+    ident = Identification(n, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}))
     history = [drive.spot_px().copy()]
     for _ in range(20000):
         if ident.finished:
@@ -169,6 +171,24 @@ def test_the_identification_measures_friction_and_play_whatever_the_frame_rate(f
     if frame_rate_hz == 60.0:
         broken, _ = _identify_at(frame_rate_hz, pulse_s=1.0 / frame_rate_hz)  # one-frame pulses, as before
         assert not np.allclose(broken.stiction, cfg.stiction, rtol=0.25), broken.stiction
+
+
+@pytest.mark.parametrize("frame_rate_hz", [25.0, 60.0])
+def test_a_slow_drive_s_play_is_measured_after_its_tail_not_during_it(frame_rate_hz):
+    # A 120 ms lag: a pulse's tail creeps on for half a second. Cut short, it crept into the next
+    # pulse, so that reversals looked shorter and clean pulses longer than they were, and their
+    # difference overstated the play (family member 4772 at 60 frames/s: 0.39 units read for 0.28,
+    # compensated in full, and the loop chattered to the time limit); a reversal cut before the
+    # spot had moved at all read friction as play. And plays under 15 % of a pulse were dismissed
+    # (0.5 px on a 54 px/unit actuator). Before the fix this drive (five of 4772's seven actuators)
+    # read 0.0 for 0.89 px and for 0.50 px at 25 frames/s, and 1.06 px for 0.89 at 60.
+    cfg = DriveConfig(columns_px=((-31.6, 6.8, -1.93, -15.8, -22.4), (-3.1, 4.2, -2.49, 23.2, -48.6)), lag_s=0.119,
+                      stiction=(0.07, 0.0, 0.336, 0.0, 0.0), backlash=(0.058, 0.258, 0.284, 0.0, 0.0094),
+                      max_rate=(7.8, 33.0, 58.5, 8.8, 4.76), latency_frames=2)
+    res, _ = _identify_at(frame_rate_hz, cfg=cfg)
+    gain = np.hypot(*np.asarray(cfg.columns_px).reshape(2, -1))
+    seen_px, true_px = res.backlash * np.hypot(*res.jacobian), np.asarray(cfg.backlash) * gain
+    assert np.all(np.abs(seen_px - true_px) <= 0.15 * true_px + 0.12), (seen_px, true_px)
 
 
 def test_a_faster_camera_steers_as_well_as_the_papers_25_frames_per_second():

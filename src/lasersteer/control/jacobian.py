@@ -3,7 +3,7 @@
 Nothing here knows an actuator's units. The identification is told only each
 actuator's declared velocity limit (units/s) and the frame period; it derives
 its steps from them and grows them until the spot moves measurably. For every
-actuator in turn it commands one-frame pulses and watches the spot:
+actuator in turn it commands pulses (held 40 ms, ``pulse_s``) and watches the spot:
 
 * noise: the spot's scatter while nothing moves (the first frames), which sets
   what "measurably" means (a few px, at least 20 sigma);
@@ -12,7 +12,9 @@ actuator in turn it commands one-frame pulses and watches the spot:
 * measurement: +, +, -, -, + pulses of that size. The clean ones (same direction
   as the one before) give the column of J (displacement over commanded motion);
   a reversal moves the spot less by the actuator's play, so
-  play = step (1 - |reversal| / |clean|); each pulse waits until the spot settles;
+  play = step (1 - |reversal| / |clean|); each pulse waits until the spot settles and,
+  once a lag is measured, until the drive's input has made 99 % of its motion (a slow drive's
+  tail, cut short, creeps into the next pulse and overstates the play);
 * delay and lag: the clean pulses' per-frame traces are fitted by a pure delay of
   D frames (camera plus drive) and a first-order lag tau, which the latency
   predictor then uses.
@@ -59,6 +61,12 @@ class IdentificationResult:
 #: The lag is modelled in the same steps as :class:`lasersteer.control.drive.DriveModel` runs it, so
 #: that the lag fitted here is the one that reproduces the traces there.
 _SUBSTEPS = 4
+
+
+#: A pulse is not settled before the drive's input has made this share of its motion: a pulse cut
+#: short leaves its tail to creep into the next one's trace, which makes a reversal look shorter
+#: and a clean pulse longer than they are, so that their difference overstates the play.
+_SETTLED_SHARE = 0.99
 
 
 def _lag_response(delay: int, lag_s: float, dt_s: float, frames: int, substeps: int = _SUBSTEPS,
@@ -243,6 +251,9 @@ class Identification:
         self._disp: list[tuple[float, np.ndarray, np.ndarray]] = []  # (sign, displacement, trace)
         self._traces: list[np.ndarray] = []
         self._delay: int | None = None
+        #: Frames after a pulse's start until the drive's input has made :data:`_SETTLED_SHARE` of its
+        #: motion (the pulse, then the lag's tail), once a lag is measured.
+        self._input_frames = 0
         self._fits: list[dict] = []
         self._blind = 0
         self._undone = False
@@ -350,8 +361,14 @@ class Identification:
         if self._wait >= self.max_wait:
             return True
         P = self.pulse_frames
-        # The delay, then two pulse lengths: after a reversal the motor crosses the play first.
-        min_wait = (self.max_delay if self._delay is None else self._delay) + 2 * P
+        # The delay, then two pulse lengths, or until the drive's input has made its motion, the
+        # longer: after a reversal the input crosses the play first and the spot sits still, which
+        # the quiet test below would take for settled. The loop delay is counted in frames and the
+        # lag in seconds, so at a faster camera the delay shrinks and the lag does not (family
+        # member 4763 at 60 frames/s: reversals cut short before the spot moved, their motion
+        # spilt into the next pulse, and friction of 1.5 units/s was read as none and as play).
+        delay = self.max_delay if self._delay is None else self._delay
+        min_wait = delay + max(2 * P, self._input_frames - 1)
         if self._wait < min_wait or len(tr) < 3 * P + 1:
             return False
         moved = float(np.hypot(*tr[-1]))
@@ -374,6 +391,14 @@ class Identification:
                 return
             self._seq = 0
             self._disp = []
+            if self._delay is None and not self._input_frames:
+                # The first actuator's measured pulses: its last growth pulse tells the lag for their
+                # waits (the fits refine it); a growth pulse may be a reversal, which only delays its
+                # start and so errs on the longer wait.
+                total = float(np.hypot(*disp))
+                along = trace @ (disp / max(total, 1e-12)) / max(total, 1e-12)
+                _, lag_s = fit_delay_lag([along], self.dt, self.max_delay, pulse_frames=self.pulse_frames)
+                self._input_frames = self._frames_to_settle(lag_s)
             return
         sign, share = self.SEQUENCE[self._seq]
         self._disp.append((self._flip * sign, share, disp, trace))  # the sign as commanded
@@ -424,7 +449,14 @@ class Identification:
             self._next_actuator()
             return
         self._set_actuator(i, u, g, f, lag, self._fits[-1])
+        self._input_frames = self._frames_to_settle(float(np.median([fit["lag"] for fit in self._fits if "lag" in fit])))
         self._next_actuator()
+
+    def _frames_to_settle(self, lag_s: float) -> int:
+        """Frames from a pulse's start until the drive's input has made :data:`_SETTLED_SHARE` of its
+        motion through a lag of ``lag_s`` (at most the longest wait)."""
+        share = _lag_response(1, lag_s, self.dt, self.max_wait, pulse_frames=self.pulse_frames)
+        return int(np.argmax(share >= _SETTLED_SHARE)) + 1 if share[-1] >= _SETTLED_SHARE else self.max_wait
 
     def _fit_actuator(self, fit: dict, delay: int):
         """(gain, friction, lag) of one actuator's pulses at ``delay``; (None, ...) when unusable."""
@@ -446,9 +478,11 @@ class Identification:
         P = self.pulse_frames
         lost = [max(0.0, _pulse_motion(r, f, lag, self.dt, pulse_frames=P) - seen / g) for r, seen in fit["rev"]]
         play = float(np.mean(lost)) if lost else 0.0
-        # Under 15 % of a pulse, or within the noise, the difference is not play.
+        # Under 5 % of a pulse, or within the noise, the difference is not play (what is left of
+        # the tails and of the friction's misfit; 15 % until the pulses waited out their tails, which
+        # dismissed plays up to 1.5 px on strong actuators).
         full = _pulse_motion(fit["rate"], f, lag, self.dt, pulse_frames=P)
-        self.backlash[i] = play if play > 0.15 * full and play * g > 4.0 * self.noise_px else 0.0
+        self.backlash[i] = play if play > 0.05 * full and play * g > 4.0 * self.noise_px else 0.0
 
     def _next_actuator(self) -> None:
         self._i += 1

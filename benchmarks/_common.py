@@ -28,11 +28,20 @@ def table(headers: list[str], rows: list[list]) -> str:
 
 
 def git_rev() -> str:
+    """The commit of the lasersteer that runs (the imported package's tree, not the working
+    directory's: an old version run from a worktree through PYTHONPATH names its own), with
+    "+changes" when its sources differ from that commit."""
+    import lasersteer
+
+    src = os.path.dirname(os.path.abspath(lasersteer.__file__))
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
+        rev = subprocess.run(["git", "-C", src, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             check=True).stdout.strip()
+        changed = subprocess.run(["git", "-C", src, "status", "--porcelain", "--", "."], capture_output=True,
+                                 text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+    return rev + ("+changes" if changed else "")
 
 
 def with_variant(config, variant: dict):

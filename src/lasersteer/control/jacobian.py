@@ -449,7 +449,8 @@ class Identification:
             self._next_actuator()
             return
         self._set_actuator(i, u, g, f, lag, self._fits[-1])
-        self._input_frames = self._frames_to_settle(float(np.median([fit["lag"] for fit in self._fits if "lag" in fit])))
+        lags = [fit["lag"] for fit in self._fits if "lag" in fit]
+        self._input_frames = self._frames_to_settle(float(np.median(lags)))
         self._next_actuator()
 
     def _frames_to_settle(self, lag_s: float) -> int:
@@ -480,7 +481,7 @@ class Identification:
         play = float(np.mean(lost)) if lost else 0.0
         # Under 5 % of a pulse, or within the noise, the difference is not play (what is left of
         # the tails and of the friction's misfit; 15 % until the pulses waited out their tails, which
-        # dismissed plays up to 1.5 px on strong actuators).
+        # dismissed plays of 0.4-1.3 px on strong actuators).
         full = _pulse_motion(fit["rate"], f, lag, self.dt, pulse_frames=P)
         self.backlash[i] = play if play > 0.05 * full and play * g > 4.0 * self.noise_px else 0.0
 

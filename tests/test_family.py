@@ -146,8 +146,7 @@ def _identify_at(frame_rate_hz: float, pulse_s: float | None = None, cfg: DriveC
     drive = LinearDrive(cfg, rng=np.random.default_rng(0))
     rng = np.random.default_rng(1)
     dt = 1.0 / frame_rate_hz
-    n = np.asarray(cfg.columns_px).reshape(2, -1).shape[1]
-    ident = Identification(n, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}))
+    ident = Identification(cfg.n_actuators, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}))
     history = [drive.spot_px().copy()]
     for _ in range(20000):
         if ident.finished:

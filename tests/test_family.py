@@ -188,6 +188,31 @@ def test_a_slow_drive_s_play_is_measured_after_its_tail_not_during_it(frame_rate
     gain = np.hypot(*np.asarray(cfg.columns_px).reshape(2, -1))
     seen_px, true_px = res.backlash * np.hypot(*res.jacobian), np.asarray(cfg.backlash) * gain
     assert np.all(np.abs(seen_px - true_px) <= 0.15 * true_px + 0.12), (seen_px, true_px)
+    # Each clean pulse follows one whose input still moves (1 % of it after the wait): left in its
+    # trace, that tail read the frictionless actuators' gains 0.9-1.5 % high at 60 frames/s.
+    # (At 25 frames/s it is 0.7 % at most, too near the noise to test.)
+    if frame_rate_hz == 60.0:
+        frictionless = np.asarray(cfg.stiction) == 0.0
+        rel = np.hypot(*res.jacobian)[frictionless] / gain[frictionless] - 1.0
+        assert np.all(np.abs(rel) < 0.006), rel
+
+
+@pytest.mark.parametrize("frame_rate_hz", [25.0, 60.0])
+def test_friction_is_told_by_what_it_takes_through_the_lag_not_over_the_pulse_alone(frame_rate_hz):
+    # Through 99 ms of lag a pulse's motion lasts several lags, and friction takes its share all
+    # that time. Counted over the pulse's own frames, the friction of three weak actuators of family
+    # member 4819 lost less than the noise could tell, was refitted as none, and the gain took the
+    # loss: 4.1 px/unit read for 8.4, 3.6 for 4.7 at 60 frames/s, and the loop chattered to the
+    # time limit. Here four of 4819's eight actuators, with less noise than 4819's camera: before
+    # the fix the last read 3.7 px/unit for 4.7 at 25 frames/s and 3.6 at 60, its friction none.
+    cfg = DriveConfig(columns_px=((50.05, 3.66, 1.31, 3.12), (47.22, -3.25, 8.29, -3.55)), lag_s=0.0988,
+                      stiction=(0.0, 1.192, 0.425, 0.388), backlash=(0.0, 0.579, 0.333, 0.376),
+                      max_rate=(3.81, 47.44, 12.57, 20.77), latency_frames=2)
+    res, _ = _identify_at(frame_rate_hz, cfg=cfg)
+    gain = np.hypot(*np.asarray(cfg.columns_px).reshape(2, -1))
+    assert np.allclose(np.hypot(*res.jacobian), gain, rtol=0.15), np.hypot(*res.jacobian)
+    assert np.allclose(res.stiction[1:], cfg.stiction[1:], rtol=0.3), res.stiction
+    assert res.stiction[0] * gain[0] < 0.5  # px/s: the strong, frictionless one stays frictionless
 
 
 def test_a_faster_camera_steers_as_well_as_the_papers_25_frames_per_second():

@@ -94,14 +94,17 @@ def _lag_response(delay: int, lag_s: float, dt_s: float, frames: int, substeps: 
     return out
 
 
-def _pulse_motion(rate: float, friction: float, lag_s: float, dt_s: float, frames: int = 12,
+def _pulse_motion(rate: float, friction: float, lag_s: float, dt_s: float, frames: int | None = None,
                   substeps: int = _SUBSTEPS, pulse_frames: int = 1) -> float:
     """Output motion (units) of a command at ``rate`` held ``pulse_frames`` frames, through a lag and
-    Coulomb friction (``frames`` frames after the pulse's start per frame of pulse)."""
+    Coulomb friction, over the first ``frames`` frames from the pulse's start (None: the whole
+    motion, to ten lags after the pulse's end, which leave e^-10 of it)."""
     h = dt_s / substeps
     a = 1.0 if lag_s <= 0 else 1.0 - np.exp(-h / lag_s)
+    if frames is None:
+        frames = pulse_frames + int(np.ceil(10.0 * max(lag_s, 0.0) / dt_s))
     r, pos = 0.0, 0.0
-    for k in range(frames * pulse_frames * substeps):
+    for k in range(frames * substeps):
         cmd = rate if k < substeps * pulse_frames else 0.0
         r += a * (cmd - r)
         pos += max(abs(r) - friction, 0.0) * h
@@ -438,7 +441,9 @@ class Identification:
         costs = [fit_gain_friction_lag(rates, traces, D, self.dt, with_cost=True, pulse_frames=P)[3]
                  for D in range(1, self.max_delay + 1)]
         self._fits.append({"i": i, "u": u, "rates": rates, "traces": traces, "costs": np.array(costs),
-                           "rev": [(d[k][1] * rate, abs(float(d[k][2] @ u))) for k in rev if d[k][1] == 1.0],
+                           "prev": [(d[k - 1][1] * rate, len(d[k - 1][3])) for k in clean],
+                           "rev": [(d[k][1] * rate, abs(float(d[k][2] @ u)), len(d[k][3]), d[k - 1][1] * rate,
+                                    len(d[k - 1][3])) for k in rev if d[k][1] == 1.0],
                            "rate": rate})
         if self._delay is None:
             self._delay = int(np.argmin(costs)) + 1  # for the next pulses' waits; refined at the end
@@ -448,7 +453,7 @@ class Identification:
             self.J[:, i] = 0.0
             self._next_actuator()
             return
-        self._set_actuator(i, u, g, f, lag, self._fits[-1])
+        self._set_actuator(i, u, g, f, lag, self._fits[-1], int(np.argmin(costs)) + 1)
         lags = [fit["lag"] for fit in self._fits if "lag" in fit]
         self._input_frames = self._frames_to_settle(float(np.median(lags)))
         self._next_actuator()
@@ -464,20 +469,57 @@ class Identification:
         rates, traces = fit["rates"], fit["traces"]
         P = self.pulse_frames
         g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, pulse_frames=P)
-        if g * (f * self.dt * P) < 4.0 * self.noise_px:
+        slow = float(np.min(rates))
+        lost_px = g * (_pulse_motion(slow, 0.0, lag, self.dt, pulse_frames=P)
+                       - _pulse_motion(slow, f, lag, self.dt, pulse_frames=P))
+        frictionless = lost_px < 4.0 * self.noise_px
+        if frictionless:
             # Friction that loses less than the measurement can tell is not friction: refit without.
+            # What it loses is counted through the lag, on the slowest pulse: the lagged motion lasts
+            # several lags, and friction takes its share all that time (counted over the pulse's own
+            # frames only, 99 ms of lag at 60 frames/s lost 0.1 px where the slow pulses lost 0.8 px:
+            # family member 4819's friction of 0.43 units/s was read as none and its gain as half).
             g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, frictionless=True, pulse_frames=P)
         if not (np.isfinite(g) and g * fit["rate"] * self.dt * P >= 6.0 * self.noise_px):
             return None, None, None  # the pulses' motion cannot be told from the noise
+        if "prev" in fit and lag > 0:
+            # Each clean pulse follows one the same way whose input still moves (1 % of its motion
+            # after the 99 % wait, 3 % of a third-size pulse's): that tail, as this fit predicts
+            # it, is taken out and the pulses fitted again. Left in, it read gains 1-1.5 % high
+            # at 60 frames/s on a 120 ms lag, and the plays (a reversal less a clean pulse) 1 % of
+            # a pulse high with them.
+            traces = [tr - g * self._tail(r0, n0, len(tr), f, lag, delay) for tr, (r0, n0) in zip(traces, fit["prev"])]
+            g2, f2, lag2 = fit_gain_friction_lag(rates, traces, delay, self.dt, frictionless=frictionless,
+                                                 pulse_frames=P)
+            if np.isfinite(g2) and g2 > 0:
+                g, f, lag = g2, f2, lag2
         return g, f, lag
 
-    def _set_actuator(self, i: int, u: np.ndarray, g: float, f: float, lag: float, fit: dict) -> None:
+    def _tail(self, rate: float, n0: int, frames: int, friction: float, lag_s: float, delay: int) -> np.ndarray:
+        """(frames,) motion (units) of a pulse at ``rate`` measured ``n0`` frames that the next
+        pulse's measurements 1..frames still show."""
+        seen = _pulse_traces(np.array([rate]), np.array([friction]), np.array([lag_s]), delay, self.dt,
+                             n0 + frames, pulse_frames=self.pulse_frames)[0, 0, 0]
+        return seen[n0:] - seen[n0 - 1]
+
+    def _set_actuator(self, i: int, u: np.ndarray, g: float, f: float, lag: float, fit: dict, delay: int) -> None:
         self.J[:, i] = g * u
         self.stiction[i] = f
         fit["lag"] = lag
-        # A reversal moves the spot less, by the play it takes up first.
+        # A reversal moves the spot less, by the play it takes up first: against what a clean pulse
+        # would have moved by the reversal's last measurement (n frames after its start, showing the
+        # motion up to n - delay + 1 frames from its start: a slow drive's tail still creeps on then),
+        # less what is left of the pulse before it (whose input still moves the other way when the
+        # reversal starts, 1 % of its motion after the 99 % wait, and must be undone as well). The
+        # whole motion against the bare reversal overstated member 4772's plays by 2 % of a pulse at
+        # 60 frames/s; a fixed 12 frames per frame of pulse understated them by 3-5 %.
         P = self.pulse_frames
-        lost = [max(0.0, _pulse_motion(r, f, lag, self.dt, pulse_frames=P) - seen / g) for r, seen in fit["rev"]]
+
+        def seen_by(rate_: float, n: int) -> float:
+            return _pulse_motion(rate_, f, lag, self.dt, frames=max(n - delay + 1, 1), pulse_frames=P)
+
+        lost = [max(0.0, seen_by(r, n) - (_pulse_motion(r0, f, lag, self.dt, pulse_frames=P) - seen_by(r0, n0))
+                    - seen / g) for r, seen, n, r0, n0 in fit["rev"]]
         play = float(np.mean(lost)) if lost else 0.0
         # Under 5 % of a pulse, or within the noise, the difference is not play (what is left of
         # the tails and of the friction's misfit; 15 % until the pulses waited out their tails, which
@@ -503,7 +545,7 @@ class Identification:
             for fit in self._fits:
                 g, f, lag = self._fit_actuator(fit, delay)
                 if g is not None:
-                    self._set_actuator(fit["i"], fit["u"], g, f, lag, fit)
+                    self._set_actuator(fit["i"], fit["u"], g, f, lag, fit, delay)
         lags = [f["lag"] for f in self._fits if "lag" in f]
         # One drive, one lag: the median of the actuators' (a robust pooled estimate).
         lag = float(np.median(lags)) if lags else 0.0

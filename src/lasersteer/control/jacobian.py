@@ -14,10 +14,12 @@ actuator in turn it commands pulses (held 40 ms, ``pulse_s``) and watches the sp
   a reversal moves the spot less by the actuator's play, so
   play = step (1 - |reversal| / |clean|); each pulse waits until the spot settles and,
   once a lag is measured, until the drive's input has made 99 % of its motion (a slow drive's
-  tail, cut short, creeps into the next pulse and overstates the play);
-* delay and lag: the clean pulses' per-frame traces are fitted by a pure delay of
-  D frames (camera plus drive) and a first-order lag tau, which the latency
-  predictor then uses.
+  tail, cut short, creeps into the next pulse and overstates the play); the 1 % left of the
+  pulse before is taken out of each pulse's measurement by the fitted model;
+* delay, lag and friction: the clean pulses' per-frame traces are fitted by a pure delay of
+  D frames (camera plus drive), a first-order lag tau and Coulomb friction (kept where it
+  loses more than the noise through the whole lagged motion), which the latency predictor
+  and the friction compensation then use.
 
 :class:`Broyden` then refines J online from the frames with enough motion (a Kalman filter on
 its entries by default, Broyden's fixed-share update as the alternative), and
@@ -482,7 +484,7 @@ class Identification:
             g, f, lag = fit_gain_friction_lag(rates, traces, delay, self.dt, frictionless=True, pulse_frames=P)
         if not (np.isfinite(g) and g * fit["rate"] * self.dt * P >= 6.0 * self.noise_px):
             return None, None, None  # the pulses' motion cannot be told from the noise
-        if "prev" in fit and lag > 0:
+        if lag > 0:
             # Each clean pulse follows one the same way whose input still moves (1 % of its motion
             # after the 99 % wait, 3 % of a third-size pulse's): that tail, as this fit predicts
             # it, is taken out and the pulses fitted again. Left in, it read gains 1-1.5 % high
@@ -498,6 +500,7 @@ class Identification:
     def _tail(self, rate: float, n0: int, frames: int, friction: float, lag_s: float, delay: int) -> np.ndarray:
         """(frames,) motion (units) of a pulse at ``rate`` measured ``n0`` frames that the next
         pulse's measurements 1..frames still show."""
+        n0 = max(int(n0), 1)
         seen = _pulse_traces(np.array([rate]), np.array([friction]), np.array([lag_s]), delay, self.dt,
                              n0 + frames, pulse_frames=self.pulse_frames)[0, 0, 0]
         return seen[n0:] - seen[n0 - 1]
@@ -511,8 +514,8 @@ class Identification:
         # motion up to n - delay + 1 frames from its start: a slow drive's tail still creeps on then),
         # less what is left of the pulse before it (whose input still moves the other way when the
         # reversal starts, 1 % of its motion after the 99 % wait, and must be undone as well). The
-        # whole motion against the bare reversal overstated member 4772's plays by 2 % of a pulse at
-        # 60 frames/s; a fixed 12 frames per frame of pulse understated them by 3-5 %.
+        # whole motion against the bare reversal overstated member 4772's plays by 1-2 % of a pulse
+        # at 60 frames/s; a fixed 12 frames per frame of pulse left out 3-5 % of a 120 ms lag's motion.
         P = self.pulse_frames
 
         def seen_by(rate_: float, n: int) -> float:

@@ -215,6 +215,25 @@ def test_friction_is_told_by_what_it_takes_through_the_lag_not_over_the_pulse_al
     assert res.stiction[0] * gain[0] < 0.5  # px/s: the strong, frictionless one stays frictionless
 
 
+def test_a_play_learnt_after_the_drive_moved_starts_at_the_edge_its_motor_pushed_it_to():
+    # The identification measures the play while the drive model runs without one. Adopted with
+    # the output in the middle of its play, the model expected the first motion either way to
+    # cross half of it, and the inverse added that half as a jump: family member 4866 (3 px of
+    # play), already at that edge, ran ahead by it and raised an actuation fault 0.2 s into the
+    # procedure.
+    from lasersteer.control.drive import DriveModel
+
+    model = DriveModel(2, 0.04, delay_frames=1)
+    for _ in range(5):
+        model.push(np.array([1.0, -1.0]))
+    model.configure(backlash=np.array([0.2, 0.2]))
+    # Onwards, the outputs follow at once and the inverse asks for no more than the motion.
+    assert np.allclose(model.preview(np.array([1.0, -1.0])), [0.04, -0.04])
+    assert np.allclose(model.command_for(np.array([1.0, -1.0])), [1.0, -1.0])
+    # Back, each crosses the whole play (0.2) first.
+    assert np.allclose(model.preview(np.array([-1.0, 1.0])), 0.0)
+
+
 def test_a_faster_camera_steers_as_well_as_the_papers_25_frames_per_second():
     # The same drive seen at 60 frames/s: with one-frame pulses its identification lost an
     # actuator ("no two actuators that move the spot in different directions") and the

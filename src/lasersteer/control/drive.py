@@ -49,11 +49,12 @@ class DriveModel:
         self.dt = float(dt_s)
         self._sub = int(substeps)
         self.share = float(share)
-        self.configure(delay_frames, lag_s, backlash, stiction)
         self._rate = np.zeros(self.n)  # lagged motor rate
         self._motor = np.zeros(self.n)
         self._out = np.zeros(self.n)
         self._side = np.zeros(self.n)
+        self._last_dir = np.zeros(self.n)  # sign of each motor's latest motion (0: never moved)
+        self.configure(delay_frames, lag_s, backlash, stiction)
         self._scale = np.full(self.n, 1e-300)
         # Long enough for the longest delay tried at any frame rate, with room to spare.
         keep = max(16, int(np.ceil(MAX_LOOP_DELAY_S / self.dt)) + 8)
@@ -71,6 +72,14 @@ class DriveModel:
         if backlash is not None or not hasattr(self, "b"):
             self.b = np.zeros(self.n) if backlash is None else np.broadcast_to(np.asarray(backlash, float),
                                                                                (self.n,)).copy()
+            # A play learnt after the drive has moved (the identification measures it while the
+            # model runs without one): each output sits at the edge of its play that its motor's
+            # last motion pushed it to, not in the middle. Left in the middle, the model expected
+            # the first motion to cross half a play and the inverse added that half as a jump;
+            # a drive already at that edge ran ahead by it (family member 4866: 3 px of play, an
+            # actuation fault 0.2 s into the procedure).
+            self._out = self._motor - self._last_dir * (self.share * self.b / 2)
+            self._side = self._last_dir.copy()
         if stiction is not None or not hasattr(self, "f"):
             self.f = np.zeros(self.n) if stiction is None else np.broadcast_to(np.asarray(stiction, float),
                                                                                (self.n,)).copy()
@@ -105,7 +114,10 @@ class DriveModel:
 
     def push(self, cmd: np.ndarray) -> np.ndarray:
         """Run this frame's command through the model; returns the output motion it makes."""
+        motor = self._motor
         (self._rate, self._motor, self._out), moved = self._run(np.asarray(cmd, float))
+        step = self._motor - motor
+        self._last_dir = np.where(step != 0.0, np.sign(step), self._last_dir)
         self._motion.append(moved)
         self._sensitivity.append(self._sens.copy())
         return moved

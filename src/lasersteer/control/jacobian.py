@@ -447,15 +447,16 @@ class Identification:
                            "rev": [(d[k][1] * rate, abs(float(d[k][2] @ u)), len(d[k][3]), d[k - 1][1] * rate,
                                     len(d[k - 1][3])) for k in rev if d[k][1] == 1.0],
                            "rate": rate})
+        best = int(np.argmin(costs)) + 1  # this actuator's delay; the drive's is chosen at the end
         if self._delay is None:
-            self._delay = int(np.argmin(costs)) + 1  # for the next pulses' waits; refined at the end
-        g, f, lag = self._fit_actuator(self._fits[-1], int(np.argmin(costs)) + 1)
+            self._delay = best  # for the next pulses' waits
+        g, f, lag = self._fit_actuator(self._fits[-1], best)
         if g is None:
             self.usable[i] = False
             self.J[:, i] = 0.0
             self._next_actuator()
             return
-        self._set_actuator(i, u, g, f, lag, self._fits[-1], int(np.argmin(costs)) + 1)
+        self._set_actuator(i, u, g, f, lag, self._fits[-1], best)
         lags = [fit["lag"] for fit in self._fits if "lag" in fit]
         self._input_frames = self._frames_to_settle(float(np.median(lags)))
         self._next_actuator()

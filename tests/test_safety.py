@@ -491,3 +491,37 @@ def test_a_spot_still_unseen_where_it_was_last_seen_is_searched_for_round_that_p
     assert (0.0, 0.0) in points  # back where it was seen first
     ring = [p for p in points if abs(np.hypot(*p) - d) < 0.1]
     assert len(ring) >= 3, points  # then round it, one diameter out
+
+
+def _tissue_faults(mon, shifts) -> int:
+    raised = 0
+    for s in shifts:
+        mon.tick()
+        mon.tissue(s)
+        raised += "tissue-moving" in mon.active()
+    return raised
+
+
+def test_tissue_motion_is_judged_against_the_shift_estimates_own_noise():
+    # Family member 5024 (before the shift was measured at half size): a weakly textured view's
+    # shift flickered by 0.6 px between frames, windows reached 0.83 px over the fixed 0.8 px
+    # limit, and a still tissue raised "tissue-moving". The limit now follows the estimate's noise.
+    from lasersteer.control.monitor import FaultMonitor, MonitorConfig
+
+    rng = np.random.default_rng(3)
+    # Still tissue, the shift jumping between three levels every two frames (as 5024's did).
+    levels = np.array([(0.0, 0.0), (-0.002, 0.236), (0.145, -0.576)])
+    still = [levels[rng.integers(3)] for _ in range(400) for _ in range(2)]
+    assert _tissue_faults(FaultMonitor(dt_s=0.04), still) == 0
+    # ... which the fixed limit (the noise term switched off) fails.
+    assert _tissue_faults(FaultMonitor(MonitorConfig(tissue_sigmas=0.0), dt_s=0.04), still) > 0
+    # A real motion is still seen: the fault matrix's 14 px in 1 s on that noise, and half as fast
+    # on a quiet estimate (the half-size shift's: about 0.03 px per frame).
+    quiet = list(rng.normal(0.0, 0.03, (800, 2)))
+    for speed_px_s, before in ((14.0, still), (7.0, quiet)):
+        mon = FaultMonitor(dt_s=0.04)
+        assert _tissue_faults(mon, before) == 0
+        moving = [s + (speed_px_s * 0.04 * k, 0.0) for k, s in enumerate(before[:25])]
+        assert _tissue_faults(mon, moving) > 0, speed_px_s
+        # The motion does not teach the monitor to ignore the next one.
+        assert mon.tissue_motion_limit_px <= MonitorConfig().tissue_motion_max_px

@@ -460,6 +460,32 @@ def test_a_candidates_variation_splits_into_along_and_across_its_depth():
     assert _depth_split(np.full(50, 0.7), np.arange(50.0)) == (0.0, 0.0)
 
 
+def test_a_glint_streak_across_a_candidate_is_not_read_as_its_texture():
+    """Fault-matrix seed 2: a glint streak across a residue made its "texture inside" 0.15 (three
+    times a residue's) and the second stage dropped it. The light's glint is not the tissue's
+    texture: a candidate's colour, brightness and texture are read off its other pixels."""
+    from lasersteer.vision.residues import CANDIDATE_FEATURES, candidate_features
+
+    rng = np.random.default_rng(0)
+    img = np.empty((120, 160, 3), np.uint8)
+    img[:] = (110, 120, 200)  # pink mucosa (BGR)
+    yy, xx = np.mgrid[:120, :160]
+    blob = np.hypot(xx - 80, yy - 60) <= 22
+    img[blob] = (185, 190, 205)  # a whitish residue
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    streaked = img.copy()
+    cv2.line(streaked, (70, 35), (92, 85), (255, 255, 255), 3)  # a saturated glint streak across it
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(blob.astype(np.uint8))
+    p_res, p_ins = blob.astype(np.float32), np.zeros(blob.shape, np.float32)
+    plain, across = (candidate_features(im, lab, stats, p_res, p_ins)[1] for im in (img, streaked))
+    names = list(CANDIDATE_FEATURES)
+    assert across[names.index("glint share")] > 0.05  # the streak is there, and seen as glint
+    for name in ("texture inside", "whiteness contrast to ring", "brightness to ring",
+                 "variation inside along the depth", "variation inside across the depth"):
+        i = names.index(name)
+        assert abs(across[i] - plain[i]) <= 0.25 * abs(plain[i]) + 0.01, (name, plain[i], across[i])
+
+
 def test_train_detector_command_trains_a_usable_model(tmp_path):
     import cv2
 
@@ -607,26 +633,44 @@ def test_the_unets_second_opinion_drops_a_false_region_the_pixel_model_keeps(see
 
 
 def test_the_bench_scenes_first_frames_show_every_residue_to_the_detector():
-    """The closed-loop bench's ten scenes (`lasersteer bench`, seeds 100-109), their first frames
-    as the simulation renders them: the default detector finds every residue. A second stage
-    refitted on softened views (2026-12-18, withdrawn) scored seed 109's textured residue 0.43 and
-    cost the bench 4 points of cover; this fails on it before the bench does."""
+    """The closed-loop bench's ten scenes (`lasersteer bench`, seeds 100-109) and the fault
+    matrix's three (`benchmarks/bench_faults.py`, seeds 1-3), their first frames as the simulation
+    renders them: the default detector finds every residue. A second stage refitted on softened
+    views (2026-12-18, withdrawn) scored seed 109's textured residue 0.43 and cost the bench 4
+    points of cover; a glint streak across fault-matrix seed 2's residue made its texture read
+    three times a residue's (score 0.30, a quarter of the residue untreated in every scenario)."""
     from lasersteer.cli import _sim_config
     from lasersteer.sim.endoscope import make_scene
-    from lasersteer.sim.loop import make_drive
+    from lasersteer.sim.loop import SimConfig, make_drive
 
+    configs = [_sim_config(seed, 3 + (seed - 100) % 3, "follow", "model", "detection") for seed in range(100, 110)]
+    configs += [SimConfig(seed=seed) for seed in (1, 2, 3)]
     missed = []
-    for seed in range(100, 110):
-        cfg = _sim_config(seed, 3 + (seed - 100) % 3, "follow", "model", "detection")
+    for cfg in configs:
         pc = cfg.plant
         drive = make_drive(cfg.drive, pc, pc.size_wh, arm_weight=cfg.arm_weight, arm_hold_gain=cfg.arm_hold_gain)
         # As sim.loop builds the scene and its first frame.
-        scene = make_scene(seed, n_regions=cfg.n_regions, size_wh=pc.size_wh, radius_px=cfg.region_radius_px,
+        scene = make_scene(cfg.seed, n_regions=cfg.n_regions, size_wh=pc.size_wh, radius_px=cfg.region_radius_px,
                            spot_diameter_px=cfg.spot_diameter_px, noise_sigma=pc.noise_sigma,
                            keep_clear_xy=drive.spot_px(), keep_clear_px=40.0)
-        first = scene.render(drive.spot_px().copy(), laser="aim", rng=np.random.default_rng(seed + 7919))
+        first = scene.render(drive.spot_px().copy(), laser="aim", rng=np.random.default_rng(cfg.seed + 7919))
         m = match_regions(regions_to_labels(detect_regions(first.image, cfg.detector), scene.labels.shape),
                           scene.labels)
         if len(m.ious) < m.n_true:
-            missed.append(seed)
+            missed.append(cfg.seed)
     assert missed == []
+
+
+def test_the_tissue_shift_of_a_still_weakly_textured_view_does_not_flicker():
+    # Family member 5024's scene: measured at a quarter of 768 px, the still tissue's shift
+    # changed by up to 0.66 px over four frames (the monitor's tissue-motion limit is 0.8 px).
+    scene = make_scene(5024, n_regions=5, noise_sigma=2.7, keep_clear_xy=(384.0, 288.0), keep_clear_px=40.0)
+    rng = np.random.default_rng(1)
+    tracker = Tracker(scene.render((384.0, 288.0), rng=rng).image, regions=[], shift_every=1)
+    shifts = []
+    for i in range(100):  # the spot moving, the surgical beam on every other frame
+        frame = scene.render((384.0 + 0.5 * i, 288.0), laser="surgical" if i % 2 else "aim", rng=rng).image
+        shifts.append(tracker.update(frame).shift_px)
+    shifts = np.array(shifts)
+    assert np.hypot(*(shifts[4:] - shifts[:-4]).T).max() < 0.3
+    assert np.abs(shifts).max() < 0.3

@@ -44,8 +44,12 @@ class MonitorConfig:
     stale_frames: an image older than the known latency by more than this many frame periods is stale.
     min_contrast_share: occlusion below this share of the first frame's contrast.
     max_saturated_gain: glare when the saturated share of the view grows by more than this.
-    tissue_motion_px, motion_window_s: the tissue moves when its global shift changes by more than
-        this over this window (the shift's frame-to-frame noise is about 0.2 px).
+    tissue_motion_px, motion_window_s, tissue_sigmas, tissue_motion_max_px, shift_noise_s: the tissue
+        moves when its global shift changes over this window by more than the larger of
+        ``tissue_motion_px`` and ``tissue_sigmas`` times the change's own running RMS over still
+        windows (time constant ``shift_noise_s``; that noise term at most ``tissue_motion_max_px``: the
+        shift's change over a still window is about 0.05 px RMS on the project's renderer; a
+        weakly textured view or another camera can make it several times that).
     steady_s: the tissue is steady again after this long without motion (then re-plan).
     replan_px: re-plan when the tissue has moved by more than this since the last plan.
     actuation_window_s, actuation_min_px, actuation_tolerance, actuation_floor_px, actuation_sigmas: over
@@ -71,6 +75,9 @@ class MonitorConfig:
     max_saturated_gain: float = 0.01
     tissue_motion_px: float = 0.8
     motion_window_s: float = 0.16
+    tissue_sigmas: float = 4.0
+    tissue_motion_max_px: float = 1.6
+    shift_noise_s: float = 2.0
     steady_s: float = 0.32
     replan_px: float = 0.3
     actuation_window_s: float = 0.32
@@ -129,6 +136,9 @@ class FaultMonitor:
         self.jumped = False  # this frame's spot motion is a jump, or measured from one (learn nothing)
         self._suspect: tuple | None = None
         self._still = 0
+        #: running RMS (px) of the tissue shift's change over a motion window while the tissue is still
+        self.shift_noise_px = 0.0
+        self._still_windows = 0
         self.innovation_px = 0.3  # running scale of the per-frame prediction error
         # ... and its direction: a robust running second moment (px²) of the error vector. A drive
         # that moves in stick-slip steps errs along the path, one that chatters in its play across it.
@@ -318,13 +328,26 @@ class FaultMonitor:
             self._shifts.pop(0)
         if len(self._shifts) <= n:
             return False
-        steady = self.frames(self.config.steady_s)
-        if float(np.hypot(*(self._shifts[-1] - self._shifts[0]))) > self.config.tissue_motion_px:
+        cfg = self.config
+        steady = self.frames(cfg.steady_s)
+        moved = float(np.hypot(*(self._shifts[-1] - self._shifts[0])))
+        if moved > self.tissue_motion_limit_px:
             self.raise_fault("tissue-moving", steady - 1)
             self._still = 0
             return False
+        # Learnt from still windows only, so that a motion never raises its own threshold; a plain
+        # mean over the first windows, so that it is known within a few frames of the start.
+        self._still_windows += 1
+        rate = max(1.0 / self._still_windows, 1.0 / self.frames(cfg.shift_noise_s))
+        self.shift_noise_px = float(np.sqrt((1 - rate) * self.shift_noise_px ** 2 + rate * moved ** 2))
         self._still += 1
         return self._still == steady
+
+    @property
+    def tissue_motion_limit_px(self) -> float:
+        """The change of the tissue's shift over a motion window (px) beyond which it is moving."""
+        cfg = self.config
+        return max(cfg.tissue_motion_px, min(cfg.tissue_motion_max_px, cfg.tissue_sigmas * self.shift_noise_px))
 
     def settled_shift(self) -> np.ndarray | None:
         """The tissue's shift averaged over the last frames (less noise than one frame's)."""

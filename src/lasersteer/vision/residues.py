@@ -360,6 +360,14 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
         edge = (cv2.dilate(own8, np.ones((3, 3), np.uint8)) > 0) & ~(cv2.erode(own8, np.ones((3, 3), np.uint8)) > 0)
         pr = p_res[y0:y1, x0:x1][own]
         wv, vv = white[y0:y1, x0:x1], value[y0:y1, x0:x1]
+        # A glint on a residue is the light's, not the tissue's: its colour, brightness and
+        # texture are read off the rest (a glint streak across a residue made its "texture inside"
+        # three times a residue's: fault matrix seed 2, score 0.30). A candidate that is mostly
+        # glint is read whole (its glint share says what it is).
+        gl = glint[y0:y1, x0:x1]
+        body = own & ~gl
+        if body.sum() < 0.5 * area:
+            body = own
         grad = cv2.morphologyEx(cv2.GaussianBlur(vv, (0, 0), 1.0), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
         cnts, _ = cv2.findContours(own8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         hull = cv2.convexHull(np.vstack(cnts)) if cnts else None
@@ -370,12 +378,12 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
         ring_v = float(vv[ring].mean()) if ring.any() else float(np.median(value)) + 1e-3
         out[i] = [float(pr.mean()), float(np.percentile(pr, 25)), float(np.log(area + 1.0)),
                   float(area) / max(hull_area, 1.0), float(area) / (np.pi * max(thick, 0.5) ** 2),
-                  thick / np.sqrt(max(area, 1.0)), float(wv[own].mean()) - ring_w, float(vv[own].mean()) / ring_v,
-                  float(vv[own].std()) / (float(vv[own].mean()) + 1e-3),
+                  thick / np.sqrt(max(area, 1.0)), float(wv[body].mean()) - ring_w, float(vv[body].mean()) / ring_v,
+                  float(vv[body].std()) / (float(vv[body].mean()) + 1e-3),
                   float(p_res[y0:y1, x0:x1][edge].mean()) if edge.any() else 0.0,
-                  float(glint[y0:y1, x0:x1][own].mean()), float(p_ins[y0:y1, x0:x1][own].mean()),
+                  float(gl[own].mean()), float(p_ins[y0:y1, x0:x1][own].mean()),
                   float(grad[edge].mean()) / (ring_v + 1e-3) if edge.any() else 0.0,
-                  *_depth_split(vv[own], d_own)]
+                  *_depth_split(vv[body], depth[y0:y1, x0:x1][body])]
     return out
 
 

@@ -5,10 +5,10 @@ frame would not fit a 40 ms frame, let alone leave time for control. So:
 
 * the spot is searched every frame, in a small window around its last
   position (about a millisecond), and over the whole frame only when lost;
-* the tissue's global shift is measured every frame by phase correlation of
-  quarter-size red-channel frames (about a millisecond; red, clipped, because the
-  laser hardly shows there; normalised by the light fall-off) and moves every
-  region; :meth:`Tracker.precise_shift` refines it at half size when it matters;
+* the tissue's global shift is measured every ``shift_every`` frames by phase correlation of
+  red-channel frames about 384 px wide (half size for 768x576; about a millisecond; red, clipped,
+  because the laser hardly shows there; normalised by the light fall-off) and moves every
+  region; :meth:`Tracker.precise_shift` refines it without 8-bit rounding when it matters;
 * region trackers (OpenCV's CSRT, as in the paper) are updated round-robin,
   one every ``region_every`` frames, and correct their region's local motion:
   a region sits at its last CSRT box plus the global shift since that update
@@ -204,8 +204,9 @@ class Tracker:
             regions = detect_regions(frame, config)
         self._cap = np.uint8(np.percentile(frame[:, :, 2], 97))
         self._light: dict[int, np.ndarray] = {}
-        self._ref = self._normalised(frame, self._SCALE)
-        self._ref_half = self._normalised(frame, 2)
+        self._scale = max(1, int(round(frame.shape[1] / self._WORK_WIDTH_PX)))
+        self._ref = self._normalised(frame, self._scale)
+        self._ref_half = self._normalised(frame, 2, exact=True)
         self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
         self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
         self._shift = np.zeros(2)
@@ -220,37 +221,47 @@ class Tracker:
         self.last_detection: Redetection | None = None
 
 
-    _SCALE = 4
+    # The every-frame shift works on frames about this wide. At a quarter of 768 px (192) the
+    # correlation peak of a weakly textured view is flat enough that 8-bit rounding and noise move
+    # it by 0.6 px from frame to frame (family member 5024: windows of 0.83 px, a false
+    # "tissue-moving"); at half size it moves by 0.14 px for 0.3 ms more.
+    _WORK_WIDTH_PX = 384
 
-    def _normalised(self, frame: np.ndarray, scale: int) -> np.ndarray:
+    def _normalised(self, frame: np.ndarray, scale: int, exact: bool = False) -> np.ndarray:
         # The red channel, clipped below the first frame's brightest tissue: the green aiming
         # spot is nearly invisible in red, and clipping flattens the surgical beam's core and the
         # glints, which otherwise drag the tissue's shift by up to half a pixel. Divided by the
         # first frame's blur: the endoscope's light fall-off does not move with the tissue and
         # would pull the estimate towards zero (it is fixed to the camera: one blur suffices).
-        red = np.minimum(frame[:, :, 2], self._cap)
-        if scale <= 2:
-            red = red.astype(np.float32)  # the precise estimate: no 8-bit rounding of the averages
-        h, w = red.shape
-        small = cv2.resize(red, (w // scale, h // scale), interpolation=cv2.INTER_AREA).astype(np.float32)
-        light = self._light.get(scale)
+        h, w = frame.shape[:2]
+        size = (max(1, w // scale), max(1, h // scale))
+        if exact:  # no 8-bit rounding of the averages
+            red = np.minimum(frame[:, :, 2], self._cap).astype(np.float32)
+            small = cv2.resize(red, size, interpolation=cv2.INTER_AREA)
+        else:
+            # Averaged in 8 bits, then clipped: OpenCV's integer-ratio area average of an 8-bit
+            # channel is ten times faster than the float one, and a 2x2 average hardly softens a
+            # glint's core.
+            small = cv2.resize(cv2.extractChannel(frame, 2), size, interpolation=cv2.INTER_AREA)
+            small = np.minimum(small, self._cap).astype(np.float32)
+        light = self._light.get((scale, exact))
         if light is None:
-            light = self._light[scale] = np.maximum(cv2.GaussianBlur(small, (0, 0), 24.0 / scale), 1.0)
+            light = self._light[(scale, exact)] = np.maximum(cv2.GaussianBlur(small, (0, 0), 24.0 / scale), 1.0)
         small = small / light
         sh, sw = small.shape
         return np.ascontiguousarray(small[sh // 8: sh - sh // 8, sw // 8: sw - sw // 8])
 
     def _global_shift(self, frame: np.ndarray) -> np.ndarray:
-        (dx, dy), response = cv2.phaseCorrelate(self._ref, self._normalised(frame, self._SCALE), self._window)
+        (dx, dy), response = cv2.phaseCorrelate(self._ref, self._normalised(frame, self._scale), self._window)
         if response < 0.05:  # no reliable peak (smoke, glare): keep the last estimate
             return self._shift
-        return np.array([dx, dy]) * self._SCALE
+        return np.array([dx, dy]) * self._scale
 
     def precise_shift(self, frame: np.ndarray) -> np.ndarray:
         """The tissue's shift since the first frame, (dx, dy) pixels, to about 0.1 px (half-size
         phase correlation, ~3 ms): for re-planning once the tissue is still, not every frame."""
         check_frame(frame)
-        (dx, dy), _ = cv2.phaseCorrelate(self._ref_half, self._normalised(frame, 2), self._window_half)
+        (dx, dy), _ = cv2.phaseCorrelate(self._ref_half, self._normalised(frame, 2, exact=True), self._window_half)
         return np.array([dx, dy]) * 2.0
 
     def update(self, frame: np.ndarray, focus: int | None = None) -> TrackState:

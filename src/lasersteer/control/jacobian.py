@@ -514,7 +514,8 @@ class Identification:
         # would have moved by the reversal's last measurement (n frames after its start, showing the
         # motion up to n - delay + 1 frames from its start: a slow drive's tail still creeps on then),
         # less what is left of the pulse before it (whose input still moves the other way when the
-        # reversal starts, 1 % of its motion after the 99 % wait, and must be undone as well). The
+        # reversal starts, 1 % of its motion after the 99 % wait, and must be undone as well): the
+        # part of its tail the reversal's window shows, as the clean pulses' refit takes it out. The
         # whole motion against the bare reversal overstated member 4772's plays by 1-2 % of a pulse
         # at 60 frames/s; a fixed 12 frames per frame of pulse left out 3-5 % of a 120 ms lag's motion.
         P = self.pulse_frames
@@ -522,8 +523,8 @@ class Identification:
         def seen_by(rate_: float, n: int) -> float:
             return _pulse_motion(rate_, f, lag, self.dt, frames=max(n - delay + 1, 1), pulse_frames=P)
 
-        lost = [max(0.0, seen_by(r, n) - (_pulse_motion(r0, f, lag, self.dt, pulse_frames=P) - seen_by(r0, n0))
-                    - seen / g) for r, seen, n, r0, n0 in fit["rev"]]
+        lost = [max(0.0, seen_by(r, n) - self._tail(r0, n0, n, f, lag, delay)[-1] - seen / g)
+                for r, seen, n, r0, n0 in fit["rev"]]
         play = float(np.mean(lost)) if lost else 0.0
         # Under 5 % of a pulse, or within the noise, the difference is not play (what is left of
         # the tails and of the friction's misfit; 15 % until the pulses waited out their tails, which

@@ -340,11 +340,13 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
     out = np.zeros((n, len(CANDIDATE_FEATURES)))
     if n <= 1:
         return out
-    f = image.astype(np.float32) * (1.0 / 255.0)
-    b, g, r = cv2.split(f)
-    white = (g + b) / (2 * r + 0.05)
-    value = cv2.max(cv2.max(b, g), r)
-    glint = cv2.min(cv2.min(b, g), r) >= 0.85
+
+    def colour(crop):
+        # Per pixel, so a candidate's box gives what the whole frame would (at a tenth the cost).
+        b, g, r = cv2.split(crop.astype(np.float32) * (1.0 / 255.0))
+        return (g + b) / (2 * r + 0.05), cv2.max(cv2.max(b, g), r), cv2.min(cv2.min(b, g), r) >= 0.85
+
+    whole = []  # the frame's own (only for a candidate without a ring of tissue round it)
     depth = cv2.distanceTransform((lab > 0).astype(np.uint8), cv2.DIST_L2, 3)
     h, w = lab.shape
     k = 2 * ring_px + 1
@@ -359,12 +361,11 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
         ring = (cv2.dilate(own8, np.ones((k, k), np.uint8)) > 0) & ~own & (lab[y0:y1, x0:x1] == 0)
         edge = (cv2.dilate(own8, np.ones((3, 3), np.uint8)) > 0) & ~(cv2.erode(own8, np.ones((3, 3), np.uint8)) > 0)
         pr = p_res[y0:y1, x0:x1][own]
-        wv, vv = white[y0:y1, x0:x1], value[y0:y1, x0:x1]
+        wv, vv, gl = colour(image[y0:y1, x0:x1])
         # A glint on a residue is the light's, not the tissue's: its colour, brightness and
         # texture are read off the rest (a glint streak across a residue made its "texture inside"
         # three times a residue's: fault matrix seed 2, score 0.30). A candidate that is mostly
         # glint is read whole (its glint share says what it is).
-        gl = glint[y0:y1, x0:x1]
         body = own & ~gl
         if body.sum() < 0.5 * area:
             body = own
@@ -374,8 +375,10 @@ def candidate_features(image: np.ndarray, lab: np.ndarray, stats: np.ndarray, p_
         hull_area = float(cv2.contourArea(hull)) if hull is not None else float(area)
         d_own = depth[y0:y1, x0:x1][own]
         thick = float(d_own.max())
-        ring_w = float(wv[ring].mean()) if ring.any() else float(np.median(white))
-        ring_v = float(vv[ring].mean()) if ring.any() else float(np.median(value)) + 1e-3
+        if not ring.any() and not whole:
+            whole[:] = colour(image)[:2]
+        ring_w = float(wv[ring].mean()) if ring.any() else float(np.median(whole[0]))
+        ring_v = float(vv[ring].mean()) if ring.any() else float(np.median(whole[1])) + 1e-3
         out[i] = [float(pr.mean()), float(np.percentile(pr, 25)), float(np.log(area + 1.0)),
                   float(area) / max(hull_area, 1.0), float(area) / (np.pi * max(thick, 0.5) ** 2),
                   thick / np.sqrt(max(area, 1.0)), float(wv[body].mean()) - ring_w, float(vv[body].mean()) / ring_v,

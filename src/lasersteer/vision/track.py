@@ -224,7 +224,7 @@ class Tracker:
     # The every-frame shift works on frames about this wide. At a quarter of 768 px (192) the
     # correlation peak of a weakly textured view is flat enough that 8-bit rounding and noise move
     # it by 0.6 px from frame to frame (family member 5024: windows of 0.83 px, a false
-    # "tissue-moving"); at half size it moves by 0.14 px for 0.3 ms more.
+    # "tissue-moving"); at half size it moves by 0.14 px for 0.3-0.5 ms more a frame.
     _WORK_WIDTH_PX = 384
 
     def _normalised(self, frame: np.ndarray, scale: int, exact: bool = False) -> np.ndarray:

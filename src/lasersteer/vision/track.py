@@ -203,7 +203,7 @@ class Tracker:
         if regions is None:
             regions = detect_regions(frame, config)
         self._cap = np.uint8(np.percentile(frame[:, :, 2], 97))
-        self._light: dict[int, np.ndarray] = {}
+        self._light: dict[tuple[int, bool], np.ndarray] = {}  # (scale, exact): the first frame's light fall-off
         self._scale = max(1, int(round(frame.shape[1] / self._WORK_WIDTH_PX)))
         self._ref = self._normalised(frame, self._scale)
         self._ref_half = self._normalised(frame, 2, exact=True)

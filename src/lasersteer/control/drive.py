@@ -61,6 +61,7 @@ class DriveModel:
         self._motion: deque[np.ndarray] = deque(maxlen=keep)
         self._sensitivity: deque[np.ndarray] = deque(maxlen=keep)
         self._sens = np.zeros(self.n)
+        self._before = None  # the state before the latest push: what replace_last runs again from
 
     def configure(self, delay_frames: int | None = None, lag_s: float | None = None, backlash=None,
                   stiction=None) -> None:
@@ -115,12 +116,23 @@ class DriveModel:
     def push(self, cmd: np.ndarray) -> np.ndarray:
         """Run this frame's command through the model; returns the output motion it makes."""
         motor = self._motor
+        self._before = (self._rate, self._motor, self._out, self._last_dir, self._sens)
         (self._rate, self._motor, self._out), moved = self._run(np.asarray(cmd, float))
         step = self._motor - motor
         self._last_dir = np.where(step != 0.0, np.sign(step), self._last_dir)
         self._motion.append(moved)
         self._sensitivity.append(self._sens.copy())
         return moved
+
+    def replace_last(self, cmd: np.ndarray) -> np.ndarray:
+        """The drive ran ``cmd`` over the latest frame, not the command pushed for it (an answer
+        that reached the drive after its period began): run that frame again with ``cmd``."""
+        if self._before is None or not self._motion:
+            return self.push(cmd)
+        self._rate, self._motor, self._out, self._last_dir, self._sens = self._before
+        self._motion.pop()
+        self._sensitivity.pop()
+        return self.push(cmd)
 
     def friction_sensitivity_shown(self) -> np.ndarray | None:
         """d(output motion)/d(friction) per actuator for the frame the newest image shows, or None."""
@@ -188,6 +200,7 @@ class DriveModel:
         """Forget the motion history (the model's positions are kept)."""
         self._motion.clear()
         self._sensitivity.clear()
+        self._before = None
 
 
 class FrictionEstimator:

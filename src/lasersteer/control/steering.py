@@ -361,6 +361,9 @@ class LaserSteering:
         self._search_k = 0  # which search point a spot lost after its coast is steered to
         self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
+        self.late_answers = 0  # periods the drive ran an earlier command: this one reached it late
+        self._late = False
+        self._predicted_on = -1  # the step whose period the newest gate prediction is of
         #: Frames a scan asked for the surgical laser and the gate refused it, by the gate's reason.
         self.gate_refusals: dict[str, int] = {}
         self._last_partial = False
@@ -437,7 +440,33 @@ class LaserSteering:
                 "identification_s": None if ident is None else ident.duration_s,
                 "identification_rejected_pulses": None if ident is None else ident.rejected_pulses,
                 "irregular_periods": int(self.irregular_periods),
+                "late_answers": int(self.late_answers),
                 "gate_refusals": dict(sorted(self.gate_refusals.items()))}
+
+    def drive_ran(self, velocity) -> None:
+        """Tell the steering that the drive ran ``velocity`` (each actuator's own units per second)
+        over the last step's period, not that step's command: the answer reached the drive after
+        its period began (a late answer on a loaded machine), so the drive held an earlier command
+        (or stopped, past its command timeout).
+
+        Call it right after the step whose command was late, before the next step. The drive model
+        runs that period again with what ran, so the latency predictor, the play and the gate's
+        prediction stay true; the next step teaches nothing (no identification pulse, Jacobian or
+        friction update from it). The ROS steering node finds late answers from the image's
+        arrival time and its own publication time.
+        """
+        v = np.asarray(velocity, float).reshape(-1)
+        if v.shape != (self.n,) or not np.all(np.isfinite(v)):
+            raise PlanningError(f"drive_ran needs one finite velocity per actuator ({self.n}), got {velocity}")
+        before = self.model.last()
+        moved = self.model.replace_last(v)
+        J = self.jacobian
+        if J is not None and self._predictions and self._predicted_on == self._frames:
+            # The gate's newest prediction assumed the command sent: move it by what ran instead.
+            frame, xy = self._predictions[-1]
+            self._predictions[-1] = (frame, xy + J @ (moved - before))
+        self._late = True
+        self.late_answers += 1
 
     def pause(self) -> None:
         """Hold still with the aiming laser only, until :meth:`resume` (an operator's pause never
@@ -470,11 +499,12 @@ class LaserSteering:
         older than the camera's usual latency is then not trusted. ``interlock`` True: a hardware
         interlock faster than the camera (wire tension, joint torque) says the spot was knocked:
         the surgical laser is off at once and the procedure pauses until it clears.
-        ``received_s``: when this step runs, on the controller's own clock (seconds, any epoch:
-        only its changes count), for a drive that runs on real time: more than a period since
-        the last step (frames missed, or arriving late on a loaded machine) means the drive ran
-        the last command that much longer; that period teaches nothing and the drive model runs
-        the held command on. Without it, gaps in ``stamp_s`` stand for it.
+        ``received_s``: when the frame reached the controller, on its own clock (seconds, any
+        epoch: only its changes count), for a drive that runs on real time: more than a period
+        since the last frame (frames missed) means the drive ran the last command that much
+        longer; that period teaches nothing and the drive model runs the held command on.
+        Without it, gaps in ``stamp_s`` stand for it. An answer that reached the drive too late
+        for its period is told afterwards, with :meth:`drive_ran`.
         """
         mon, cfg = self.monitor, self.config
         self.sup.t_s = self._t
@@ -489,7 +519,8 @@ class LaserSteering:
             self.sup.stop(self._aborted)
             self.done = True
         seen = None
-        irregular = self._missed_periods(stamp_s, received_s)
+        irregular = self._missed_periods(stamp_s, received_s) or self._late
+        self._late = False
         if frame is None:
             mon.raise_fault("no-frame", 0)
         else:
@@ -774,6 +805,7 @@ class LaserSteering:
             pred_err = mon.innovation_px * horizon
             pred_cov = mon.innovation_cov_px2 * horizon ** 2
         self._predictions.append((self._frames + horizon, end.copy()))
+        self._predicted_on = self._frames
         tail = mon.prediction_tail_px if follow and cfg.prediction_tail else None
         return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
                                 fault=fault, done=self.done, predicted_xy=tuple(end),

@@ -66,6 +66,11 @@ class SimConfig:
     missed_periods: share of frame periods (at random, seeded) that the controller misses, as a
         free-running node on a loaded machine does: the drive holds the last velocity one period
         longer, and the next frame's stamp is two periods on.
+    late_answers: share of frame periods (at random, seeded) whose answer reaches the drive after
+        the period began, as a free-running node's on a loaded machine: the drive runs the command
+        it held (the one before) over that period, the laser driver gets no new command in it
+        (deadman as in a missed period), and the late command is the one held next. The loop tells
+        the steering what ran (``LaserSteering.drive_ran``), as the ROS steering node does.
     laser_timeout_s: the laser driver's deadman: a surgical command not renewed within this time
         of its own is cut (the aiming beam stays). In a missed period the surgical laser stays on
         for ``laser_timeout_s - dt`` (at most the period); ``inf``: a laser with no deadman.
@@ -100,6 +105,7 @@ class SimConfig:
     interlock: bool = False
     interlock_latency_s: float = 0.003
     missed_periods: float = 0.0
+    late_answers: float = 0.0
     laser_timeout_s: float = 0.05
 
 
@@ -215,6 +221,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     n_max = int(config.max_time_s / dt)
     t_id_end: float | None = None if config.jacobian == "estimated" else 0.0
     miss_rng = np.random.default_rng(config.seed + 15485863)
+    late_rng = np.random.default_rng(config.seed + 32452843)
     last_velocity = np.zeros(drive.n_actuators)
     for k in range(n_max):
         t_f = None if t_id_end is None else k * dt - t_id_end
@@ -250,20 +257,30 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
                          received_s=k * dt)
         if cmd.phase != "identify" and t_id_end is None:
             t_id_end = k * dt
+        applied, applied_laser, on_s = np.asarray(cmd.velocity, float), cmd.laser, None
+        late = config.late_answers > 0 and k > 0 and late_rng.uniform() < config.late_answers and not cmd.done
+        if late:
+            # The answer missed its period: the drive ran what it held, the laser what it had (to
+            # its deadman); the steering is told, as the ROS node tells it.
+            steer.drive_ran(last_velocity)
+            applied = last_velocity
+            on_s = min(dt, max(0.0, config.laser_timeout_s - dt)) if laser == "surgical" else 0.0
+            applied_laser = "surgical" if on_s >= dt else ("aim" if laser != "off" else "off")
         rows.append({
             "t_s": k * dt, "frame": k, "phase": cmd.phase, "region": cmd.region,
             "desired_x": None if cmd.desired_px is None else cmd.desired_px[0],
             "desired_y": None if cmd.desired_px is None else cmd.desired_px[1],
             "measured_x": None if cmd.measured_px is None else cmd.measured_px[0],
             "measured_y": None if cmd.measured_px is None else cmd.measured_px[1],
-            "true_x": float(true[0]), "true_y": float(true[1]), "laser": cmd.laser,
+            "true_x": float(true[0]), "true_y": float(true[1]), "laser": applied_laser,
             "tissue_dx": float(offsets[-1][0]), "tissue_dy": float(offsets[-1][1]),
             "injected": ";".join(f.kind for f in inject.active(t_f)), "detected": ";".join(cmd.faults),
             # The laser on during this frame: the decision's whole period, or, when the interlock cut a
             # surgical laser the knock caught on, only the sensor's latency.
-            "laser_on_s": (config.interlock_latency_s if jolt and was_surgical else
+            "laser_on_s": (on_s if late else config.interlock_latency_s if jolt and was_surgical else
                            (dt if cmd.laser == "surgical" else 0.0)),
-            "knocked": inject.knocked(t_f), "missed": False, "laser_power": cmd.laser_power,
+            "knocked": inject.knocked(t_f), "missed": False,
+            "laser_power": (rows[-1].get("laser_power", 0.0) if on_s else 0.0) if late else cmd.laser_power,
         })
         if frames is not None:
             frames.append(frame.image if image is None else image)
@@ -272,9 +289,9 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
                 recorder.frame(image, (i - 1) * dt)
             recorder.command(cmd.velocity, cmd.laser, k * dt, cmd.laser_power)
             recorder.row(rows[-1])
-        laser = cmd.laser
+        laser = applied_laser
         last_velocity = np.asarray(cmd.velocity, float)
-        drive.apply(cmd.velocity, dt)
+        drive.apply(applied, dt)
         if progress is not None and k % 25 == 0:
             progress(steer.progress)
         if cmd.done:
@@ -302,7 +319,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     metrics.update(scored)
     metrics.update({k: report.get(k) for k in ("identified_backlash", "identified_stiction", "identified_delay_frames",
                                                 "identified_lag_s",
-                                                "identification_rejected_pulses", "irregular_periods", "gate_refusals",
+                                                "identification_rejected_pulses", "irregular_periods", "late_answers", "gate_refusals",
                                                 "skipped_regions")})
     metrics.update({"sim_wall_s": wall, "realtime_factor": metrics["total_time_s"] / max(wall, 1e-9),
                     "config": config_dict(config), "command": None})

@@ -64,6 +64,12 @@ def main() -> None:
     print(f"| completed | {ros['completed']} | {local['completed']} | |")
     print(f"\nimage received to command published: {ros['image_to_command_ms_median']:.2f} ms median, "
           f"{ros['image_to_command_ms_p99']:.2f} ms p99 ({ros['frames']} frames)")
+    if ros.get("callback_ms_median") is not None:
+        print(f"of which the steering's callback itself: {ros['callback_ms_median']:.2f} ms median, "
+              f"{ros['callback_ms_p99']:.2f} ms p99 (the rest: the frame waiting for it)")
+    if a.free_running:
+        print(f"periods the simulator ran without the frame's answer (missed): {ros.get('frames_missed')}; "
+              f"answers the steering found late and told it of (drive_ran): {ros.get('late_answers')}")
     busy = ros.get("frames_answered_while_detecting") or 0
     if busy:
         print(f"of which answered while a full detection ran in the background: "

@@ -40,6 +40,9 @@ def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0
     env = dict(os.environ, **(extra_env or {}))
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     params = out / "steer_params.json"
+    metrics_path = out / "metrics.json"
+    # A metrics file left by an earlier run in the same folder must not be read as this run's.
+    metrics_path.unlink(missing_ok=True)
     steer_params = panda_steer_params(free_running, time_scale)
     if recheck_every_s > 0:
         (out / "steer.toml").write_text(f"[control]\nrecheck_every_s = {float(recheck_every_s)}\n")
@@ -60,7 +63,6 @@ def run_demo(out: Path, seed: int = 0, regions: int = 3, time_scale: float = 8.0
             steer.wait(timeout=10)
         except subprocess.TimeoutExpired:
             steer.kill()
-    metrics_path = out / "metrics.json"
     if not metrics_path.exists():
         err = (sim.stderr or "").strip().splitlines()
         raise ProcedureIncomplete(f"the ROS run wrote no metrics ({err[-1] if err else 'no output'})")

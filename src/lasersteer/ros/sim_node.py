@@ -3,17 +3,20 @@
 It publishes the rendered frames (``sensor_msgs/Image``, bgr8, stamped with the simulated capture
 time) at ``rate_hz`` times ``time_scale`` and takes the velocity and laser topics back. In
 ``lockstep`` (the default for ``lasersteer ros demo`` and the tests) it waits for the answer to
-each frame before it moves the drive, so that a run repeats; otherwise it runs on its clock and
-uses whatever command came last: a frame left unanswered runs the last velocity on with the
-surgical laser cut (the laser's deadman), and a command older than two periods counts as zero
-velocity and the laser off (a dead controller does not keep a robot moving). At the end it scores the run
-exactly as ``lasersteer simulate`` does and writes metrics.json, the figures and run.mcap.
+each frame before it moves the drive, so that a run repeats; otherwise it runs on its clock (a
+frame every period, answered or not; the drive's period begins as each frame goes out) and uses
+whatever command was sent before the period began, by the messages' source times: a frame left
+unanswered runs the last velocity on with the surgical laser cut (the laser's deadman), and a
+command older than two periods counts as zero velocity and the laser off (a dead controller does
+not keep a robot moving). At the end it scores the run exactly as ``lasersteer simulate`` does
+and writes metrics.json, the figures and run.mcap.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,16 @@ import numpy as np
 from . import TOPICS, require_ros
 
 __all__ = ["SimNode", "main"]
+
+
+#: How long after a period's end it is closed as missed when no later command has come (ns): a
+#: command sent just before the end may still wait behind another callback on a loaded machine.
+_SILENT_NS = 12_000_000
+
+
+def _source_ns(info) -> int:
+    """When the publisher sent a message (wall ns), from rclpy's message info; now if unknown."""
+    return int((info or {}).get("source_timestamp") or 0) or time.time_ns()
 
 
 class SimNode:
@@ -79,10 +92,18 @@ class SimNode:
         self._retries = 0
         self._last_msg = None
         self._last_stamp = None
+        self._prepared = None  # (pending row, message) of the next frame, rendered ahead of its tick
+        # Free-running: when the period of the frame last sent ends (wall ns), and the commands
+        # received lately with their source times: what the drive holds when an answer is late.
+        self._deadline_ns = 0
+        self._next_frame_ns = 0
+        self._velocities: deque = deque(maxlen=64)
+        self._lasers: deque = deque(maxlen=64)
         self.period = 1.0 / (rate_hz * time_scale)
         self.done = False
         self.report = None
         self.latencies_ms: list[float] = []
+        self.callbacks_ms: list[float] = []
         self.detecting: list[bool] = []  # per answered frame: a full detection ran in the background
         self.recorder = None
         if record and self.out is not None:
@@ -107,20 +128,30 @@ class SimNode:
         self.max_frames = int(cfg.max_time_s / self.dt)
         # In lockstep the next frame goes out as soon as the last one is answered; the timer only
         # starts the loop and catches a missing answer, so it need not spin faster than 100 Hz.
-        node.create_timer(max(self.period, 0.01) if self.lockstep else self.period, self._tick)
+        # Free-running, the timer is fine-grained: frames go out on the camera's period, and a
+        # period's end is judged by when each answer was sent, not by when its callback runs.
+        node.create_timer(max(self.period, 0.01) if self.lockstep else min(self.period, 0.002), self._tick)
         self.t_id_end = None if cfg.jacobian == "estimated" else 0.0
 
     # -- inputs -----------------------------------------------------------------------------
-    def _on_velocity(self, msg) -> None:
+    # Two arguments: rclpy passes the message info, whose source time (the publisher's clock when
+    # it sent the message) says whether a command was out before a period began, however late the
+    # callback runs.
+    def _on_velocity(self, msg, info) -> None:
         if len(msg.data) == self.drive.n_actuators:
             self.velocity = np.asarray(msg.data, float)
             self._cmd_wall = time.monotonic()
+            src = _source_ns(info)
+            self._velocities.append((src, self.velocity))
+            if not self.lockstep and self._waiting is not None and src > self._deadline_ns and not self._resend:
+                self._advance(late=True)
 
-    def _on_laser(self, msg) -> None:
+    def _on_laser(self, msg, info) -> None:
         self.laser = msg.data if msg.data in ("off", "aim", "surgical") else "off"
         self._cmd_wall = time.monotonic()
+        self._lasers.append((_source_ns(info), self.laser))
 
-    def _on_state(self, msg) -> None:
+    def _on_state(self, msg, info) -> None:
         state = json.loads(msg.data)
         if state.get("phase") == "planned" and self._waiting is not None and \
                 abs(state.get("stamp", np.nan) - self._waiting) < 1e-6:
@@ -133,6 +164,8 @@ class SimNode:
                 self._answer(state, planning=True)
             return
         if self._waiting is not None and abs(state["stamp"] - self._waiting) < 1e-6:
+            if not self.lockstep and _source_ns(info) > self._deadline_ns:
+                return  # sent after its period began: the tick runs that period as a missed one
             self._answer(state)
 
     def _on_plan(self, msg) -> None:
@@ -151,11 +184,13 @@ class SimNode:
             self._waiting = self._last_stamp
             self._sent_wall = time.monotonic()
             self.pub_image.publish(self._last_msg)
+            self._deadline_ns = time.time_ns() + int(1e9 * self.period)
+            return
+        if not self.lockstep:
+            self._advance(late=False)
             return
         if self._waiting is not None:
-            if not self.lockstep:
-                self._answer(None)
-            elif time.monotonic() - self._sent_wall > max(0.25, 5 * self.period):
+            if time.monotonic() - self._sent_wall > max(0.25, 5 * self.period):
                 self._retries += 1
                 if self._retries <= 20 and self._last_msg is not None:
                     # A best-effort image can be lost on the way: send it again before giving up on it
@@ -166,10 +201,32 @@ class SimNode:
                 else:
                     self._answer(None)  # the steering did not answer: zero velocity, laser off
             return
-        self._publish_frame()
+        self._send_frame()
+
+    def _advance(self, late: bool) -> None:
+        """Free-running: close the period of a frame left unanswered, and send the next frame when
+        its time has come. ``late``: a command sent after the period ended has arrived, so every
+        command sent before it has been taken (one publisher's messages keep their order);
+        otherwise the period is closed only well after its end, for a steering that sends nothing."""
+        now = time.time_ns()
+        if self._waiting is not None:
+            if not late and now < self._deadline_ns + _SILENT_NS:
+                return
+            # The frame went unanswered for its whole period: the drive ran what it held.
+            self._answer(None)
+        if not self.done and now >= self._next_frame_ns:
+            # The camera keeps its period whatever the steering does.
+            self._next_frame_ns = max(self._next_frame_ns + int(1e9 * self.period), now)
+            self._send_frame()
 
     def _publish_frame(self) -> None:
-        cfg = self.config
+        self._prepare_frame()
+        self._send_frame()
+
+    def _prepare_frame(self) -> None:
+        """Render the next frame. Free-running, it is rendered as soon as the last period's motion is
+        known and sent on the tick, so that a frame goes out when its period begins (rendering
+        takes milliseconds, which the steering would otherwise lose from its period unseen)."""
         dt = self.dt
         k = self.k
         t_f = None if self.t_id_end is None else k * dt - self.t_id_end
@@ -187,11 +244,9 @@ class SimNode:
             frame = self.scene.render(self.history[i], laser=shown, rng=self.rng)
             image = self.inject.camera(frame, t_f, self.scene, self.history[i], shown)
             stamp = (i - 1) * dt
-        self._pending = {"k": k, "true": true, "t_f": t_f, "stamp": stamp, "image": image}
-        self._waiting = stamp
-        self._sent_wall = time.monotonic()
+        pending = {"k": k, "true": true, "t_f": t_f, "stamp": stamp, "image": image}
         if image is None:
-            self._answer(None)  # a dropped frame: nothing to answer
+            self._prepared = (pending, None)  # a dropped frame: nothing to send or answer
             return
         msg = self._Image()
         sec = int(np.floor(stamp + 1000.0))  # ROS time cannot be negative: offset by 1000 s
@@ -202,11 +257,36 @@ class SimNode:
         msg.encoding = "bgr8"
         msg.step = 3 * msg.width
         msg.data = image.tobytes()
-        self._waiting = self._last_stamp = float(sec) + 1e-9 * msg.header.stamp.nanosec
+        self._prepared = (pending, msg)
+
+    def _send_frame(self) -> None:
+        if self._prepared is None:
+            self._prepare_frame()
+        (pending, msg), self._prepared = self._prepared, None
+        self._pending = pending
+        self._waiting = pending["stamp"]
+        self._sent_wall = time.monotonic()
+        if msg is None:
+            self._deadline_ns = time.time_ns()
+            self._answer(None)  # a dropped frame: nothing to answer
+            return
+        self._waiting = self._last_stamp = float(msg.header.stamp.sec) + 1e-9 * msg.header.stamp.nanosec
         self._last_msg = msg
         if self.recorder is not None:
-            self.recorder.frame(image, stamp)
+            self.recorder.frame(pending["image"], pending["stamp"])
         self.pub_image.publish(msg)
+        # The period ends a period after the frame went out (its message's source time, which the
+        # steering reads, is taken at the end of the publication).
+        self._deadline_ns = time.time_ns() + int(1e9 * self.period)
+
+    def _held(self) -> tuple[np.ndarray, str]:
+        """The velocity and laser a missed period runs: the newest sent before it began."""
+        deadline = self._deadline_ns
+        v = next(((t, v) for t, v in reversed(self._velocities) if t <= deadline), None)
+        if v is None or deadline - v[0] > 2e9 * self.period:
+            return np.zeros(self.drive.n_actuators), "off"
+        laser = next((x for t, x in reversed(self._lasers) if t <= deadline), "off")
+        return v[1], ("aim" if laser == "surgical" else laser)
 
     def _answer(self, state: dict | None, planning: bool = False) -> None:
         p = self._pending
@@ -220,10 +300,11 @@ class SimNode:
             power = float(state.get("laser_power", 1.0))
         elif planning:
             velocity, laser = np.zeros(self.drive.n_actuators), "aim"
-        elif state is None and not stale and not self.lockstep:
-            # A frame the steering missed: the drive runs the last command on (a forward command
-            # controller holds it) and the laser's deadman cuts a surgical command not renewed.
-            velocity, laser = self.velocity, ("aim" if self.laser == "surgical" else self.laser)
+        elif state is None and not self.lockstep:
+            # A frame the steering missed: the drive runs the last command sent before the period
+            # began on (a forward command controller holds it; none within its timeout: it stops),
+            # and the laser's deadman cuts a surgical command not renewed.
+            velocity, laser = self._held()
         elif state is None or stale:
             velocity, laser = np.zeros(self.drive.n_actuators), "off" if state is None else self.laser
         else:
@@ -238,6 +319,8 @@ class SimNode:
             self.t_id_end = p["k"] * dt
         if state is not None and state.get("latency_ms") is not None:
             self.latencies_ms.append(float(state["latency_ms"]))
+            if state.get("callback_ms") is not None:
+                self.callbacks_ms.append(float(state["callback_ms"]))
             self.detecting.append(bool(state.get("detecting")))
         desired, measured = (state or {}).get("desired"), (state or {}).get("measured")
         row = {"t_s": p["k"] * dt, "frame": p["k"], "phase": phase, "region": (state or {}).get("region"),
@@ -264,6 +347,8 @@ class SimNode:
             self._finish(timed_out=not finished)
         elif self.lockstep:
             self._publish_frame()
+        elif self._prepared is None:
+            self._prepare_frame()  # sent on the next tick
 
     def _finish(self, timed_out: bool) -> None:
         from .._version import __version__
@@ -296,6 +381,10 @@ class SimNode:
                         "image_to_command_ms_p99": float(np.percentile(lat, 99)),
                         "frames_answered_while_detecting": int(len(busy)),
                         "image_to_command_ms_median_while_detecting": float(np.median(busy)) if len(busy) else None,
+                        "callback_ms_median": float(np.median(self.callbacks_ms)) if self.callbacks_ms else None,
+                        "callback_ms_p99": float(np.percentile(self.callbacks_ms, 99)) if self.callbacks_ms else None,
+                        "frames_missed": int(sum(bool(r.get("missed")) for r in self.rows)),
+                        "late_answers": (self.report or {}).get("late_answers"),
                         "image_to_command_ms_p99_while_detecting":
                             float(np.percentile(busy, 99)) if len(busy) else None})
         self.result = RunResult(cfg, self.plan, self.rows, metrics, self.scene.labels, self.first.image, None, dose)

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 
 from . import TOPICS, require_ros
 
-__all__ = ["SteeringNode", "image_to_bgr", "load_params", "DEFAULTS", "main"]
+__all__ = ["SteeringNode", "command_run", "image_to_bgr", "load_params", "DEFAULTS", "main"]
 
 #: Parameters and their defaults (a YAML or TOML file, then ROS parameters, override them).
 DEFAULTS = {
@@ -45,9 +46,28 @@ DEFAULTS = {
     # 'real': the drive runs on real time, so a frame that arrives late is answered late (the
     # steering then learns nothing from that period); 'lockstep': a simulator waits for every answer.
     "drive_clock": "real",
+    # The drive's command timeout, frame periods: in a period that starts with no command this
+    # recent it stops (the simulator node's: 2). What a late answer leaves it running is known so.
+    "drive_timeout_periods": 2.0,
     # Stamp seconds per second of this machine's clock (a simulator run faster than real time).
     "time_scale": 1.0,
 }
+
+
+def command_run(sent: list, deadline_ns: float, timeout_ns: float, n: int) -> np.ndarray | None:
+    """What a drive ran over a period that began at ``deadline_ns`` if the newest command (the
+    last of ``sent``, (wall ns, velocity) in publication order) missed it; None if it did not.
+
+    A drive that holds its last command (a forward command controller) ran the newest one
+    published before the period began, or nothing (zeros) if that one was older than its command
+    timeout ``timeout_ns``.
+    """
+    if not sent or sent[-1][0] <= deadline_ns:
+        return None
+    for sent_ns, velocity in reversed(sent[:-1]):
+        if sent_ns <= deadline_ns:
+            return np.asarray(velocity, float) if deadline_ns - sent_ns <= timeout_ns else np.zeros(n)
+    return np.zeros(n)
 
 
 def load_params(path: str | Path | None) -> dict:
@@ -160,6 +180,10 @@ class SteeringNode:
         self._safe_sent = False
         self._finished = False
         self.latencies_ms: list[float] = []
+        self.late_answers = 0
+        # (wall ns, velocity) of the commands published lately: what a drive held when an answer
+        # reached it late. A second of them is plenty (a later answer is a fault, not a late one).
+        self._sent_log: deque = deque(maxlen=max(8, int(round(1.0 / float(self.p["dt"])))))
         self.camera_info = None
         if self.p["plan"]:
             from ..planning.plan import Plan
@@ -205,8 +229,13 @@ class SteeringNode:
         if self._interlock:
             self._publish_command(np.zeros(int(self.p["n_actuators"])), "off" if self._finished else "aim")
 
-    def _on_image(self, msg) -> None:
+    def _on_image(self, msg, info) -> None:
+        # Two arguments: rclpy passes the message info, whose times say when the frame was sent and
+        # when it arrived, even when it waited behind a slow answer (the callback's own would not).
         t_in = time.perf_counter()
+        info = info or {}
+        rx_ns = int(info.get("received_timestamp") or 0) or time.time_ns()
+        sent_ns = int(info.get("source_timestamp") or 0) or rx_ns
         self._last_image = time.monotonic()
         self._safe_sent = False
         stamp = _stamp_s(msg.header.stamp)
@@ -259,8 +288,9 @@ class SteeringNode:
             self._publish_state(state)
             return
         received = None
-        if self.p["drive_clock"] == "real":
-            received = time.monotonic() * float(self.p["time_scale"]) - self._t0
+        real = self.p["drive_clock"] == "real"
+        if real:
+            received = 1e-9 * rx_ns * float(self.p["time_scale"]) - self._t0
         busy = self.steer.detecting  # a full detection shares the cores while this frame is answered
         cmd = self.steer.step(frame, stamp_s=stamp - self._t0, interlock=self._interlock, received_s=received)
         busy = busy or self.steer.detecting
@@ -269,6 +299,12 @@ class SteeringNode:
             self._finished = True
             laser, power = "off", 0.0
         self._publish_command(cmd.velocity if not cmd.done else np.zeros(self.steer.n), laser, power)
+        # From the frame's arrival, so that the time it waited behind another callback (or for the
+        # interpreter, while a detection runs) counts; the callback's own time beside it.
+        latency = 1e-6 * (self._sent_log[-1][0] - rx_ns)
+        callback = 1000.0 * (time.perf_counter() - t_in)
+        if real and not cmd.done:
+            self._check_deadline(sent_ns)
         if self.steer.plan_followed is not self.plan:
             # The opening transit was re-routed from where the identification left the spot (after
             # the command: the JSON takes a few ms that the control path does not wait for).
@@ -279,18 +315,17 @@ class SteeringNode:
             self._publish_point(self.pub_spot, cmd.measured_px, msg.header.stamp)
         if cmd.desired_px is not None:
             self._publish_point(self.pub_desired, cmd.desired_px, msg.header.stamp)
-        latency = 1000.0 * (time.perf_counter() - t_in)
         self.latencies_ms.append(latency)
         state = {"phase": cmd.phase, "stamp": stamp, "progress": self.steer.progress,
                  "faults": list(cmd.faults), "done": cmd.done, "region": cmd.region,
                  "desired": cmd.desired_px, "measured": cmd.measured_px,
                  "velocity": [float(v) for v in cmd.velocity], "laser": laser,
                  "laser_power": power,
-                 "latency_ms": round(latency, 3), "detecting": bool(busy),
+                 "latency_ms": round(latency, 3), "callback_ms": round(callback, 3), "detecting": bool(busy),
                  "report": self.steer.report() if cmd.done else None}
         self._publish_state(state)
         self._answered = (stamp, cmd.velocity if not cmd.done else np.zeros(self.steer.n), laser, power,
-                          {**state, "latency_ms": None})
+                          {**state, "latency_ms": None, "callback_ms": None})
 
     def _watchdog(self) -> None:
         if not self.started or self._last_image is None or self._safe_sent:
@@ -326,7 +361,20 @@ class SteeringNode:
         return response
 
     # -- output ---------------------------------------------------------------------------------
+    def _check_deadline(self, frame_sent_ns: int) -> None:
+        """Tell the steering what the drive ran if this frame's command went out after the drive's
+        next period began (a drive that keeps the camera's period: a period after the frame was
+        sent)."""
+        period_ns = 1e9 * float(self.p["dt"]) / float(self.p["time_scale"])
+        ran = command_run(list(self._sent_log), frame_sent_ns + period_ns,
+                          float(self.p["drive_timeout_periods"]) * period_ns, self.steer.n)
+        if ran is not None:
+            self.late_answers += 1
+            self.steer.drive_ran(ran)
+
     def _publish_command(self, velocity, laser: str, power: float | None = None) -> None:
+        # Timed as it goes out (the message's own source time is taken just after).
+        self._sent_log.append((time.time_ns(), np.asarray(velocity, float).copy()))
         self.pub_vel.publish(self._msgs["Float64MultiArray"](data=[float(v) for v in velocity]))
         self.pub_laser.publish(self._msgs["String"](data=laser))
         # Power goes out after the on/off state: a laser driver that reads both never sees a

@@ -525,3 +525,66 @@ def test_tissue_motion_is_judged_against_the_shift_estimates_own_noise():
         assert _tissue_faults(mon, moving) > 0, speed_px_s
         # The motion does not teach the monitor to ignore the next one.
         assert mon.tissue_motion_limit_px <= MonitorConfig().tissue_motion_max_px
+
+
+def test_an_error_along_the_edge_must_not_carry_the_spot_round_a_corner():
+    # A drive chattering along the nearest edge (family and Panda runs whose model went wrong: a
+    # play on the wrong side) errs across the other edge of a corner. The error's ellipse must
+    # lie inside along both its axes, not only towards the nearest edge.
+    labels = np.zeros(SHAPE, np.uint8)
+    cv2.rectangle(labels, (20, 30), (80, 70), 1, -1)
+    plan = plan_scan(labels=labels, start=(5.0, 5.0))
+    x0, y0, x1, _ = plan.regions[0].polygon.bounds
+    m = GateConfig().margin_px
+    near = (x1 + m - 1.5, y0 - m + 3.0)  # 1.5 px from the right edge, 3 px below the top one
+    along = np.diag([0.1, 1.5]) ** 2  # the error runs along the right edge, towards the top one
+
+    def decide(gate: LaserGate) -> str:
+        return gate.decide("surgical", 1, near, 1.0, near, predicted_xy=near, sweep_xy=[near],
+                           prediction_error_px=0.0, prediction_cov_px2=along)
+
+    gate = LaserGate(plan.regions, 5.0)
+    assert decide(gate) == "aim" and gate.reason == "leaving the region"
+    # Looking across the nearest edge alone (the gate before) lets it fire.
+    assert decide(LaserGate(plan.regions, 5.0, GateConfig(ellipse_inset=False))) == "surgical"
+    # Away from the corner the same error is no reason to hold back.
+    mid = (x1 + m - 1.5, 0.5 * (y0 + plan.regions[0].polygon.bounds[3]))
+    assert gate.decide("surgical", 1, mid, 1.0, mid, predicted_xy=mid, sweep_xy=[mid],
+                       prediction_cov_px2=along) == "surgical"
+
+
+def test_after_a_jump_the_surgical_laser_waits_for_the_spot_to_move_as_commanded():
+    labels = np.zeros(SHAPE, np.uint8)
+    cv2.rectangle(labels, (20, 30), (80, 70), 1, -1)
+    plan = plan_scan(labels=labels, start=(5.0, 5.0))
+    c = plan.regions[0].polygon.centroid
+    xy = (c.x, c.y)
+
+    def run(gate: LaserGate) -> list[str]:
+        steps = [0.1, 2.0] + [0.1] * 7  # one frame the commands do not explain by 2 px
+        return [gate.decide("surgical", 1, xy, 1.0, xy, predicted_xy=xy, step_px=s) for s in steps]
+
+    held = run(LaserGate(plan.regions, 5.0, dt_s=0.04))  # 0.2 s: five frames at 25 frames/s
+    assert held == ["surgical", "aim"] + ["aim"] * 5 + ["surgical"] * 2
+    # A gate that forgets the jump at once (no frame period, or no hold) fires on the next frame.
+    assert run(LaserGate(plan.regions, 5.0))[2] == "surgical"
+    assert run(LaserGate(plan.regions, 5.0, GateConfig(jump_hold_s=0.0), dt_s=0.04))[2] == "surgical"
+
+
+def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outside():
+    # 2 % of the answers reach the drive a period late and nobody tells the steering: its model's
+    # play goes to the wrong side and the spot is thrown about in a limit cycle (Panda, seed 2). The
+    # gate holds the laser back after jumps and asks the error's ellipse to stay inside; the gate
+    # before (both off) fired outside at 69.4 s.
+    cfg = dict(seed=2, n_regions=3, jacobian="estimated", regions_from="truth", late_answers=0.02, max_time_s=80.0)
+    before = dict(gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False))
+    original = LaserSteering.drive_ran
+    try:
+        LaserSteering.drive_ran = lambda self, velocity: None  # the transport does not tell it
+        now = simulate(SimConfig(**cfg)).metrics
+        old = simulate(SimConfig(**cfg, **before)).metrics
+    finally:
+        LaserSteering.drive_ran = original
+    assert old["surgical_frames_outside_allowed"] >= 1  # the case really is one that burns outside
+    assert now["surgical_frames"] > 0  # and the gate still lased in it
+    assert now["surgical_frames_outside_allowed"] == 0, now["outside_allowed_t_s"]

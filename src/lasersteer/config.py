@@ -247,6 +247,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("gate", "min_confidence"): ("contrast", "the spot must be clearly seen"),
     ("gate", "max_step_px"): ("px", "a larger unexplained jump is not trusted"),
     ("gate", "prediction_sigmas"): ("", "the predicted spot must be this many recent prediction errors inside"),
+    ("gate", "jump_hold_s"): ("s", "after a jump the surgical laser waits this long for the spot to move as commanded"),
+    ("gate", "ellipse_inset"): ("", "the predicted spot's error ellipse must lie inside along both axes, not only towards the nearest edge"),
     # monitor
     ("monitor", "stale_frames"): ("frames", "older than the usual latency by this: stale"),
     ("monitor", "min_contrast_share"): ("share", "below this share of the first frame's contrast: smoke"),

@@ -276,7 +276,7 @@ TRAJECTORY_UNITS = {
     "injected": "faults the simulator injected in this frame (;-separated)",
     "detected": "faults the monitor reported in this frame (;-separated)",
     "laser_on_s": "s, how long the surgical laser was on during this frame (less than a period when an "
-                  "interlock cut it)",
+                  "interlock cut it, or the laser's deadman in a missed or late period)",
     "knocked": "the simulator knocked the spot at the start of this frame (scoring only)",
     "missed": "the controller missed this period (no command: the drive held the last one; "
               "SimConfig.missed_periods)",

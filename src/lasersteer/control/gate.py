@@ -26,7 +26,7 @@ import numpy as np
 import shapely
 
 from ..errors import PlanningError
-from .monitor import directional_scale
+from .monitor import _MEAN_NORM, directional_scale
 
 __all__ = ["GateConfig", "LaserGate", "LASER_STATES"]
 
@@ -45,12 +45,21 @@ class GateConfig:
     #: error (px, over the frames it predicts across) inside the allowed area, not only inside it:
     #: a drive that chatters in its play makes the prediction wrong by pixels, a calm one by tenths.
     prediction_sigmas: float = 2.0
+    #: After a jump (a frame whose spot motion the commands do not explain by ``max_step_px``), the
+    #: surgical laser waits this long (s) for the spot to move as commanded again: a drive in a
+    #: limit cycle (a model whose play or timing is wrong) jumps every few frames, and between its
+    #: jumps the image shows a spot that is already somewhere else.
+    jump_hold_s: float = 0.2
+    #: With the prediction's second moment known, the error's ellipse (at ``prediction_sigmas``)
+    #: must lie inside the allowed area along both its axes, not only towards the nearest edge.
+    ellipse_inset: bool = True
 
 
 class LaserGate:
     """Decides the laser state from the plan's regions and the current measurement."""
 
-    def __init__(self, regions, spot_diameter_px: float, config: GateConfig = GateConfig(), no_fire=None):
+    def __init__(self, regions, spot_diameter_px: float, config: GateConfig = GateConfig(), no_fire=None,
+                 dt_s: float | None = None):
         if config.margin_px > spot_diameter_px / 2 + 1e-9:
             raise PlanningError(f"gate margin {config.margin_px} px exceeds half the spot diameter "
                                 f"({spot_diameter_px / 2} px); the spot's rim would burn healthy tissue")
@@ -65,6 +74,9 @@ class LaserGate:
             shapely.prepare(no_fire)
         #: Why the last decision was what it was ('allowed', 'off the path', 'fault', ...).
         self.reason = "none yet"
+        # Decisions a jump holds the laser off for (``dt_s`` None: no hold), and since the last one.
+        self._hold = 0 if dt_s is None else int(np.ceil(config.jump_hold_s / float(dt_s) - 1e-9))
+        self._since_jump = self._hold + 1
 
     def allowed(self, region_id: int | None, xy, inset_px: float = 0.0, inset_cov_px2=None, tail_px=None) -> bool:
         """Whether the spot centre ``xy`` may burn in region ``region_id`` (at least ``inset_px``
@@ -97,6 +109,11 @@ class LaserGate:
                     return False
                 if dist < self.config.prediction_sigmas * directional_scale(inset_cov_px2, away):
                     return False
+            # The nearest edge's normal is not the only way out: an error along the edge leaves
+            # a curved or cornered area too (a drive chattering across the path near a bend).
+            # The error's ellipse, at the same sigmas, must lie inside along both its axes.
+            if self.config.ellipse_inset and not self._ellipse_inside(region_id, x, y, inset_cov_px2):
+                return False
         elif inset_px > 0:
             p = shapely.Point(x, y)
             if shapely.distance(self._edges[region_id], p) < inset_px:
@@ -104,6 +121,17 @@ class LaserGate:
             if self._no_fire is not None and shapely.distance(self._no_fire, p) < inset_px:
                 return False
         return tail_px is None or self._survives(region_id, (x, y), np.asarray(tail_px, float).reshape(-1, 2))
+
+    def _ellipse_inside(self, region_id: int, x: float, y: float, cov_px2) -> bool:
+        """The ends of the error ellipse's axes round (x, y), at ``prediction_sigmas`` of the
+        error's scale along each, lie in the allowed area and off the keep-out zone."""
+        c = np.asarray(cov_px2, float)
+        lam, axes = np.linalg.eigh(0.5 * (c + c.T))
+        reach = self.config.prediction_sigmas * _MEAN_NORM * np.sqrt(np.maximum(lam, 0.0))
+        ends = np.array([[x, y]]) + np.concatenate([(axes * reach).T, -(axes * reach).T])
+        if not shapely.contains_xy(self._allowed[region_id], ends[:, 0], ends[:, 1]).all():
+            return False
+        return self._no_fire is None or not shapely.intersects_xy(self._no_fire, ends[:, 0], ends[:, 1]).any()
 
     def _survives(self, region_id: int, xy, tail_px: np.ndarray) -> bool:
         """``xy`` (already allowed) moved by each error of ``tail_px`` (N, 2) is still allowed."""
@@ -132,6 +160,8 @@ class LaserGate:
         ``prediction_tail_px`` (N, 2): the same errors' recent raw values; each predicted point
         moved by any one of them must still be allowed (see :meth:`allowed`).
         """
+        jumped = step_px is not None and step_px > self.config.max_step_px
+        self._since_jump = 0 if jumped else self._since_jump + 1
         inset = self.config.prediction_sigmas * max(0.0, float(prediction_error_px))
         cov = None if prediction_cov_px2 is None else np.asarray(prediction_cov_px2, float)
         tail = None if prediction_tail_px is None else np.asarray(prediction_tail_px, float).reshape(-1, 2)
@@ -153,6 +183,8 @@ class LaserGate:
             return "aim", "weak spot"
         if step_px is not None and step_px > self.config.max_step_px:
             return "aim", "jump"
+        if self._since_jump <= self._hold:
+            return "aim", "settling after a jump"
         if desired_xy is None or np.hypot(measured_xy[0] - desired_xy[0], measured_xy[1] - desired_xy[1]) \
                 > self.config.max_error_px:
             return "aim", "off the path"

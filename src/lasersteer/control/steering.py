@@ -296,7 +296,7 @@ class LaserSteering:
         self.controller = controller
         self.config = config
         self.detector = detector
-        self.gate = LaserGate(plan.regions, plan.spot_diameter_px, gate, plan.no_fire)
+        self.gate = LaserGate(plan.regions, plan.spot_diameter_px, gate, plan.no_fire, dt_s=self.dt)
         self.monitor = FaultMonitor(monitor, self.dt)
         self.sup = Supervisor()
         self.perception = Perception(plan.regions, plan.spot_diameter_px, detector, tracking,
@@ -748,7 +748,7 @@ class LaserSteering:
     #: Gate refusals the follower answers by holding the reference: the spot is not where it should
     #: be yet, so the scan must wait for it rather than go on unlased.
     _TRACKING_REFUSALS = frozenset({"off the path", "leaving the region", "a recent slip would take it out", "jump",
-                                    "weak spot"})
+                                    "settling after a jump", "weak spot"})
 
     def _account(self, idx: int, laser: str) -> None:
         """Scan the reference passed over without lasing is reported untreated (never skipped silently)."""
@@ -1158,7 +1158,8 @@ class LaserSteering:
         self.plan = self._plan0.translated(*self._plan_shift)
         self.path = PathReference(self.plan)
         self.path.sigma, self.path.speed = sigma, speed  # a translation keeps arc lengths
-        self.gate = LaserGate(self.plan.regions, self.plan.spot_diameter_px, self.gate.config, self.plan.no_fire)
+        self.gate = LaserGate(self.plan.regions, self.plan.spot_diameter_px, self.gate.config, self.plan.no_fire,
+                              dt_s=self.dt)
         self._integral[:] = 0
         self.sup.event("replan", f"tissue moved by ({delta[0]:+.1f}, {delta[1]:+.1f}) px; "
                                  f"plan now at ({self._plan_shift[0]:+.1f}, {self._plan_shift[1]:+.1f}) px")

@@ -452,8 +452,8 @@ class LaserSteering:
         Call it right after the step whose command was late, before the next step. The drive model
         runs that period again with what ran, so the latency predictor, the play and the gate's
         prediction stay true; the next step teaches nothing (no identification pulse, Jacobian or
-        friction update from it). The ROS steering node finds late answers from the image's
-        arrival time and its own publication time.
+        friction update from it). The ROS steering node finds late answers from the time the frame
+        was sent (its message's source time) and its own publication time.
         """
         v = np.asarray(velocity, float).reshape(-1)
         if v.shape != (self.n,) or not np.all(np.isfinite(v)):

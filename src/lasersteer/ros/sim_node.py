@@ -26,9 +26,11 @@ from . import TOPICS, require_ros
 __all__ = ["SimNode", "main"]
 
 
-#: How long after a period's end it is closed as missed when no later command has come (ns): a
-#: command sent just before the end may still wait behind another callback on a loaded machine.
-_SILENT_NS = 12_000_000
+#: How long after a period's end it is closed as missed when no later command has come (share of a
+#: period): a command sent just before the end may still wait behind another callback on a loaded
+#: machine; the next frame waits as long, less than the half period the steering's arrival times
+#: allow before they count a missed period.
+_SILENT_SHARE = 0.3
 
 
 def _source_ns(info) -> int:
@@ -207,10 +209,10 @@ class SimNode:
         """Free-running: close the period of a frame left unanswered, and send the next frame when
         its time has come. ``late``: a command sent after the period ended has arrived, so every
         command sent before it has been taken (one publisher's messages keep their order);
-        otherwise the period is closed only well after its end, for a steering that sends nothing."""
+        otherwise the period is closed a while after its end, for a steering that sends nothing."""
         now = time.time_ns()
         if self._waiting is not None:
-            if not late and now < self._deadline_ns + _SILENT_NS:
+            if not late and now < self._deadline_ns + _SILENT_SHARE * 1e9 * self.period:
                 return
             # The frame went unanswered for its whole period: the drive ran what it held.
             self._answer(None)

@@ -77,6 +77,7 @@ class LaserGate:
         # Decisions a jump holds the laser off for (``dt_s`` None: no hold), and since the last one.
         self._hold = 0 if dt_s is None else int(np.ceil(config.jump_hold_s / float(dt_s) - 1e-9))
         self._since_jump = self._hold + 1
+        self._ellipse: tuple[bytes, np.ndarray] | None = None  # (error's bytes, its axes' ends)
 
     def allowed(self, region_id: int | None, xy, inset_px: float = 0.0, inset_cov_px2=None, tail_px=None) -> bool:
         """Whether the spot centre ``xy`` may burn in region ``region_id`` (at least ``inset_px``
@@ -126,9 +127,13 @@ class LaserGate:
         """The ends of the error ellipse's axes round (x, y), at ``prediction_sigmas`` of the
         error's scale along each, lie in the allowed area and off the keep-out zone."""
         c = np.asarray(cov_px2, float)
-        lam, axes = np.linalg.eigh(0.5 * (c + c.T))
-        reach = self.config.prediction_sigmas * _MEAN_NORM * np.sqrt(np.maximum(lam, 0.0))
-        ends = np.array([[x, y]]) + np.concatenate([(axes * reach).T, -(axes * reach).T])
+        key = c.tobytes()
+        if self._ellipse is None or self._ellipse[0] != key:
+            # One decision tests several points against the same error: decompose it once.
+            lam, axes = np.linalg.eigh(0.5 * (c + c.T))
+            reach = self.config.prediction_sigmas * _MEAN_NORM * np.sqrt(np.maximum(lam, 0.0))
+            self._ellipse = (key, np.concatenate([(axes * reach).T, -(axes * reach).T]))
+        ends = np.array([[x, y]]) + self._ellipse[1]
         if not shapely.contains_xy(self._allowed[region_id], ends[:, 0], ends[:, 1]).all():
             return False
         return self._no_fire is None or not shapely.intersects_xy(self._no_fire, ends[:, 0], ends[:, 1]).any()

@@ -186,7 +186,7 @@ class LaserGate:
             return "aim", "no spot"
         if confidence < self.config.min_confidence:
             return "aim", "weak spot"
-        if step_px is not None and step_px > self.config.max_step_px:
+        if self._since_jump == 0:  # this frame's step (``decide`` counts it)
             return "aim", "jump"
         if self._since_jump <= self._hold:
             return "aim", "settling after a jump"

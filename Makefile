@@ -39,6 +39,7 @@ bench: $(TSTAMP)
 	$(PY) benchmarks/bench_faults.py
 	$(PY) benchmarks/bench_faults.py --interlock
 	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unshare -rn sh -c 'ip link set lo up; $(PY) benchmarks/bench_ros.py --free-running'
+	ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unshare -rn sh -c 'ip link set lo up; $(PY) benchmarks/bench_ros_transport.py'
 
 clean:
 	rm -rf $(VENV) out build src/*.egg-info

@@ -196,6 +196,27 @@ def test_background_tracker_never_runs_csrt_in_the_frame(monkeypatch):
         assert np.hypot(*(r.contour.mean(axis=0) - start[r.id] - (3.6, 0.0))) < 1.5
 
 
+def test_background_detection_runs_in_a_process_of_its_own_at_a_lower_priority():
+    # In a thread, a detection's Python code held the interpreter lock while a frame waited for
+    # its answer; a process of lower priority leaves the answering loop the CPU when it needs it.
+    import os
+
+    from lasersteer.vision.track import DETECTION_NICE, detection_pool
+
+    pool = detection_pool()
+    try:
+        pid = pool.submit(os.getpid).result(timeout=60)
+        nice = pool.submit(os.nice, 0).result(timeout=60)
+    finally:
+        pool.shutdown()
+    assert pid != os.getpid()
+    assert nice >= min(os.nice(0) + DETECTION_NICE, 19)
+    scene = make_scene(2, n_regions=3)
+    first = scene.render((300.0, 300.0))
+    tracker = Tracker(first.image, config=CLASSIC, background=True)
+    assert tracker._detector_pool.submit(os.getpid).result(timeout=60) != os.getpid()  # the tracker's uses one
+
+
 def test_tracker_recovers_a_lost_region_by_redetection():
     scene = make_scene(4, n_regions=3)
     frame = scene.render(None)

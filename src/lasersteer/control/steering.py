@@ -127,7 +127,7 @@ class ControlConfig:
     lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
     track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
     recheck_every_s: look for residues again every this many seconds (a full detection, in the
-        worker thread with ``background_detection``; 0: only while a region's tracker is lost);
+        worker process with ``background_detection``; 0: only while a region's tracker is lost);
         a residue that no planned region covers is reported (event 'unplanned',
         :attr:`LaserSteering.unplanned`), never treated: the plan is the surgeon's.
     period_tolerance: a frame stamped more than this share of a period late on the last one (a
@@ -254,9 +254,9 @@ class LaserSteering:
         tracking: track the tissue and the regions (:class:`lasersteer.vision.Tracker`): the plan
             follows the tissue when it moves, and a region whose tracker is lost is not lased.
             The first frame given to :meth:`step` is the plan's reference.
-        background_detection: run the re-detections of lost regions and the region trackers'
-            CSRT calls (10-25 ms each) in a worker thread, so that no frame waits for one (a live
-            camera); off, a run repeats exactly (a simulation).
+        background_detection: run the re-detections of lost regions in a worker process of lower
+            priority and the region trackers' CSRT calls (10-25 ms each) in a worker thread, so
+            that no frame waits for one (a live camera); off, a run repeats exactly (a simulation).
 
     Call :meth:`step` once per frame; apply ``Command.velocity`` until the next frame.
     Faults (see :mod:`lasersteer.control.monitor`) pause the procedure: the reference

@@ -14,9 +14,16 @@ The core package never imports this one; nothing here is imported until a ROS co
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from ..errors import NotAvailableError
 
-__all__ = ["require_ros", "TOPICS"]
+__all__ = ["require_ros", "TOPICS", "FASTDDS_PROFILE", "use_large_frame_transport"]
+
+#: The Fast DDS profile the nodes load: a camera frame is one shared-memory message (see the file).
+FASTDDS_PROFILE = Path(__file__).with_name("fastdds_large_frames.xml")
+_PROFILE_VARS = ("FASTDDS_DEFAULT_PROFILES_FILE", "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS")
 
 #: Default topic names (remap them with the nodes' parameters).
 TOPICS = {
@@ -31,6 +38,24 @@ TOPICS = {
     "path": "/lasersteer/path",
     "interlock": "/lasersteer/interlock",
 }
+
+
+def use_large_frame_transport(env: dict | None = None) -> bool:
+    """Point Fast DDS at :data:`FASTDDS_PROFILE` in ``env`` (default: this process's environment,
+    before ``rclpy.init``), unless a Fast DDS profile or transport is already chosen there or the
+    middleware is another one. Returns whether it did.
+
+    Why: Fast DDS sends a frame larger than its default shared-memory segment (512 KB) in 64 KB
+    fragments; a 768x576 frame then reached the steering's callback 15-26 ms after it arrived,
+    5 ms with this profile (``benchmarks/RESULTS.md``, ROS 2, 2026-12-22 night).
+    """
+    env = os.environ if env is None else env
+    if any(env.get(k) for k in _PROFILE_VARS):
+        return False
+    if env.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") not in ("rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp"):
+        return False
+    env["FASTDDS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
+    return True
 
 
 def require_ros():

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import TOPICS, require_ros
+from . import TOPICS, require_ros, use_large_frame_transport
 
 __all__ = ["SimNode", "main"]
 
@@ -419,6 +419,8 @@ def main(config, out, rate_hz: float = 25.0, time_scale: float = 1.0, lockstep: 
     """Run the simulator node until the procedure ends (``lasersteer ros sim``)."""
     require_ros()
     import rclpy
+
+    use_large_frame_transport()  # before the participant is made
 
     rclpy.init(args=ros_args)
     sim = SimNode(config, out, rate_hz, time_scale, lockstep, record)

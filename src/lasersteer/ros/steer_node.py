@@ -15,8 +15,8 @@ Topics (defaults; every name is a parameter):
 * services ``~/start``, ``~/pause``, ``~/resume``, ``~/abort`` (``std_srvs/Trigger``).
 
 Everything is timed from the frames' ``header.stamp``. The plan comes from ``plan`` (a plan
-file) or is detected from the first frame in a worker thread, as are re-detections of lost
-regions: every frame is answered within its period (phase ``planning`` meanwhile; the frame the
+file) or is detected from the first frame in a worker thread; re-detections of lost regions
+and rechecks run in a worker process of lower priority: every frame is answered within its period (phase ``planning`` meanwhile; the frame the
 plan was made from, if it comes again, is answered ``planned`` and the procedure starts on the
 next one, as ``lasersteer simulate`` starts it). No image for ``image_timeout_s``, an abort,
 a stop, or shutdown: zero velocity and the laser off, at once.
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import TOPICS, require_ros
+from . import TOPICS, require_ros, use_large_frame_transport
 
 __all__ = ["SteeringNode", "command_run", "image_to_bgr", "load_params", "DEFAULTS", "main"]
 
@@ -426,6 +426,8 @@ def main(params: dict | None = None, ros_args: list[str] | None = None) -> int:
     """Run the steering node until shutdown (``lasersteer ros steer``)."""
     require_ros()
     import rclpy
+
+    use_large_frame_transport()  # before the participant is made
 
     rclpy.init(args=ros_args)
     node = SteeringNode(params)

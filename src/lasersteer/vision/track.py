@@ -18,10 +18,15 @@ frame would not fit a 40 ms frame, let alone leave time for control. So:
   ``redetect_every`` frames while any region is lost, the detector runs and
   detections are associated with lost regions by centroid distance (Hungarian
   assignment within a gate), which re-initialises their trackers. Ids never change.
+  With ``background=True`` a full detection runs in a worker *process* at a lower
+  priority, on one core: in a thread its Python code held the interpreter lock
+  for most of its ~180 ms, and a frame arriving then waited for it (see
+  :func:`detection_pool`).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import cv2
@@ -33,7 +38,46 @@ from ..regions import Region
 from .detect import DetectorConfig, find_spot
 from .residues import detect_regions
 
-__all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "check_frame"]
+__all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "check_frame", "detection_pool"]
+
+#: How much lower than the control loop's the detection worker's scheduling priority is (nice).
+DETECTION_NICE = 10
+
+
+def _detection_worker() -> None:
+    # A detection is measured and budgeted on one core: OpenCV's own threads would take the
+    # second one from the loop answering frames. Lower priority: when a frame arrives, the
+    # kernel runs its answer first (a thread of the same process could not be given less: it
+    # would hold the interpreter lock while descheduled).
+    cv2.setNumThreads(1)
+    try:
+        os.nice(DETECTION_NICE)
+    except OSError:  # pragma: no cover - a sandbox that forbids it: same results, less headroom
+        pass
+
+
+def _load_models(config: DetectorConfig) -> None:
+    # Run in the worker once when it starts, so that its first detection does not also pay for
+    # starting the interpreter and loading the models (a second or two).
+    if config.method != "classic":
+        from .learned import default_model
+
+        default_model()
+        if config.method == "cnn" or config.cnn_veto > 0:
+            from .cnn import default_cnn
+
+            default_cnn()
+
+
+def detection_pool():
+    """One worker process for full detections in the background (:class:`concurrent.futures.
+    ProcessPoolExecutor`, started by spawning: the caller may run threads, such as a ROS 2 node's,
+    that a fork would copy in an unknown state). It runs at a lower priority (``DETECTION_NICE``)
+    with OpenCV on one thread. The models load on its first detection."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_detection_worker)
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,10 +217,10 @@ class Tracker:
         spot_diameter_px: laser spot diameter d.
         region_every: update one region tracker every this many frames.
         redetect_every: while a region is lost, run the detector this often (frames).
-        background: run those detections, and every CSRT init and update, in one worker thread
-            (a live camera's frames are never held up: their results are taken up on the first
-            frame after they finish); off, they run in the frame that asks (simulations repeat
-            exactly).
+        background: run those detections in a worker process (:func:`detection_pool`) and every
+            CSRT init and update in a worker thread (a live camera's frames are never held up:
+            their results are taken up on the first frame after they finish); off, they run in
+            the frame that asks (simulations repeat exactly).
         association_gate_px: largest centroid distance for re-associating a detection.
         shift_every: measure the tissue's global shift every this many frames.
     """
@@ -194,11 +238,14 @@ class Tracker:
         # A full detection takes several frame periods: in the background it never delays a frame's
         # answer (its result is used when it is ready); in the foreground runs repeat exactly.
         self._pool = None
+        self._detector_pool = None
         self._pending = None
         if background:
             from concurrent.futures import ThreadPoolExecutor
 
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lasersteer-detect")
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lasersteer-csrt")
+            self._detector_pool = detection_pool()
+            self._detector_pool.submit(_load_models, config)
         self.gate = float(association_gate_px)
         if regions is None:
             regions = detect_regions(frame, config)
@@ -321,11 +368,11 @@ class Tracker:
 
     def _detect(self, frame: np.ndarray) -> None:
         shift = (float(self._shift[0]), float(self._shift[1]))
-        if self._pool is None:
+        if self._detector_pool is None:
             self._found(frame, detect_regions(frame, self.config), self._frame, shift)
         else:
             shot = frame.copy()
-            self._pending = (self._pool.submit(detect_regions, shot, self.config), shot, self._frame, shift)
+            self._pending = (self._detector_pool.submit(detect_regions, shot, self.config), shot, self._frame, shift)
 
     def _found(self, frame: np.ndarray, found, frame_index: int, shift) -> None:
         self.last_detection = Redetection(frame_index, tuple(found), shift)

@@ -1,4 +1,5 @@
 import csv
+import dataclasses
 
 import cv2
 import numpy as np
@@ -492,3 +493,16 @@ def test_a_recheck_reports_a_residue_the_plan_left_out_and_never_treats_it(backg
     assert len(found) == 1 and np.hypot(*(np.array(found[0]["at_px"]) - other)) < 5.0
     assert sum(e["event"] == "unplanned" for e in steer.report()["events"]) == 1
     assert (busy > 0) == background  # in the worker it spans frames; in the frame it never does
+
+
+def test_a_red_aiming_beam_is_steered_without_being_named():
+    """The spot search tries green, red and blue and keeps the first clear spot's colour: a drive
+    whose laser aims red completes; the green-only search the project had stops at the start."""
+    from lasersteer.vision.detect import DetectorConfig
+
+    red = SimConfig(seed=3, n_regions=1, jacobian="model", regions_from="truth", aim_colour="red", max_time_s=120)
+    m = simulate(red).metrics
+    assert m["completed"] and m["surgical_frames_outside_allowed"] == 0
+    assert m["coverage_planned_pct"] >= 90.0
+    blind = simulate(dataclasses.replace(red, detector=DetectorConfig(spot_colour="green"))).metrics
+    assert not blind["completed"] and blind["coverage_planned_pct"] == 0.0

@@ -217,6 +217,36 @@ def test_background_detection_runs_in_a_process_of_its_own_at_a_lower_priority()
     assert tracker._detector_pool.submit(os.getpid).result(timeout=60) != os.getpid()  # the tracker's uses one
 
 
+def test_a_red_aiming_beam_is_found_and_the_tracker_keeps_its_colour():
+    # The spot search must not know the simulator's green: many surgical lasers aim red.
+    from lasersteer.errors import InputError
+
+    rng = np.random.default_rng(5)
+    found = {"auto": 0, "green": 0}
+    errors = []
+    for k in range(20):
+        scene = make_scene(4000 + k, n_regions=3, aim_colour="red")
+        ys, xs = np.nonzero(scene.fov & ~scene.glints)
+        i = rng.integers(len(xs))
+        true = (xs[i] + 0.3, ys[i] - 0.2)
+        image = scene.render(true, laser="aim", rng=rng).image
+        for colour in found:
+            m = find_spot(image, None, 5.0, DetectorConfig(spot_colour=colour))
+            if m is not None and colour == "auto":
+                assert m.colour == "red"
+                errors.append(np.hypot(m.xy[0] - true[0], m.xy[1] - true[1]))
+            found[colour] += m is not None
+    assert found["green"] == 0  # the green-only search the project had is blind to it
+    assert found["auto"] >= 17 and max(errors) < 1.0
+    scene = make_scene(2, n_regions=3, aim_colour="red")
+    tracker = Tracker(scene.render((300.0, 300.0)).image, config=CLASSIC)
+    state = tracker.update(scene.render((300.0, 300.0)).image)
+    assert state.spot is not None and np.hypot(state.spot[0] - 300.0, state.spot[1] - 300.0) < 0.5
+    assert tracker._spot_config.spot_colour == "red"
+    with pytest.raises(InputError):
+        DetectorConfig(spot_colour="purple")
+
+
 def test_tracker_recovers_a_lost_region_by_redetection():
     scene = make_scene(4, n_regions=3)
     frame = scene.render(None)

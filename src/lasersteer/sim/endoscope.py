@@ -66,6 +66,8 @@ class EndoscopeScene:
     noise_sigma: float = 2.0
     blur_sigma_px: float = 0.6
     confusers: np.ndarray | None = None  # (H, W) bool: whitish tissue that is not a residue
+    #: The aiming beam's colour, 'green' or 'red' (the surgical beam's halo takes it too).
+    aim_colour: str = "green"
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -124,11 +126,17 @@ class EndoscopeScene:
         h, w = self.labels.shape
         if not (0 <= x < w and 0 <= y < h and self.fov[int(y), int(x)]):
             return None
-        _add_spot(image, x, y, self.spot_diameter_px, laser)
+        _add_spot(image, x, y, self.spot_diameter_px, laser, self.aim_colour)
         return (x, y)
 
 
-def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str) -> None:
+#: (halo, core) of the surgical beam and the aiming beam's colour, RGB, per aiming colour. A red
+#: beam on red mucosa clips its red channel sooner: it stands out less than a green one.
+_SPOT_RGB = {"green": ((0.2, 0.8, 0.25), (0.5, 0.6, 0.5), (0.0, 0.6, 0.1)),
+             "red": ((0.8, 0.2, 0.25), (0.6, 0.5, 0.5), (0.6, 0.05, 0.1))}
+
+
+def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str, colour: str = "green") -> None:
     """Add a Gaussian laser spot (sub-pixel centre) to the uint8 BGR frame, in place."""
     sigma = d / 4.0
     reach = int(np.ceil(4 * sigma)) + 3
@@ -139,11 +147,12 @@ def _add_spot(img: np.ndarray, x: float, y: float, d: float, laser: str) -> None
     yy, xx = np.arange(y0, y1)[:, None], np.arange(x0, x1)[None, :]
     r2 = (xx - x) ** 2 + (yy - y) ** 2
     core = np.exp(-r2 / (2 * sigma**2))[..., None]
+    halo_rgb, core_rgb, aim_rgb = _SPOT_RGB[colour]
     if laser == "surgical":
         halo = np.exp(-r2 / (2 * (1.8 * sigma) ** 2))[..., None]
-        add_rgb = halo * np.array([0.2, 0.8, 0.25]) + core * np.array([0.5, 0.6, 0.5])
+        add_rgb = halo * np.array(halo_rgb) + core * np.array(core_rgb)
     else:
-        add_rgb = core * np.array([0.0, 0.6, 0.1])
+        add_rgb = core * np.array(aim_rgb)
     # The beam's power does not depend on the endoscope's light.
     patch = img[y0:y1, x0:x1].astype(np.float32) + 255.0 * add_rgb[..., ::-1]
     img[y0:y1, x0:x1] = np.clip(patch, 0, 255).astype(np.uint8)
@@ -172,15 +181,21 @@ def _vessels(rng, h, w, n):
 def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_glints: int = 14,
                size_wh=CAMERA_SIZE_WH, radius_px=(10.0, 34.0), spot_diameter_px: float = 5.0,
                noise_sigma: float = 2.0, field_stop: bool = True, irregularity: float = 0.4,
-               n_confusers: int = 0, keep_clear_xy=None, keep_clear_px: float = 0.0) -> EndoscopeScene:
+               n_confusers: int = 0, keep_clear_xy=None, keep_clear_px: float = 0.0,
+               aim_colour: str = "green") -> EndoscopeScene:
     """Build a reproducible scene: mucosa, ``n_regions`` residues, ``n_glints`` glints.
 
     ``n_confusers`` whitish non-residue structures (cords, lit rims of dark recesses) are
     added last, from the same generator, so a scene without them is unchanged.
     ``seed`` may be an int or a ``numpy.random.Generator``. Sizes in pixels. ``keep_clear_xy``:
     no residue comes within ``keep_clear_px`` of this point (where the laser spot starts), and no
-    glint within three spot diameters of it.
+    glint within three spot diameters of it. ``aim_colour``: the aiming beam's, 'green' or 'red'
+    (drawn only: the scene is the same either way).
     """
+    if aim_colour not in _SPOT_RGB:
+        from ..errors import InputError
+
+        raise InputError(f"aim_colour must be one of {', '.join(_SPOT_RGB)}, got {aim_colour!r}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     w, h = size_wh
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -270,7 +285,8 @@ def make_scene(seed: int | np.random.Generator = 0, *, n_regions: int = 5, n_gli
         albedo, confusers = _add_confusers(rng, albedo, labels, fov, n_confusers, white)
         confusers &= ~glints
     return EndoscopeScene(albedo.astype(np.float32), labels, glint_gain, glints & fov, illumination,
-                          fov, noise_bank, float(spot_diameter_px), float(noise_sigma), confusers=confusers)
+                          fov, noise_bank, float(spot_diameter_px), float(noise_sigma), confusers=confusers,
+                          aim_colour=aim_colour)
 
 
 def _curve(rng: np.random.Generator, start, length_px: float, max_turn_rad: float) -> np.ndarray:

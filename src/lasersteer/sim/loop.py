@@ -71,6 +71,8 @@ class SimConfig:
         it held (the one before) over that period, the laser driver gets no new command in it
         (deadman as in a missed period), and the late command is the one held next. The loop tells
         the steering what ran (``LaserSteering.drive_ran``), as the ROS steering node does.
+    aim_colour: the rendered aiming beam's colour, 'green' or 'red' (the steering is not told:
+        its detector's ``spot_colour`` is 'auto' unless set).
     laser_timeout_s: the laser driver's deadman: a surgical command not renewed within this time
         of its own is cut (the aiming beam stays). In a missed period the surgical laser stays on
         for ``laser_timeout_s - dt`` (at most the period); ``inf``: a laser with no deadman.
@@ -107,6 +109,7 @@ class SimConfig:
     missed_periods: float = 0.0
     late_answers: float = 0.0
     laser_timeout_s: float = 0.05
+    aim_colour: str = "green"
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,7 +188,8 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     noise = config.drive.noise_sigma if linear else pc.noise_sigma
     scene = make_scene(config.seed, n_regions=config.n_regions, size_wh=pc.size_wh,
                        radius_px=config.region_radius_px, spot_diameter_px=config.spot_diameter_px,
-                       noise_sigma=noise, keep_clear_xy=drive.spot_px(), keep_clear_px=40.0)
+                       noise_sigma=noise, keep_clear_xy=drive.spot_px(), keep_clear_px=40.0,
+                       aim_colour=config.aim_colour)
     rng = np.random.default_rng(config.seed + 7919)
     truth = scene.labels
     dt = pc.dt_s

@@ -49,7 +49,13 @@ import numpy as np
 from ..errors import ImageError
 from ..regions import label_components
 
-__all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot"]
+__all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot",
+           "SPOT_COLOURS", "with_spot_colour"]
+
+#: Aiming-beam colours the spot search knows, and the BGR channel each stands out in. Green is the
+#: project's renderer's (and a KTP or green-diode aiming beam's); many CO2 and diode lasers aim red.
+SPOT_COLOURS = {"blue": 0, "green": 1, "red": 2}
+_AUTO_ORDER = ("green", "red", "blue")  # on a tie (never seen), the renderer's colour
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,11 @@ class DetectorConfig:
         the shipped one raise 111 false regions in 20, and on 384x288 views it found 64 % of the
         residues; RESULTS.md, vision, 2026-12-17 late). None: the model's
         record of its training frames, else 512x512 to 768x576 (the shipped models').
+    spot_colour: the aiming beam's colour: 'green', 'red' or 'blue' (the spot is the pixel blob
+        that stands out in that channel over the other two, against its surroundings), or 'auto'
+        (the default): each whole-frame search tries all three and takes the colour whose spot
+        stands out most; a tracker fixes it at its first clear spot (:func:`with_spot_colour`).
+        Give it where it is known: a frame with no spot may show a faint blob in some colour.
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """
 
@@ -124,6 +135,14 @@ class DetectorConfig:
     min_ring_brightness: float = 1.0
     spot_min_score: float = 0.08
     spot_search_radius_px: float = 40.0
+    spot_colour: str = "auto"
+
+    def __post_init__(self):
+        if self.spot_colour != "auto" and self.spot_colour not in SPOT_COLOURS:
+            from ..errors import InputError
+
+            raise InputError(f"spot_colour must be 'auto' or one of {', '.join(SPOT_COLOURS)}, "
+                             f"got {self.spot_colour!r}")
 
 
 def _as_float_bgr(image: np.ndarray) -> np.ndarray:
@@ -339,6 +358,33 @@ class SpotMeasurement:
     score: float
     sigma_px: float | None = None
     partial: bool = False
+    #: The aiming beam's colour it was found in (one of :data:`SPOT_COLOURS`).
+    colour: str = "green"
+
+
+def with_spot_colour(config: DetectorConfig, spot: SpotMeasurement | None) -> DetectorConfig:
+    """``config`` with an 'auto' spot colour fixed to the colour ``spot`` was found in, once that
+    spot is clear (its score at least twice ``spot_min_score``); else ``config`` itself. A tracker
+    calls it on each whole-frame find until the colour is fixed: the beam's colour does not change,
+    and a fixed colour cannot take a faint blob of another colour for the spot."""
+    if config.spot_colour != "auto" or spot is None or spot.score < 2.0 * config.spot_min_score:
+        return config
+    import dataclasses
+
+    return dataclasses.replace(config, spot_colour=spot.colour)
+
+
+def _spot_score(diff: np.ndarray, colour: str) -> np.ndarray:
+    """How much a pixel stands out in ``colour``'s channel over the other two (against its surroundings)."""
+    k = SPOT_COLOURS[colour]
+    a, b = [c for c in range(3) if c != k]
+    others = np.maximum(diff[..., a], diff[..., b])
+    if colour != "green":
+        # A vessel is redder than the mucosa round it (darker in green and blue, less so in red):
+        # a red beam must be brighter in red, not only less dark. Green keeps its score as it was
+        # (every measured number of the green beam stands); nothing on the tissue is greener.
+        others = np.maximum(others, 0.0)
+    return diff[..., k] - others
 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
@@ -364,10 +410,16 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     bk = int(2 * np.ceil(2 * d) + 1)
     bg = cv2.blur(im, (bk, bk))
     diff = im - bg
-    score = diff[..., 1] - np.maximum(diff[..., 0], diff[..., 2])
     # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
-    sm = cv2.GaussianBlur(score, (0, 0), max(0.8, d / 4))
-    iy, ix = np.unravel_index(int(np.argmax(sm)), sm.shape)
+    best = None
+    for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
+        sc = _spot_score(diff, colour)
+        sm_c = cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))
+        i = int(np.argmax(sm_c))
+        if best is None or float(sm_c.flat[i]) > best[0]:
+            best = (float(sm_c.flat[i]), colour, sc, sm_c, i)
+    _, colour, score, sm, i = best
+    iy, ix = np.unravel_index(i, sm.shape)
     peak = float(sm[iy, ix])
     if peak < config.spot_min_score and near is not None:
         # A surgical spot on bright tissue clips to white in its core; its unclipped green halo is a
@@ -400,7 +452,7 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         x, y, sigma = fit
     else:
         partial = _partly_clipped(unclipped, x, y, d)
-    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial)
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour)
 
 
 def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:

@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
 from ..regions import Region
-from .detect import DetectorConfig, find_spot
+from .detect import DetectorConfig, find_spot, with_spot_colour
 from .residues import detect_regions
 
 __all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "check_frame", "detection_pool"]
@@ -231,6 +231,7 @@ class Tracker:
                  config: DetectorConfig = DetectorConfig(), pad_px: int = 8, shift_every: int = 1):
         check_frame(frame)
         self.config = config
+        self._spot_config = config  # its 'auto' spot colour fixed at the first clear spot
         self.spot_diameter_px = float(spot_diameter_px)
         self.region_every = max(1, int(region_every))
         self.shift_every = max(1, int(shift_every))
@@ -321,9 +322,10 @@ class Tracker:
         self._frame += 1
         m = None
         if self._spot is not None:
-            m = find_spot(frame, self._spot, self.spot_diameter_px, self.config)
+            m = find_spot(frame, self._spot, self.spot_diameter_px, self._spot_config)
         if m is None:
-            m = find_spot(frame, None, self.spot_diameter_px, self.config)
+            m = find_spot(frame, None, self.spot_diameter_px, self._spot_config)
+            self._spot_config = with_spot_colour(self._spot_config, m)
         self._spot = None if m is None else m.xy
         if self._frame % self.shift_every == 0:
             self._shift = self._global_shift(frame)

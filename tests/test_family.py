@@ -135,7 +135,7 @@ def test_the_identification_measures_again_a_pulse_a_late_command_stretched():
     assert max(broken) > 0.3  # the same drives, not told: the test can fail
 
 
-def _identify_at(frame_rate_hz: float, pulse_s: float | None = None, cfg: DriveConfig | None = None):
+def _identify_at(frame_rate_hz: float, pulse_s: float | None = None, cfg: DriveConfig | None = None, **kw):
     """The identification of one drive (by default: friction, play, lag, 3 frames of camera
     latency) at a frame rate."""
     from lasersteer.control.jacobian import Identification
@@ -146,7 +146,7 @@ def _identify_at(frame_rate_hz: float, pulse_s: float | None = None, cfg: DriveC
     drive = LinearDrive(cfg, rng=np.random.default_rng(0))
     rng = np.random.default_rng(1)
     dt = 1.0 / frame_rate_hz
-    ident = Identification(cfg.n_actuators, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}))
+    ident = Identification(cfg.n_actuators, dt, cfg.max_rate, **({} if pulse_s is None else {"pulse_s": pulse_s}), **kw)
     history = [drive.spot_px().copy()]
     for _ in range(20000):
         if ident.finished:
@@ -156,6 +156,18 @@ def _identify_at(frame_rate_hz: float, pulse_s: float | None = None, cfg: DriveC
         history.append(drive.spot_px().copy())
     assert ident.finished
     return ident.result, cfg
+
+
+def test_a_slow_camera_s_delay_is_measured_not_cut_at_a_quarter_second():
+    # A camera of 6 frames' latency at 25 frames/s (240 ms; a loop of 7 with the drive's frame):
+    # read as 6 frames, the longest tried before, every family run on it failed at the time limit.
+    cfg = DriveConfig(columns_px=((30.0, 4.0), (-3.0, 28.0)), lag_s=0.03, stiction=(0.05, 0.05), latency_frames=6)
+    res, _ = _identify_at(25.0, cfg=cfg)
+    assert res.delay_frames == 7
+    J, A = res.jacobian, np.asarray(cfg.columns_px)
+    assert np.max(np.abs(np.linalg.norm(J, axis=0) / np.linalg.norm(A, axis=0) - 1)) < 0.1
+    before, _ = _identify_at(25.0, cfg=cfg, max_delay_s=0.24)
+    assert before.delay_frames <= 6  # the limit as it was: the test can fail
 
 
 @pytest.mark.parametrize("frame_rate_hz", [25.0, 60.0])

@@ -323,6 +323,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "shift_every_frames"): ("frames", "the tissue's shift every this many frames"),
     ("control", "recheck_every_s"): ("s", "look for residues again this often (0: only when a region is lost); "
                                           "those not in the plan are reported"),
+    ("control", "max_delay_s"): ("s", "the longest loop delay (camera plus drive) measured; a slower loop fails"),
     ("control", "period_tolerance"): ("share of dt", "a stamped frame this far off one period teaches nothing"),
     ("control", "missed_period_drive"): ("", "'hold': the drive runs the last command on in a missed period; 'zero': it stops"),
     ("control", "dose_control"): ("", "the surgical laser's power share follows the spot's speed (off: full power)"),

@@ -25,9 +25,11 @@ import numpy as np
 
 __all__ = ["DriveModel", "FrictionEstimator", "DelayWatch", "MAX_LOOP_DELAY_S"]
 
-#: The longest loop delay (camera plus drive) the delay watch tries, and the model keeps motion for:
-#: 6 frames at the paper's 25 frames/s, the same time at any other rate.
-MAX_LOOP_DELAY_S = 0.24
+#: The longest loop delay (camera plus drive) the identification and the delay watch try, and the
+#: model keeps motion for, by default (``ControlConfig.max_delay_s``): 12 frames at the paper's 25
+#: frames/s. At 0.24 s, as before 2026-12-22, a camera of 6 frames' latency (a loop of 7) was read
+#: as 6 and every such run failed (0-16 % treated at the time limit); at 0.48 s they complete.
+MAX_LOOP_DELAY_S = 0.48
 
 
 class DriveModel:
@@ -44,7 +46,7 @@ class DriveModel:
     """
 
     def __init__(self, n: int, dt_s: float, delay_frames: int = 2, lag_s: float = 0.0, backlash=None,
-                 stiction=None, share: float = 1.0, substeps: int = 4):
+                 stiction=None, share: float = 1.0, substeps: int = 4, max_delay_s: float = MAX_LOOP_DELAY_S):
         self.n = int(n)
         self.dt = float(dt_s)
         self._sub = int(substeps)
@@ -57,7 +59,7 @@ class DriveModel:
         self.configure(delay_frames, lag_s, backlash, stiction)
         self._scale = np.full(self.n, 1e-300)
         # Long enough for the longest delay tried at any frame rate, with room to spare.
-        keep = max(16, int(np.ceil(MAX_LOOP_DELAY_S / self.dt)) + 8)
+        keep = max(16, int(np.ceil(float(max_delay_s) / self.dt)) + 8)
         self._motion: deque[np.ndarray] = deque(maxlen=keep)
         self._sensitivity: deque[np.ndarray] = deque(maxlen=keep)
         self._sens = np.zeros(self.n)
@@ -256,8 +258,9 @@ class DelayWatch:
     """
 
     def __init__(self, dt_s: float, max_delay: int | None = None, window_s: float = 2.0, every_s: float = 0.5,
-                 min_motion_px: float = 10.0, margin: float = 0.5, cap_px: float = 5.0):
-        self.max_delay = max(6, int(round(MAX_LOOP_DELAY_S / dt_s))) if max_delay is None else int(max_delay)
+                 min_motion_px: float = 10.0, margin: float = 0.5, cap_px: float = 5.0,
+                 max_delay_s: float = MAX_LOOP_DELAY_S):
+        self.max_delay = max(6, int(round(max_delay_s / dt_s))) if max_delay is None else int(max_delay)
         self.window = max(8, int(round(window_s / dt_s)))
         self.every = max(1, int(round(every_s / dt_s)))
         self.min_motion_px = float(min_motion_px)

@@ -208,13 +208,15 @@ class Identification:
             spot and loses to friction 2.4x less than at 25, and its friction went unmeasured
             (family member 4702 at 60 frames/s: friction 0.34 units/s read as none and as play, a
             limit cycle at 0.66 px of error against 0.22 px at 25 frames/s).
+        max_delay_s: the longest loop delay (camera plus drive, seconds) the fits try.
     """
 
     #: The measured pulses (sign, share of the grown rate): clean ones follow one of the same sign,
     #: reversals one of the other sign. Two sizes tell friction (a rate lost whatever the command)
     #: from gain; every reversal is a full pulse, so that the play is taken up before a small clean
     #: one; the sequence nets to zero, so the spot ends where it began.
-    _MAX_DELAY = 6
+    #: Pulse lengths a usual loop takes to show a pulse (the longest delay tried before 2026-12-22).
+    _USUAL_DELAY = 6
     #: Pulses in a row measured again for a late period before the identification gives up.
     MAX_REJECTED = 12
 
@@ -222,7 +224,8 @@ class Identification:
                 (-1.0, 1 / 3), (1.0, 1.0), (1.0, 1 / 3), (-1.0, 1.0))
 
     def __init__(self, n: int, dt_s: float, max_rate, target_px: float = 4.0, still_frames: int = 6,
-                 max_wait_frames: int = 20, give_up_s: float = 15.0, pulse_s: float = 0.04):
+                 max_wait_frames: int = 20, give_up_s: float = 15.0, pulse_s: float = 0.04,
+                 max_delay_s: float = 0.48):
         self.n = int(n)
         self.dt = float(dt_s)
         self.max_rate = np.broadcast_to(np.asarray(max_rate, float), (self.n,)).copy()
@@ -232,9 +235,10 @@ class Identification:
         P = self.pulse_frames
         self.still_frames = int(still_frames) * P
         self.max_wait = int(max_wait_frames) * P
-        #: The longest loop delay tried (frames): six pulse lengths (240 ms at 25 frames/s, 200 ms
-        #: at 60, where a pulse is two frames of 16.7 ms).
-        self.max_delay = self._MAX_DELAY * P
+        #: The longest loop delay tried (frames): ``max_delay_s`` in whole pulse lengths (12 frames
+        #: at 25 frames/s; 14 at 60, where a pulse is two frames of 16.7 ms). A pulse waits this
+        #: long until the first actuator's fit has told the delay.
+        self.max_delay = max(1, int(round(float(max_delay_s) / (P * self.dt)))) * P
         self.give_up_s = float(give_up_s)
         self.J = np.zeros((2, self.n))
         self.backlash = np.zeros(self.n)
@@ -361,7 +365,8 @@ class Identification:
 
     def _settled(self) -> bool:
         """Whether the spot has stopped moving after the pulse (three quiet pulse lengths). Until the
-        delay is known, a pulse waits long enough for the slowest loop to show it."""
+        delay is known, a pulse waits as long as a usual loop takes to show it (six pulse lengths)
+        and, where nothing has moved by then, as long as the slowest loop tried (``max_delay``)."""
         tr = self._trace
         if self._wait >= self.max_wait:
             return True
@@ -372,7 +377,13 @@ class Identification:
         # lag in seconds, so at a faster camera the delay shrinks and the lag does not (family
         # member 4763 at 60 frames/s: reversals cut short before the spot moved, their motion
         # spilt into the next pulse, and friction of 1.5 units/s was read as none and as play).
-        delay = self.max_delay if self._delay is None else self._delay
+        delay = self._delay
+        if delay is None:
+            # Waiting the slowest loop's delay for every pulse would add 2.6 s to the median
+            # identification (family seeds 0-39): only a pulse that has shown nothing waits it.
+            delay = min(self._USUAL_DELAY * P, self.max_delay)
+            if self._wait >= delay and not any(float(np.hypot(*t)) > 3.0 * self.noise_px for t in tr):
+                delay = self.max_delay
         min_wait = delay + max(2 * P, self._input_frames - 1)
         if self._wait < min_wait or len(tr) < 3 * P + 1:
             return False

@@ -125,6 +125,11 @@ class ControlConfig:
         which delay explains the spot's motion over the last 2 s; event ``delay`` when it
         changes), since one frame too many makes the loop swing the spot every frame.
     lag_s: the drive's first-order lag when known (a given Jacobian assumes 0 when None).
+    max_delay_s: the longest loop delay (camera latency plus the drive's, seconds) the
+        identification and the delay watch try. A loop slower than this is read as this slow and
+        fails (a camera of 6 frames' latency at 25 frames/s against 0.24 s, the default before
+        2026-12-22: every run stopped at the time limit with 0-16 % treated). Raising it costs the
+        first actuator's identification pulses a longer wait.
     track_every_frames, shift_every_frames: tracking schedule (a CSRT update costs 14-25 ms).
     recheck_every_s: look for residues again every this many seconds (a full detection, in the
         worker process with ``background_detection``; 0: only while a region's tracker is lost);
@@ -199,6 +204,7 @@ class ControlConfig:
     adapt_friction: bool = False
     latency_frames: int | None = None
     lag_s: float | None = None
+    max_delay_s: float = 0.48
     track_every_frames: int = 100
     shift_every_frames: int = 2
     recheck_every_s: float = 0.0
@@ -314,18 +320,19 @@ class LaserSteering:
         self.estimating = jacobian is None
         self._J: np.ndarray | None = None if jacobian is None or callable(jacobian) else \
             self._check_jacobian(np.asarray(jacobian, float))
-        self._id = Identification(n, self.dt, rate, config.id_target_px, pulse_s=config.id_pulse_s) \
-            if self.estimating else None
+        self._id = Identification(n, self.dt, rate, config.id_target_px, pulse_s=config.id_pulse_s,
+                                  max_delay_s=config.max_delay_s) if self.estimating else None
         self.identification: IdentificationResult | None = None
         self._broyden: Broyden | None = None
         self._friction: FrictionEstimator | None = None
         delay = 1 + (1 if config.latency_frames is None else int(config.latency_frames))
         self.model = DriveModel(n, self.dt, delay, config.lag_s or 0.0, self._per_actuator(config.backlash, "backlash"),
-                                self._per_actuator(config.stiction, "stiction"), config.backlash_share)
+                                self._per_actuator(config.stiction, "stiction"), config.backlash_share,
+                                max_delay_s=config.max_delay_s)
         # A given Jacobian with no latency told: the delay the model assumes is checked against
         # the image (the identification measures it when the Jacobian is estimated).
-        self._delay_watch = DelayWatch(self.dt) if (jacobian is not None and config.latency_frames is None
-                                                    and controller == "follow") else None
+        self._delay_watch = DelayWatch(self.dt, max_delay_s=config.max_delay_s) if (
+            jacobian is not None and config.latency_frames is None and controller == "follow") else None
         self._profiled = False
         self._cap_J: np.ndarray | None = None
         self._t = 0.0
@@ -634,7 +641,8 @@ class LaserSteering:
         off = self._runaway(meas, desired, idx)
         if self.estimating and not faults and off:
             # The estimate has gone wrong (the spot runs away from the path): identify again, from here.
-            self._id = Identification(self.n, self.dt, self.max_rate, cfg.id_target_px, pulse_s=cfg.id_pulse_s)
+            self._id = Identification(self.n, self.dt, self.max_rate, cfg.id_target_px, pulse_s=cfg.id_pulse_s,
+                                      max_delay_s=cfg.max_delay_s)
             self._integral[:] = 0
             self._broyden = None
             self._offs.clear()

@@ -16,9 +16,10 @@ Topics (defaults; every name is a parameter):
 
 Everything is timed from the frames' ``header.stamp``. The plan comes from ``plan`` (a plan
 file) or is detected from the first frame in a worker thread; re-detections of lost regions
-and rechecks run in a worker process of lower priority: every frame is answered within its period (phase ``planning`` meanwhile; the frame the
-plan was made from, if it comes again, is answered ``planned`` and the procedure starts on the
-next one, as ``lasersteer simulate`` starts it). No image for ``image_timeout_s``, an abort,
+and rechecks run in a worker process of lower priority: every frame is answered within its
+period (phase ``planning`` meanwhile; the frame the plan was made from, if it comes again, is
+answered ``planned`` and the procedure starts on the next one, as ``lasersteer simulate``
+starts it). No image for ``image_timeout_s``, an abort,
 a stop, or shutdown: zero velocity and the laser off, at once.
 """
 

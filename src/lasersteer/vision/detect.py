@@ -94,8 +94,8 @@ class DetectorConfig:
         record of its training frames, else 512x512 to 768x576 (the shipped models').
     spot_colour: the aiming beam's colour: 'green', 'red' or 'blue' (the spot is the pixel blob
         that stands out in that channel over the other two, against its surroundings), or 'auto'
-        (the default): each whole-frame search tries all three and takes the colour whose spot
-        stands out most; a tracker fixes it at its first clear spot (:func:`with_spot_colour`).
+        (the default): each search tries all three and takes the colour whose spot stands out
+        most; a tracker fixes it at its first clear spot (:func:`with_spot_colour`).
         Give it where it is known: a frame with no spot may show a faint blob in some colour.
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """
@@ -381,8 +381,9 @@ def _spot_score(diff: np.ndarray, colour: str) -> np.ndarray:
     others = np.maximum(diff[..., a], diff[..., b])
     if colour != "green":
         # A vessel is redder than the mucosa round it (darker in green and blue, less so in red):
-        # a red beam must be brighter in red, not only less dark. Green keeps its score as it was
-        # (every measured number of the green beam stands); nothing on the tissue is greener.
+        # a red beam must be brighter in red, not only less dark. Green keeps its score as it was,
+        # so that every number measured with the green beam stands (and it found no false spot in
+        # 30 spotless frames of the simulator's: RESULTS.md, vision, 2026-12-22 night).
         others = np.maximum(others, 0.0)
     return diff[..., k] - others
 

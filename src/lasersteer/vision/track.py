@@ -19,9 +19,9 @@ frame would not fit a 40 ms frame, let alone leave time for control. So:
   detections are associated with lost regions by centroid distance (Hungarian
   assignment within a gate), which re-initialises their trackers. Ids never change.
   With ``background=True`` a full detection runs in a worker *process* at a lower
-  priority, on one core: in a thread its Python code held the interpreter lock
-  for most of its ~180 ms, and a frame arriving then waited for it (see
-  :func:`detection_pool`).
+  priority, on one core, not in a thread that shares the interpreter with the
+  loop answering frames (see :func:`detection_pool`; through ROS 2 it moved the
+  image-to-command median by about 1 ms: RESULTS.md, ROS 2, 2026-12-22 night).
 """
 
 from __future__ import annotations
@@ -73,7 +73,8 @@ def detection_pool():
     """One worker process for full detections in the background (:class:`concurrent.futures.
     ProcessPoolExecutor`, started by spawning: the caller may run threads, such as a ROS 2 node's,
     that a fork would copy in an unknown state). It runs at a lower priority (``DETECTION_NICE``)
-    with OpenCV on one thread. The models load on its first detection."""
+    with OpenCV on one thread. A :class:`Tracker` loads the detector's models in it when it
+    starts, so that its first detection does not pay for them."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 

@@ -114,3 +114,25 @@ def test_bad_arguments():
         scan_region(region, "spiral", D)
     with pytest.raises(PlanningError, match="positive"):
         scan_region(region, "raster", -1)
+
+
+@pytest.mark.parametrize("pattern", ["contour", "raster"])
+def test_the_outer_pass_along_a_diagonal_edge_is_straight_not_scalloped(pattern):
+    # A pixel staircase at 45 degrees: its offset is arcs round every inner corner meeting in
+    # cusps (~0.1 px deep, 1.4 px apart), which no loop at a camera's frame rate follows and which
+    # the reference read as bends. The outer pass must run as straight as the edge it follows.
+    n = 60
+    yy, xx = np.mgrid[0:n, 0:n]
+    mask = ((xx + yy <= 70) & (xx >= 5) & (yy >= 5)).astype(np.uint8)
+    (region,) = regions_from_labels(mask)
+    pieces = scan_region(region, pattern, D)
+    pts = np.vstack([p.points for p in pieces if p.kind == "scan"])
+    # The pass along the hypotenuse x + y = 70.5 (the staircase's mean line), d/2 - 0 inside it.
+    offset = (70.5 - (pts[:, 0] + pts[:, 1])) / np.sqrt(2)
+    far = (pts[:, 0] > 20) & (pts[:, 1] > 20)  # away from the triangle's corners
+    edge = far & (offset < D / 2 + 1.0)
+    assert edge.sum() > 50
+    dev = offset[edge]
+    assert dev.max() - dev.min() < 0.05, (dev.min(), dev.max())
+    # and it still runs no closer to the outline than the region's polygon allows
+    assert shapely.contains_xy(region.polygon, pts[:, 0], pts[:, 1]).all()

@@ -67,7 +67,9 @@ class ControlConfig:
     gives from a calibration (in their actuators' own units) or leaves to the identification.
 
     paper_*: the paper's law (gain 1/s, iteration period s, arrival threshold px, waypoint spacing px).
-    scan_speed_px_s, transit_speed_px_s: the reference's nominal speeds.
+    scan_speed_px_s, transit_speed_px_s: the reference's nominal speeds. The scan speed trades
+        path error for time (tune seeds 200-209, estimated Jacobian: 32 px/s 17.3 µm in 54 s,
+        24 px/s 15.6 µm in 63 s, with the plan's smoothed rings; RESULTS.md, 2026-12-23).
     lateral_accel_px_s2: the reference slows in curves to keep speed^2 x curvature under this
         (the spot otherwise cuts tight bends).
     accel_px_s2: the reference reaches and leaves its speeds under this acceleration.
@@ -168,7 +170,7 @@ class ControlConfig:
     paper_period_s: float = 0.1
     paper_arrival_px: float = 1.0
     paper_waypoint_px: float = 2.5
-    scan_speed_px_s: float = 32.0
+    scan_speed_px_s: float = 24.0
     transit_speed_px_s: float = 150.0
     lateral_accel_px_s2: float = 150.0
     accel_px_s2: float = 500.0

@@ -48,6 +48,8 @@ DEFAULT_OVERLAP = 0.05
 # The spot centre may stray this far into a region from its outline before a pass risks
 # lasing healthy pixels; a hair less than d/2 so that rounding does not cost coverage.
 _EDGE_TOL_PX = 0.3
+# Rings are smoothed at this scale (px of arc): the pixel grid's, whatever the camera (_smooth_ring).
+_RING_SMOOTH_PX = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,14 +64,37 @@ class Piece:
         return polyline_length(self.points)
 
 
-def _rings(geom) -> list[np.ndarray]:
+def _rings(geom, smooth_px: float = 0.0) -> list[np.ndarray]:
+    """The closed rings (first point == last) of a polygon or multipolygon, each smoothed by
+    :func:`_smooth_ring` when ``smooth_px`` > 0."""
     rings = []
     for poly in getattr(geom, "geoms", [geom]):
         if poly.is_empty or poly.geom_type != "Polygon":
             continue
         rings.append(np.asarray(poly.exterior.coords, float))
         rings.extend(np.asarray(i.coords, float) for i in poly.interiors)
-    return rings
+    return [_smooth_ring(r, smooth_px) for r in rings] if smooth_px > 0 else rings
+
+
+def _smooth_ring(ring: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A closed ring low-passed along its arc length (Gaussian, ``sigma_px`` of arc).
+
+    An offset of a pixel outline is scalloped: arcs round each of the staircase's inner corners,
+    meeting in cusps, ~0.1 px deep and 1-1.4 px apart on a diagonal edge. No loop at a camera's
+    frame rate follows that (a scan moves ~1.3 px per frame), the spot's cross-track error was
+    that wiggle, and the reference's curvature limit read each cusp as a bend. Smoothed at half a
+    pixel the wiggle is gone (a 1.4 px wave keeps 8 % of its depth), while a ring's own bends
+    (radius 3 px and more) move by under 0.05 px.
+    """
+    body = resample_polyline(ring, 0.25)[:-1]
+    if len(body) < 8:
+        return ring
+    seg = np.hypot(*np.diff(np.vstack([body, body[:1]]), axis=0).T)
+    step = float(seg.mean())
+    from scipy.ndimage import gaussian_filter1d
+
+    sm = gaussian_filter1d(body, sigma_px / max(step, 1e-9), axis=0, mode="wrap")
+    return np.vstack([sm, sm[:1]])
 
 
 def _start_ring_near(ring: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -293,7 +318,7 @@ def _raster(region: Region, d: float, forward: bool, overlap: float, edge_offset
     sw = _Sweep(region, d, overlap, edge_offset_px)
     if sw.inset.is_empty or sw.inset.area < 1e-6:
         return _thin(region, d, forward)
-    rings = _rings(sw.inset)
+    rings = _rings(sw.inset, _RING_SMOOTH_PX)
     # The boundary pass covers a band 2r deep; lines run a little into it so that the
     # corners between a line's end and the pass leave no gap.
     core = region.polygon.buffer(-1.5 * sw.r)
@@ -335,7 +360,7 @@ def _contour(region: Region, d: float, forward: bool, overlap: float, edge_offse
     rings: list[np.ndarray] = []
     geom = sw.inset
     while not geom.is_empty and geom.area >= 1e-6:
-        rings.extend(_rings(geom))
+        rings.extend(_rings(geom, _RING_SMOOTH_PX))
         # Eroding the previous offset equals eroding the outline by the summed depth (disks
         # compose), and the smoothed offset is far cheaper to buffer than the pixel staircase.
         geom = geom.buffer(-sw.spacing)

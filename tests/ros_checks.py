@@ -87,7 +87,9 @@ def safety() -> dict:
     for k in range(250):  # steer a while (the spot moves as commanded), until the surgical laser fires
         n0, l0 = len(got), len(lasers)
         msg = send(k, np.array([384.0, 288.0]) + 30.0 * q)
-        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 1.0)
+        # Waits for this frame's answer (it comes at once on an idle machine; with two benchmarks
+        # beside the suite a 1 s wait ran out, and the repeat below read another frame's answer).
+        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 5.0)
         if got:
             q = q + np.asarray(got[-1][1]) * 0.04
         if k >= 40 and lasers and lasers[-1] == "surgical":
@@ -100,7 +102,7 @@ def safety() -> dict:
         n0, l0 = len(got), len(lasers)
         answered = list(got[-1][1])
         pub.publish(fired)
-        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 1.0)
+        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 5.0)
         out["repeat_laser"] = lasers[-1] if len(lasers) > l0 else None
         out["repeat_velocity_same"] = bool(len(got) > n0 and np.allclose(got[-1][1], answered))
     k0 = k + 1

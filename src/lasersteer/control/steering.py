@@ -68,8 +68,9 @@ class ControlConfig:
 
     paper_*: the paper's law (gain 1/s, iteration period s, arrival threshold px, waypoint spacing px).
     scan_speed_px_s, transit_speed_px_s: the reference's nominal speeds. The scan speed trades
-        path error for time (tune seeds 200-209, estimated Jacobian: 32 px/s 17.3 µm in 54 s,
-        24 px/s 15.6 µm in 63 s, with the plan's smoothed rings; RESULTS.md, 2026-12-23).
+        path error for time (tune seeds 200-209, estimated Jacobian, the plan's rings smoothed:
+        32 px/s 17.3 µm in 54 s, 24 px/s 15.6 µm in 63 s, 22 px/s 15.1 µm in 67 s, 20 px/s
+        14.6 µm in 72 s; RESULTS.md, 2026-12-23). The laser's set power is its power at this speed.
     lateral_accel_px_s2: the reference slows in curves to keep speed^2 x curvature under this
         (the spot otherwise cuts tight bends).
     accel_px_s2: the reference reaches and leaves its speeds under this acceleration.
@@ -170,7 +171,7 @@ class ControlConfig:
     paper_period_s: float = 0.1
     paper_arrival_px: float = 1.0
     paper_waypoint_px: float = 2.5
-    scan_speed_px_s: float = 24.0
+    scan_speed_px_s: float = 22.0
     transit_speed_px_s: float = 150.0
     lateral_accel_px_s2: float = 150.0
     accel_px_s2: float = 500.0

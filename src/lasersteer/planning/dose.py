@@ -93,6 +93,11 @@ def plan_power(plan, *, profile: str = "top-hat", target_share: float = DOSE_TAR
         knots = [_knots(segments[i].points, knot_px) for i in idx]
         A = _dose_matrix([k[0] for k in knots], [k[1] for k in knots], mask, lo, d, profile, reach)
         shares = _fit(A, target_share, smoothing, [len(k[0]) for k in knots])
+        # The fit is least squares; what is judged is the share within +-25 % of the median. Where
+        # the fit would not raise that share (a Gaussian spot on smooth rings: 67.5 -> 65.4 %, the
+        # boundary a fifth of the peak whatever the power), the region keeps full power.
+        if _even_share(A @ np.concatenate(shares)) < _even_share(A @ np.ones(A.shape[1])):
+            shares = [np.ones_like(x) for x in shares]
         for i, (kxy, ks, pts_s), x in zip(idx, knots, shares):
             segments[i] = dataclasses.replace(segments[i], power=np.clip(np.interp(pts_s, ks, x), 0.0, 1.0))
     return dataclasses.replace(plan, segments=tuple(segments))
@@ -172,6 +177,12 @@ def _dose_matrix(knot_xy, knot_s, mask, origin, spot_diameter_px, profile, reach
     inside = np.flatnonzero(mask.ravel())
     A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(h * w, base))
     return A[inside]
+
+
+def _even_share(dose: np.ndarray) -> float:
+    """Share of the region's pixels within +-25 % of their median dose (as :func:`lasersteer.metrics.dose_stats`)."""
+    med = float(np.median(dose)) if len(dose) else 0.0
+    return float(np.mean(np.abs(dose - med) <= 0.25 * med)) if med > 0 else 0.0
 
 
 def _fit(A, target_share: float, smoothing: float, sizes: list[int]) -> list[np.ndarray]:

@@ -572,19 +572,24 @@ def test_after_a_jump_the_surgical_laser_waits_for_the_spot_to_move_as_commanded
 
 
 def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outside():
-    # 2 % of the answers reach the drive a period late and nobody tells the steering: its model's
-    # play goes to the wrong side and the spot is thrown about in a limit cycle (Panda, seed 2). The
-    # gate holds the laser back after jumps and asks the error's ellipse to stay inside; the gate
-    # before (both off) fired outside at 69.4 s.
-    cfg = dict(seed=2, n_regions=3, jacobian="estimated", regions_from="truth", late_answers=0.02, max_time_s=80.0)
+    # 3 % of the answers reach the drive a period late and nobody tells the steering: its model's
+    # play goes to the wrong side and the spot is thrown about in a limit cycle (Panda). The gate
+    # holds the laser back after jumps and asks the error's ellipse to stay inside; the gate before
+    # (both off) fired outside. Which seed shows it is chaotic (any change in how the spot moves
+    # moves it: seed 2 at 2 % until the plan's rings were smoothed, seed 1 at 3 % since), hence two
+    # scenes, and the first assert says when the scenes must be found again.
     before = dict(gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False))
     original = LaserSteering.drive_ran
+    now, old = [], []
     try:
         LaserSteering.drive_ran = lambda self, velocity: None  # the transport does not tell it
-        now = simulate(SimConfig(**cfg)).metrics
-        old = simulate(SimConfig(**cfg, **before)).metrics
+        for seed in (1, 4):
+            cfg = dict(seed=seed, n_regions=3, jacobian="estimated", regions_from="truth", late_answers=0.03,
+                       max_time_s=80.0)
+            now.append(simulate(SimConfig(**cfg)).metrics)
+            old.append(simulate(SimConfig(**cfg, **before)).metrics)
     finally:
         LaserSteering.drive_ran = original
-    assert old["surgical_frames_outside_allowed"] >= 1  # the case really is one that burns outside
-    assert now["surgical_frames"] > 0  # and the gate still lased in it
-    assert now["surgical_frames_outside_allowed"] == 0, now["outside_allowed_t_s"]
+    assert sum(m["surgical_frames_outside_allowed"] for m in old) >= 1  # the case really is one that burns outside
+    assert sum(m["surgical_frames"] for m in now) > 0  # and the gate still lased in it
+    assert all(m["surgical_frames_outside_allowed"] == 0 for m in now), [m["outside_allowed_t_s"] for m in now]

@@ -725,3 +725,23 @@ def test_the_tissue_shift_of_a_still_weakly_textured_view_does_not_flicker():
     shifts = np.array(shifts)
     assert np.hypot(*(shifts[4:] - shifts[:-4]).T).max() < 0.3
     assert np.abs(shifts).max() < 0.3
+
+
+def test_a_lost_region_is_found_again_with_the_aiming_spot_parked_on_it():
+    # While the steering waits for a lost region (blood over it, say) the aiming beam stays parked on
+    # the residue, and every re-detection sees it there: a green spot inside the residue took the
+    # candidate's score from 0.99 to 0.49, the region was never found again, and the procedure
+    # skipped it (the safety matrix's tracker-loss scene). The spot is filled in before detecting.
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40)
+    centre = np.argwhere(scene.labels > 0).mean(axis=0)[::-1]
+    rng = np.random.default_rng(0)
+    tracker = Tracker(scene.render((384.0, 288.0), laser="aim", rng=rng).image, redetect_every=2)
+    (rid,) = [r.id for r in tracker.update(scene.render((384.0, 288.0), laser="aim", rng=rng).image).regions]
+    parked = centre + np.array([-2.0, 1.0])
+    plain = detect_regions(scene.render(parked, laser="aim", rng=rng).image)
+    assert not plain  # the case: the spot on the residue hides it from a whole-frame detection
+    tracker.mark_lost(rid)
+    for _ in range(6):
+        state = tracker.update(scene.render(parked, laser="aim", rng=rng).image)
+    assert np.hypot(*(np.asarray(state.spot) - parked)) < 0.5
+    assert not [r for r in state.regions if r.lost], "the region was not found again"

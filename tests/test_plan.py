@@ -139,3 +139,18 @@ def test_a_plan_restarted_from_elsewhere_reroutes_only_its_opening_transit():
         assert a.kind == b.kind and a.region == b.region and np.array_equal(a.points, b.points)
     with pytest.raises(PlanningError):
         plan.started_from((np.nan, 1.0))
+
+
+def test_a_residue_under_the_aiming_spot_is_still_planned():
+    # The surgeon plans with the aiming beam on: parked on a residue, the spot hid it from the
+    # detector ("no residual region detected"). The pipeline fills the spot in before detecting, and
+    # the spot is still the plan's start.
+    scene = make_scene(3, n_regions=1, radius_px=(12.0, 14.0), keep_clear_xy=(384, 288), keep_clear_px=40)
+    parked = np.argwhere(scene.labels > 0).mean(axis=0)[::-1] + np.array([-2.0, 1.0])
+    image = scene.render(parked, laser="aim", rng=np.random.default_rng(0)).image
+    plan = plan_scan(image)
+    assert len(plan.regions) == 1
+    truth = scene.labels > 0
+    (r,) = plan.regions
+    assert truth[int(round(r.centroid[1])), int(round(r.centroid[0]))]
+    assert np.hypot(*(np.asarray(plan.start) - parked)) < 0.5

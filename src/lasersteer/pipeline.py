@@ -98,10 +98,14 @@ def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray |
     if forbidden is not None and (forbidden.ndim != 2 or forbidden.shape != shape):
         raise MaskError(f"no-fire mask has shape {forbidden.shape} but the image is {shape[1]}x{shape[0]}; "
                         "give a mask of the image's size")
+    spot = None
     if labels is None:
+        from .vision.detect import detect_spot, fill_spot
         from .vision.residues import detect
 
-        detection = detect(image, cfg, detector, min_confidence=min_confidence)
+        # The aiming beam parked on a residue hides it from the detector: filled in first (fill_spot).
+        spot = detect_spot(image, spot_diameter_px=spot_diameter_px, config=cfg)
+        detection = detect(fill_spot(image, spot, spot_diameter_px), cfg, detector, min_confidence=min_confidence)
         regions = detection.regions
         if not regions:
             raise PlanningError("no residual region detected in the image; pass labels= (--labels) to give them, "
@@ -140,7 +144,7 @@ def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray |
     if start is None:
         from .vision.detect import detect_spot
 
-        start = detect_spot(image, spot_diameter_px=spot_diameter_px)
+        start = spot if spot is not None else detect_spot(image, spot_diameter_px=spot_diameter_px)
         if start is None:
             raise PlanningError("no laser spot found in the image; switch the aiming laser on or pass "
                                 "start=(x, y) (--start X,Y)")

@@ -50,7 +50,7 @@ from ..errors import ImageError
 from ..regions import label_components
 
 __all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot",
-           "SPOT_COLOURS", "with_spot_colour"]
+           "SPOT_COLOURS", "with_spot_colour", "fill_spot"]
 
 #: Aiming-beam colours the spot search knows, and the BGR channel each stands out in. Green is the
 #: project's renderer's (and a KTP or green-diode aiming beam's); many CO2 and diode lasers aim red.
@@ -519,6 +519,25 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
     if np.hypot(p[0] - x, p[1] - y) > 0.5 * d or not (0.15 * d <= p[2] <= 1.2 * d):
         return None
     return float(p[0]), float(p[1]), float(p[2])
+
+
+def fill_spot(image: np.ndarray, spot_xy, spot_diameter_px: float = 5.0) -> np.ndarray:
+    """``image`` with the laser spot's disc (radius d around ``spot_xy``, pixels) filled in from the
+    tissue round it (``cv2.inpaint``), for the residue detector; ``image`` itself when ``spot_xy``
+    is None.
+
+    The spot is the laser's, not the tissue's: a green aiming spot inside a residue took the
+    candidate's second-stage score from 0.99 to 0.49 (a re-detection while the steering waited for
+    a lost region, the aiming beam parked on it: the region was never found again and was
+    skipped). Filled in over the spot's diameter the score is 0.99 again; over 1.8 d the fill
+    starts to eat the residue (0.72-0.74).
+    """
+    if spot_xy is None:
+        return image
+    r = int(np.ceil(spot_diameter_px))
+    mask = np.zeros(image.shape[:2], np.uint8)
+    cv2.circle(mask, (int(round(spot_xy[0])), int(round(spot_xy[1]))), r, 1, -1)
+    return cv2.inpaint(image, mask, 3, cv2.INPAINT_TELEA)
 
 
 def detect_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,

@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
 from ..regions import Region
-from .detect import DetectorConfig, find_spot, with_spot_colour
+from .detect import DetectorConfig, fill_spot, find_spot, with_spot_colour
 from .residues import detect_regions
 
 __all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "check_frame", "detection_pool"]
@@ -209,24 +209,6 @@ class _RegionTrack:
         return (self.box0[0] + int(d[0]), self.box0[1] + int(d[1]), self.box0[2], self.box0[3])
 
 
-def _without_spot(frame: np.ndarray, spot_xy, spot_diameter_px: float) -> np.ndarray:
-    """``frame`` with the laser spot's disc (radius d around ``spot_xy``) filled in from the tissue
-    round it (``cv2.inpaint``); ``frame`` itself when no spot is known.
-
-    A re-detection runs while the steering waits for a lost region, with the aiming beam parked on
-    it: a green spot inside a residue took its second-stage score from 0.99 to 0.49 (the safety
-    test's blood-over-a-region scene, seed 3), the region was never found again and the procedure
-    skipped it. The spot is the laser's, not the tissue's. Filled in over the spot's diameter the
-    score is 0.99 again; over 1.8 d the fill starts to eat the residue (0.72-0.74).
-    """
-    if spot_xy is None:
-        return frame
-    r = int(np.ceil(spot_diameter_px))
-    mask = np.zeros(frame.shape[:2], np.uint8)
-    cv2.circle(mask, (int(round(spot_xy[0])), int(round(spot_xy[1]))), r, 1, -1)
-    return cv2.inpaint(frame, mask, 3, cv2.INPAINT_TELEA)
-
-
 class Tracker:
     """Spot and region tracker; see the module docstring for the schedule.
 
@@ -389,7 +371,8 @@ class Tracker:
 
     def _detect(self, frame: np.ndarray) -> None:
         shift = (float(self._shift[0]), float(self._shift[1]))
-        frame = _without_spot(frame, self._spot, self.spot_diameter_px)
+        # The aiming beam is parked on a lost residue while the steering waits for it (fill_spot).
+        frame = fill_spot(frame, self._spot, self.spot_diameter_px)
         if self._detector_pool is None:
             self._found(frame, detect_regions(frame, self.config), self._frame, shift)
         else:

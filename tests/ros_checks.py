@@ -66,6 +66,15 @@ def safety() -> dict:
         lasers.append(m.data)
 
     test.create_subscription(String, "/lasersteer/laser", on_laser, 10)
+    # Each answer's state names the frame it answers (its stamp): an answer is read by its frame,
+    # never by its place in the stream (under load a watchdog message or a late answer between
+    # frames shifted the count, and the repeat below was read against another frame's answer).
+    states: list[dict] = []
+    test.create_subscription(String, "/lasersteer/state", lambda m: states.append(json.loads(m.data)), 100)
+
+    def answers_to(m) -> list[dict]:
+        st = m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
+        return [x for x in states if x.get("stamp") is not None and abs(x["stamp"] - st) < 1e-6 and "laser" in x]
     pub = test.create_publisher(Image, "/camera/image_raw", QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE))
     abort = test.create_client(Trigger, "/lasersteer/abort")
     ex = SingleThreadedExecutor()
@@ -87,24 +96,24 @@ def safety() -> dict:
     for k in range(250):  # steer a while (the spot moves as commanded), until the surgical laser fires
         n0, l0 = len(got), len(lasers)
         msg = send(k, np.array([384.0, 288.0]) + 30.0 * q)
-        # Waits for this frame's answer (it comes at once on an idle machine; with two benchmarks
-        # beside the suite a 1 s wait ran out, and the repeat below read another frame's answer).
-        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 5.0)
+        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0 and answers_to(msg), 5.0)
         if got:
             q = q + np.asarray(got[-1][1]) * 0.04
-        if k >= 40 and lasers and lasers[-1] == "surgical":
+        mine = answers_to(msg)
+        if k >= 40 and mine and mine[-1]["laser"] == "surgical":
             fired = msg
             break
     moving = any(np.any(np.asarray(v) != 0) for _, v in got)
     out["fired"] = fired is not None
     if fired is not None:
         # The same frame delivered again (a publisher's retry): the same motion, never a second shot.
-        n0, l0 = len(got), len(lasers)
-        answered = list(got[-1][1])
+        first = answers_to(fired)[-1]
+        n_before = len(answers_to(fired))
         pub.publish(fired)
-        _spin_until(ex, lambda: len(got) > n0 and len(lasers) > l0, 5.0)
-        out["repeat_laser"] = lasers[-1] if len(lasers) > l0 else None
-        out["repeat_velocity_same"] = bool(len(got) > n0 and np.allclose(got[-1][1], answered))
+        _spin_until(ex, lambda: len(answers_to(fired)) > n_before, 5.0)
+        again = answers_to(fired)[n_before:]
+        out["repeat_laser"] = again[0]["laser"] if again else None
+        out["repeat_velocity_same"] = bool(again and np.allclose(again[0]["velocity"], first["velocity"]))
     k0 = k + 1
     t_last = time.monotonic()
     n0 = len(got)

@@ -104,7 +104,8 @@ def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray |
         from .vision.residues import detect
 
         # The aiming beam parked on a residue hides it from the detector: filled in first (fill_spot).
-        spot = detect_spot(image, spot_diameter_px=spot_diameter_px, config=cfg)
+        # Searched as the start has always been (default settings), so that it serves as the start too.
+        spot = detect_spot(image, spot_diameter_px=spot_diameter_px)
         detection = detect(fill_spot(image, spot, spot_diameter_px), cfg, detector, min_confidence=min_confidence)
         regions = detection.regions
         if not regions:
@@ -142,9 +143,12 @@ def plan_with_detection(image: np.ndarray | None = None, *, labels: np.ndarray |
             for p in pieces]
     regions = apply_small_region_policy(regions, spot_diameter_px, small_regions)
     if start is None:
-        from .vision.detect import detect_spot
+        if labels is None:
+            start = spot  # the frame was searched for the spot above: no second search
+        else:
+            from .vision.detect import detect_spot
 
-        start = spot if spot is not None else detect_spot(image, spot_diameter_px=spot_diameter_px)
+            start = detect_spot(image, spot_diameter_px=spot_diameter_px)
         if start is None:
             raise PlanningError("no laser spot found in the image; switch the aiming laser on or pass "
                                 "start=(x, y) (--start X,Y)")

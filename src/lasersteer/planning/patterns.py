@@ -81,8 +81,8 @@ def _smooth_ring(ring: np.ndarray, sigma_px: float) -> np.ndarray:
 
     An offset of a pixel outline is scalloped: arcs round each of the staircase's inner corners,
     meeting in cusps, ~0.1 px deep and 1-1.4 px apart on a diagonal edge. No loop at a camera's
-    frame rate follows that (a scan moves ~1.3 px per frame), the spot's cross-track error was
-    that wiggle, and the reference's curvature limit read each cusp as a bend. Smoothed at half a
+    frame rate follows that (a scan moves ~1.3 px per frame), and the reference's curvature limit
+    read each cusp as a bend and slowed there (15 % of a procedure's time). Smoothed at half a
     pixel the wiggle is gone (a 1.4 px wave keeps 8 % of its depth), while a ring's own bends
     (radius 3 px and more) move by under 0.05 px.
     """

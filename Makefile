@@ -33,6 +33,8 @@ bench: $(TSTAMP)
 	$(PY) benchmarks/bench_patterns.py
 	$(PY) benchmarks/bench_dose.py
 	$(PY) benchmarks/bench_vision.py
+	$(PY) benchmarks/bench_spot.py
+	$(PY) benchmarks/bench_spot.py --colour green
 	$(VENV)/bin/lasersteer bench --trials 10 --out out/bench_detection
 	$(VENV)/bin/lasersteer bench --trials 10 --regions-from truth --out out/bench_truth
 	$(PY) benchmarks/bench_family.py --seeds 4400-4599 --out out/family

@@ -130,3 +130,8 @@ def test_simulate_and_bench_commands(tmp_path, capsys):
     assert "Table 1" in out and "paper" in out and "follow" in out
     assert (tmp_path / "b" / "bench.md").stat().st_size > 0
     _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "x"), "--controller", "pid"], "unknown controller")
+
+
+def test_simulate_rejects_an_unknown_look_before_it_starts(capsys, tmp_path):
+    _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--look", "sepia"], "unknown look")
+    assert not (tmp_path / "run").exists()

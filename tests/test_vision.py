@@ -745,3 +745,75 @@ def test_a_lost_region_is_found_again_with_the_aiming_spot_parked_on_it():
         state = tracker.update(scene.render(parked, laser="aim", rng=rng).image)
     assert np.hypot(*(np.asarray(state.spot) - parked)) < 0.5
     assert not [r for r in state.regions if r.lost], "the region was not found again"
+
+
+def _look_frame(seed: int, look: str, spot=None, laser: str = "aim"):
+    """A frame of the closed loop's scene ``seed`` through the camera of ``look``."""
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+
+    cfg = SimConfig(seed=seed, n_regions=3 + seed % 3, look=look)
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    frame = scene.render(spot, laser=laser if spot is not None else "off", rng=np.random.default_rng(seed))
+    return scene, camera(frame.image, frame.fov)
+
+
+def test_white_tissue_under_a_tinted_light_is_not_a_spot():
+    # The held-out light is bluish: a glint or a white residue on red mucosa then rises more in
+    # blue than in red or green, and the whole-frame search took it for a blue aiming beam in
+    # 12 of 40 spotless frames (these four among them; RESULTS.md, vision, 2026-12-24). A beam
+    # adds its own colour; white adds all three.
+    for seed in (2, 5, 11, 17):
+        _, image = _look_frame(seed, "held-out-raw")
+        assert find_spot(image) is None, seed
+
+
+def test_a_faint_spot_in_the_beams_known_colour_is_found_by_its_contrast_to_the_frames_noise():
+    # A softer camera (a blur after the sensor clipped) leaves the aiming spot at a third of the
+    # absolute score a spot needed: 9 of 40 found before, whole frame. Its contrast to the frame's
+    # own noise is what tells it; a faint blob counts only in the beam's known colour.
+    green = DetectorConfig(spot_colour="green")
+    errors, found_auto = [], 0
+    for seed in (0, 1, 2, 4, 6, 7):
+        scene, _ = _look_frame(seed, "soft-raw")
+        xy = (300.0 + 7 * seed, 260.0 + 5 * seed)
+        _, image = _look_frame(seed, "soft-raw", xy)
+        m = find_spot(image, config=green)
+        assert m is not None, seed
+        errors.append(np.hypot(m.xy[0] - xy[0], m.xy[1] - xy[1]))
+        assert find_spot(image, near=(xy[0] + 6, xy[1] - 4), config=green) is not None
+        _, spotless = _look_frame(seed, "soft-raw")
+        assert find_spot(spotless, config=green) is None and find_spot(spotless, near=xy, config=green) is None
+    assert max(errors) < 0.6
+
+
+def test_another_look_changes_the_frames_and_no_look_changes_nothing():
+    from lasersteer.errors import InputError
+    from lasersteer.sim.loop import SimConfig
+
+    scene, plain = _look_frame(3, None, (384.0, 288.0))
+    _, looked = _look_frame(3, "train", (384.0, 288.0))
+    _, again = _look_frame(3, "train", (384.0, 288.0))
+    assert np.array_equal(plain, scene.render((384.0, 288.0), laser="aim", rng=np.random.default_rng(3)).image)
+    assert np.array_equal(looked, again)  # seeded
+    assert np.abs(looked.astype(int) - plain.astype(int)).mean() > 5
+    with pytest.raises(InputError, match="unknown look"):
+        SimConfig(look="sepia")
+
+
+def test_a_surgical_spot_on_a_white_residue_in_strong_light_is_still_tracked():
+    # Where the loop lases, a surgical spot on a white residue clips nearly whole: its colour
+    # cannot be judged from the few unclipped pixels, and judging it anyway lost 26 of 60 such
+    # spots under this look (the loop then lost the spot 30 times in one procedure). Too clipped
+    # to tell, a strong peak counts as it always did.
+    scene, _ = _look_frame(1000, "train-raw")
+    ys, xs = np.nonzero((scene.labels > 0) & ~scene.glints)
+    rng = np.random.default_rng(0)
+    found = 0
+    for _ in range(16):
+        j = rng.integers(len(xs))
+        xy = np.array([xs[j], ys[j]], float) + rng.uniform(-0.5, 0.5, 2)
+        _, image = _look_frame(1000, "train-raw", xy, laser="surgical")
+        m = find_spot(image, near=xy + rng.uniform(-3, 3, 2))
+        found += m is not None and np.hypot(*(np.asarray(m.xy) - xy)) <= 1.5
+    assert found >= 15

@@ -384,15 +384,21 @@ def simulate(
     no_fire: bool = typer.Option(False, "--no-fire", help="Add a no-fire zone (a band across one residue) to the scene."),
     record: bool = typer.Option(False, "--record", help="Also write run.mcap (frames, commands, laser, spot, path, events; opens in Foxglove)."),
     interlock: bool = typer.Option(False, "--interlock", help="Fit the simulated 1 kHz wire-tension interlock that cuts the surgical laser on a knock."),
+    look: str = typer.Option("none", "--look", help="Another look for the run: the tissue recoloured and every frame "
+                             "through another camera (train | held-out | bright | soft, each also -raw: "
+                             "without JPEG); none: the renderer's own."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
     import dataclasses
 
     from .io import check_writable
+    from .sim.randomize import LOOKS
 
     config = _sim_config(seed, regions, controller, jacobian, regions_from, curvature, fault, no_fire)
     if interlock:
         config = dataclasses.replace(config, interlock=True)
+    if look != "none":
+        config = dataclasses.replace(config, look=_choice(look, LOOKS, "--look", "look"))
     check_writable(out)
     _require_sim()
     if video:

@@ -14,6 +14,7 @@ and writes metrics.json, the figures and run.mcap.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections import deque
@@ -58,7 +59,7 @@ class SimNode:
         from std_msgs.msg import Float64MultiArray, String
 
         from ..pipeline import plan_scan
-        from ..sim.endoscope import make_scene
+        from ..sim.loop import sim_scene
         from ..sim.faults import FaultInjector
         from ..sim.family import make_drive
 
@@ -68,15 +69,12 @@ class SimNode:
         pc = cfg.plant
         self.dt = pc.dt_s
         self.drive = make_drive(cfg.drive, pc, pc.size_wh, arm_weight=cfg.arm_weight, arm_hold_gain=cfg.arm_hold_gain)
-        linear = cfg.drive is not None and cfg.drive.kind == "linear"
-        self.scene = make_scene(cfg.seed, n_regions=cfg.n_regions, size_wh=pc.size_wh, radius_px=cfg.region_radius_px,
-                                spot_diameter_px=cfg.spot_diameter_px,
-                                noise_sigma=cfg.drive.noise_sigma if linear else pc.noise_sigma,
-                                keep_clear_xy=self.drive.spot_px(), keep_clear_px=40.0)
+        self.scene, self._camera = sim_scene(cfg, self.drive)
         self.rng = np.random.default_rng(cfg.seed + 7919)
         self.inject = FaultInjector(cfg.faults, self.drive, np.random.default_rng(cfg.seed + 104729))
         self.history = [self.drive.spot_px().copy()]
         self.first = self.scene.render(self.history[-1], laser="aim", rng=self.rng)
+        self.first = dataclasses.replace(self.first, image=self._camera(self.first.image, self.first.fov))
         self._plan_frame = True  # the first frame sent is this one, for the steering to plan from
         # The plan the steering node will make from the first frame, made here too only to score.
         self.plan = None
@@ -244,7 +242,7 @@ class SimNode:
             image, stamp = self.first.image, (i - 2) * dt
         else:
             frame = self.scene.render(self.history[i], laser=shown, rng=self.rng)
-            image = self.inject.camera(frame, t_f, self.scene, self.history[i], shown)
+            image = self._camera(self.inject.camera(frame, t_f, self.scene, self.history[i], shown), frame.fov)
             stamp = (i - 1) * dt
         pending = {"k": k, "true": true, "t_f": t_f, "stamp": stamp, "image": image}
         if image is None:

@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from .._version import __version__
+from ..errors import InputError
 from ..control.gate import GateConfig
 from ..control.monitor import MonitorConfig
 from ..control.steering import ControlConfig, LaserSteering
@@ -32,7 +33,7 @@ from .faults import FaultInjector
 from .family import DriveConfig, make_drive
 from .plant import PlantConfig
 
-__all__ = ["SimConfig", "RunResult", "simulate", "config_dict"]
+__all__ = ["SimConfig", "RunResult", "simulate", "config_dict", "sim_scene"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,10 @@ class SimConfig:
     laser_timeout_s: the laser driver's deadman: a surgical command not renewed within this time
         of its own is cut (the aiming beam stays). In a missed period the surgical laser stays on
         for ``laser_timeout_s - dt`` (at most the period); ``inf``: a laser with no deadman.
+    look: another look for the whole run (:func:`lasersteer.sim.randomize.random_look`, seeded by
+        ``seed``): the mucosa and residues recoloured and every frame passed through a camera
+        drawn from the named ranges of :data:`lasersteer.sim.randomize.LOOKS` ('train',
+        'held-out', 'bright', 'soft'); None: the renderer's own colours and camera.
     """
 
     seed: int = 0
@@ -110,6 +115,13 @@ class SimConfig:
     late_answers: float = 0.0
     laser_timeout_s: float = 0.05
     aim_colour: str = "green"
+    look: str | None = None
+
+    def __post_init__(self):
+        from .randomize import LOOKS
+
+        if self.look is not None and self.look not in LOOKS:
+            raise InputError(f"unknown look {self.look!r}; choose one of: {', '.join(LOOKS)}, or none")
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,23 +191,39 @@ def write_recording_tail(recorder, result: "RunResult") -> None:
         recorder.text("events", e, float(e.get("t_s", 0.0)))
 
 
+def sim_scene(config: SimConfig, drive):
+    """The run's scene and its camera: (scene, camera), where ``camera(image, fov)`` is a rendered
+    BGR frame (blood, smoke and glare in it) as the run's camera delivers it: through
+    ``config.look``'s camera, or as it is without a look (None stays None: a dropped frame)."""
+    pc = config.plant
+    linear = config.drive is not None and config.drive.kind == "linear"
+    scene = make_scene(config.seed, n_regions=config.n_regions, size_wh=pc.size_wh,
+                       radius_px=config.region_radius_px, spot_diameter_px=config.spot_diameter_px,
+                       noise_sigma=config.drive.noise_sigma if linear else pc.noise_sigma,
+                       keep_clear_xy=drive.spot_px(), keep_clear_px=40.0, aim_colour=config.aim_colour)
+    if config.look is None:
+        return scene, lambda image, fov: image
+    from .randomize import LOOKS, random_look
+
+    scene, look = random_look(scene, np.random.default_rng(config.seed + 611953), LOOKS[config.look])
+    noise_rng = np.random.default_rng(config.seed + 86028121)  # the camera's own: the loop's draws stay as they were
+    return scene, lambda image, fov: None if image is None else look.apply(image, noise_rng, fov)
+
+
 def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunResult:
     wall0 = time.perf_counter()
     pc = config.plant
     drive = make_drive(config.drive, pc, pc.size_wh, arm_weight=config.arm_weight,
                        arm_hold_gain=config.arm_hold_gain)
     linear = config.drive is not None and config.drive.kind == "linear"
-    noise = config.drive.noise_sigma if linear else pc.noise_sigma
-    scene = make_scene(config.seed, n_regions=config.n_regions, size_wh=pc.size_wh,
-                       radius_px=config.region_radius_px, spot_diameter_px=config.spot_diameter_px,
-                       noise_sigma=noise, keep_clear_xy=drive.spot_px(), keep_clear_px=40.0,
-                       aim_colour=config.aim_colour)
+    scene, camera = sim_scene(config, drive)
     rng = np.random.default_rng(config.seed + 7919)
     truth = scene.labels
     dt = pc.dt_s
     history = [drive.spot_px().copy()]
     offsets = [np.zeros(2)]
     first = scene.render(history[-1], laser="aim", rng=rng)
+    first = replace(first, image=camera(first.image, first.fov))
     pattern = config.pattern or ("sinusoid" if config.controller == "paper" else "contour")
     no_fire = _no_fire_mask(truth, np.random.default_rng(config.seed + 31)) if config.no_fire else None
     plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None,
@@ -254,7 +282,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
         shown_laser = laser if laser != "off" else "aim"
         frame = scene.render(history[i], laser="off" if inject.bleeding(t_f) else shown_laser, offset_px=offsets[i],
                              rng=rng)
-        image = inject.camera(frame, t_f, scene, history[i], shown_laser)
+        image = camera(inject.camera(frame, t_f, scene, history[i], shown_laser), frame.fov)
         jolt = config.interlock and inject.knocked(t_f)  # the wire-tension sensor sees it within ms
         was_surgical = laser == "surgical"
         cmd = steer.step(image, secondary=drive.secondary(), stamp_s=(i - 1) * dt, interlock=jolt,

@@ -26,8 +26,8 @@ import numpy as np
 
 from .endoscope import make_scene
 
-__all__ = ["ViewRanges", "RandomView", "random_view", "native_view", "TRAIN_RANGES", "HELD_OUT_RANGES", "BRIGHT_RANGES",
-           "SOFT_RANGES"]
+__all__ = ["ViewRanges", "RandomView", "CameraLook", "random_view", "random_look", "native_view", "TRAIN_RANGES",
+           "HELD_OUT_RANGES", "BRIGHT_RANGES", "SOFT_RANGES", "LOOKS"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,59 @@ def _u(rng, lo_hi):
     return float(rng.uniform(*lo_hi))
 
 
+@dataclass(frozen=True)
+class CameraLook:
+    """How one camera and its light render every frame of a view: the light's colour (a gain per
+    channel, RGB), the exposure, vignetting (a quadratic fall-off to ``1 - vignetting`` at 0.6 of
+    the width from the centre), optical blur, sensor noise (grey levels, drawn afresh per frame),
+    JPEG compression (100: none) and, where ``soft_sigma_px`` is set, a blur after the sensor
+    clipped (an image pipeline's smoothing). The laser spot passes through it as the tissue does."""
+
+    gain_rgb: tuple[float, float, float]
+    exposure: float
+    vignetting: float
+    blur_sigma_px: float
+    noise_sigma: float
+    jpeg_quality: int = 100
+    soft_sigma_px: float | None = None
+
+    def sensor(self, img_rgb: np.ndarray, rng: np.random.Generator, fov: np.ndarray | None = None) -> np.ndarray:
+        """BGR uint8 sensor output of a float RGB (0-1) scene image: light, exposure, vignetting,
+        blur, noise, then clipping (black outside ``fov``)."""
+        h, w = img_rgb.shape[:2]
+        gain = np.asarray(self.gain_rgb, np.float32)
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r = np.hypot(xx - w / 2, yy - h / 2) / (0.6 * w)
+        vig = 1.0 - self.vignetting * r * r
+        img = img_rgb * gain[None, None, :] * self.exposure * vig[..., None]
+        img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma_px)
+        img = img + rng.normal(0, self.noise_sigma / 255.0, img.shape).astype(np.float32)
+        if fov is not None and not fov.all():
+            img = img * fov[..., None]
+        return np.clip(img[..., ::-1] * 255.0, 0, 255).astype(np.uint8)
+
+    def post(self, image: np.ndarray) -> np.ndarray:
+        """The image pipeline after the sensor: the soft blur, then JPEG (BGR uint8 in and out)."""
+        out = image
+        if self.soft_sigma_px is not None:
+            out = cv2.GaussianBlur(out, (0, 0), self.soft_sigma_px)
+        if self.jpeg_quality < 100:
+            _, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return out
+
+    def apply(self, image: np.ndarray, rng: np.random.Generator, fov: np.ndarray | None = None) -> np.ndarray:
+        """A rendered BGR uint8 frame as this camera delivers it (``rng`` draws its noise)."""
+        return self.post(self.sensor(image[..., ::-1].astype(np.float32) / 255.0, rng, fov))
+
+
+def _draw_camera(rng: np.random.Generator, ranges: ViewRanges) -> CameraLook:
+    # The draws' order is random_view's: the shipped models were trained on those views.
+    gain = tuple(_u(rng, g) for g in ranges.light_gain[::-1])  # RGB
+    vig = _u(rng, ranges.vignetting)
+    return CameraLook(gain, _u(rng, ranges.exposure), vig, _u(rng, ranges.blur_sigma_px), _u(rng, ranges.noise_sigma))
+
+
 def _tool(rng, h: int, w: int, layer: np.ndarray, mask: np.ndarray) -> None:
     """A metal shaft entering from the image edge: grey, with a lengthwise highlight and a dark rim."""
     side = int(rng.integers(4))
@@ -162,16 +215,11 @@ def _tube(rng, h: int, w: int, image: np.ndarray, mask: np.ndarray) -> None:
     mask |= sel
 
 
-def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANGES,
-                size_wh: tuple[int, int] = (768, 576)) -> RandomView:
-    """A domain-randomised endoscope view with its truth (seeded; see the module docstring)."""
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    w, h = size_wh
-    n_reg = int(rng.integers(ranges.n_regions[0], ranges.n_regions[1] + 1))
-    scene = make_scene(rng, n_regions=n_reg, n_glints=int(rng.integers(*ranges.glints)), size_wh=size_wh,
-                       radius_px=ranges.radius_px, noise_sigma=0.0, field_stop=bool(rng.uniform() < ranges.field_stop),
-                       n_confusers=int(rng.integers(ranges.confusers[0], ranges.confusers[1] + 1)))
+def _recolour(rng: np.random.Generator, scene, ranges: ViewRanges):
+    """``scene`` with its mucosa and residues recoloured independently (the renderer's own colours
+    are one look), its sensor noise off (the camera adds its own): (scene, pale mucosa, whiteness)."""
     labels = scene.labels
+    h, w = labels.shape
     # Recolour the mucosa and the residues independently (the renderer's own colours are one look).
     alb = scene.albedo.copy()
     lesion = labels > 0
@@ -205,7 +253,20 @@ def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANG
         fib = fib * (1 - soft)
         mucosa = mucosa * (1 - fib) + np.array([0.85, 0.8, 0.75], np.float32) * fib
     new_alb = mucosa * (1 - soft) + residue * soft
-    scene = replace(scene, albedo=new_alb.astype(np.float32), noise_sigma=0.0, _cache={})
+    return replace(scene, albedo=new_alb.astype(np.float32), noise_sigma=0.0, _cache={}), pale, whiteness
+
+
+def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANGES,
+                size_wh: tuple[int, int] = (768, 576)) -> RandomView:
+    """A domain-randomised endoscope view with its truth (seeded; see the module docstring)."""
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    w, h = size_wh
+    n_reg = int(rng.integers(ranges.n_regions[0], ranges.n_regions[1] + 1))
+    scene = make_scene(rng, n_regions=n_reg, n_glints=int(rng.integers(*ranges.glints)), size_wh=size_wh,
+                       radius_px=ranges.radius_px, noise_sigma=0.0, field_stop=bool(rng.uniform() < ranges.field_stop),
+                       n_confusers=int(rng.integers(ranges.confusers[0], ranges.confusers[1] + 1)))
+    labels = scene.labels
+    scene, pale, whiteness = _recolour(rng, scene, ranges)
     spot = None
     if rng.uniform() < ranges.spot:
         spot = (rng.uniform(0.2 * w, 0.8 * w), rng.uniform(0.2 * h, 0.8 * h))
@@ -231,25 +292,38 @@ def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANG
         a = (rng.uniform(0.15, 0.5) * haze)[..., None]
         img = img * (1 - a) + 0.8 * a
     # The camera: light colour, exposure, vignetting, blur, noise, JPEG.
-    gain = np.array([_u(rng, g) for g in ranges.light_gain[::-1]], np.float32)  # RGB
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    r = np.hypot(xx - w / 2, yy - h / 2) / (0.6 * w)
-    vig = 1.0 - _u(rng, ranges.vignetting) * r * r
-    img = img * gain[None, None, :] * _u(rng, ranges.exposure) * vig[..., None]
-    img = cv2.GaussianBlur(img, (0, 0), _u(rng, ranges.blur_sigma_px))
-    img = img + rng.normal(0, _u(rng, ranges.noise_sigma) / 255.0, img.shape).astype(np.float32)
-    if not frame.fov.all():
-        img = img * frame.fov[..., None]
-    out = np.clip(img[..., ::-1] * 255.0, 0, 255).astype(np.uint8)
+    camera = _draw_camera(rng, ranges)
+    out = camera.sensor(img, rng, frame.fov)
     q = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
-    if ranges.soft > 0 and rng.uniform() < ranges.soft:
-        out = cv2.GaussianBlur(out, (0, 0), _u(rng, ranges.soft_sigma_px))
-    if q < 100:
-        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, q])
-        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    soft = _u(rng, ranges.soft_sigma_px) if ranges.soft > 0 and rng.uniform() < ranges.soft else None
+    out = replace(camera, jpeg_quality=q, soft_sigma_px=soft).post(out)
     labels = np.where(tools, 0, labels).astype(np.uint8)
     return RandomView(out, labels, tools & frame.fov, frame.glints & ~tools,
                       {"pale": bool(pale), "whiteness": whiteness, "jpeg": q, "regions": n_reg})
+
+
+#: The ranges a closed loop's look is drawn from, by name (``SimConfig.look``); '-raw': the same
+#: without JPEG compression (a control loop's camera usually hands over raw frames; JPEG's chroma
+#: subsampling smears a spot's colour, which is what the spot is found by).
+LOOKS = {"train": TRAIN_RANGES, "held-out": HELD_OUT_RANGES, "bright": BRIGHT_RANGES, "soft": SOFT_RANGES}
+LOOKS.update({f"{k}-raw": replace(v, jpeg_quality=(100, 100)) for k, v in list(LOOKS.items())})
+
+
+def random_look(scene, seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANGES):
+    """Another look for a whole run: ``scene`` (:func:`~lasersteer.sim.endoscope.make_scene`) with
+    its mucosa and residues recoloured, and the camera that renders every frame of it, both drawn
+    from ``ranges`` (seeded) as :func:`random_view` draws them. Returns (scene, :class:`CameraLook`);
+    pass each rendered frame through ``look.apply`` (its own generator for the noise).
+
+    The closed loop's frames otherwise all come from one renderer's colours and one camera; the
+    detector is measured on other looks frame by frame, the spot's tracking and the steering here.
+    """
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    scene, _, _ = _recolour(rng, scene, ranges)
+    camera = _draw_camera(rng, ranges)
+    q = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
+    soft = _u(rng, ranges.soft_sigma_px) if ranges.soft > 0 and rng.uniform() < ranges.soft else None
+    return scene, replace(camera, jpeg_quality=q, soft_sigma_px=soft)
 
 
 def native_view(seed: int | np.random.Generator, size_wh: tuple[int, int] = (768, 576)) -> RandomView:

@@ -32,11 +32,15 @@ vocal-fold frames only measure it (see benchmarks/RESULTS.md).
 
 Spot
 ----
-The aiming beam is green: it raises a frame's green far more than its red or
-blue, unlike glints (all three) and residues (white). The spot score is
-``dG - max(dR, dB)`` against a local background; its peak must clear an
-absolute threshold, else there is no spot (``None``, never a guess). The
-centre is the score-weighted centroid around the peak (sub-pixel).
+The aiming beam is green (or red, or blue: ``DetectorConfig.spot_colour``): it
+raises a frame's green far more than its red or blue, unlike glints (all three)
+and residues (white). The spot score is ``dG - max(dR, dB)`` against a local
+background; a peak is a spot when it clears an absolute threshold with the
+beam's colour its own (under a tinted light white tissue scores too, but its
+rise is shared by every channel), or, in the beam's known colour, when it is
+fainter but stands far above the frame's own score noise; else there is no spot
+(``None``, never a guess). The centre is the score-weighted centroid around the
+peak (sub-pixel), refined by a round fit to the unclipped pixels.
 """
 
 from __future__ import annotations
@@ -388,6 +392,103 @@ def _spot_score(diff: np.ndarray, colour: str) -> np.ndarray:
     return diff[..., k] - others
 
 
+#: The spot's tests (see :func:`_spot_peak`), chosen on the simulator's looks (development seeds
+#: 0-39 of :data:`lasersteer.sim.randomize.LOOKS`; RESULTS.md, vision, 2026-12-24): the share of
+#: the beam channel's rise that the other two channels do not share (:func:`_purity`: a beam adds
+#: one colour; white tissue and glints under a tinted light add all three, 0.02-0.5) must be at
+#: least _MIN_PURITY for a spot that clears ``spot_min_score`` (a surgical spot's halo round its
+#: clipped core: 0.3-0.5 unclipped; near the last spot too: at 0.2 a residue's edge under a soft
+#: camera passed at 0.245, while JPEG's chroma subsampling greys a surgical spot below 0.3: the
+#: safe side is no spot), and _FAINT_PURITY for a fainter spot, which must also stand _FAINT_Z
+#: times the frame's own score noise (robust spread) above its median, raise its own channel
+#: _FAINT_RISE_Z times that channel's noise and reach _FAINT_SCORE in absolute terms.
+_MIN_PURITY = 0.3
+#: The share of the purity's weight that must fall on unclipped pixels for the colour to be judged.
+_MIN_UNCLIPPED = 0.5
+_FAINT_PURITY = 0.65
+_FAINT_Z = 15.0
+_FAINT_RISE_Z = 20.0
+_FAINT_SCORE = 0.025
+_MAX_PURITY = 1.1
+#: Local maxima of the score tried per colour, strongest first.
+_SPOT_CANDIDATES = 8
+
+
+def _purity(score: np.ndarray, channel_diff: np.ndarray, unclipped: np.ndarray, i: int, sigma: float) -> float | None:
+    """The share of the beam channel's rise at flat index ``i`` that the other channels do not
+    share: ``score`` over ``channel_diff``, both Gaussian-weighted (``sigma`` px) round it. A clipped
+    pixel tells nothing of colour (a glint over the spot, a surgical spot's white core, a glint's own
+    core), so only the unclipped pixels count: None where they are too few to tell (a surgical spot
+    on a white residue in strong light clips nearly whole), 0 where the channel does not rise."""
+    h, w = score.shape
+    iy, ix = divmod(int(i), w)
+    r = int(np.ceil(3 * sigma))
+    ya, yb, xa, xb = max(0, iy - r), min(h, iy + r + 1), max(0, ix - r), min(w, ix + r + 1)
+    yy, xx = np.arange(ya, yb)[:, None] - iy, np.arange(xa, xb)[None, :] - ix
+    g = np.exp(-(xx * xx + yy * yy) / (2 * sigma * sigma))
+    wts = g * unclipped[ya:yb, xa:xb]
+    if float(wts.sum()) < _MIN_UNCLIPPED * float(g.sum()):
+        return None
+    rise = float((wts * channel_diff[ya:yb, xa:xb]).sum())
+    return float((wts * score[ya:yb, xa:xb]).sum()) / rise if rise > 1e-4 * float(wts.sum()) else 0.0
+
+
+def _robust_z(x: np.ndarray, valid: np.ndarray):
+    """z(value): how many robust standard deviations (1.4826 MAD) of ``x[::3, ::3]`` over ``valid``
+    (the lit view, subsampled alike; all of it where it is tiny) a value lies above their median."""
+    vals = x[::3, ::3][valid] if valid.sum() >= 50 else x[::3, ::3].ravel()
+    med = float(np.median(vals))
+    sig = 1.4826 * float(np.median(np.abs(vals - med))) + 1e-6
+    return lambda value: (value - med) / sig
+
+
+def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, d: float,
+               config: DetectorConfig) -> tuple[float, int] | None:
+    """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
+    (its score, its flat index), or None.
+
+    A spot clears ``config.spot_min_score`` with the beam's colour its own (purity at least
+    _MIN_PURITY), or it is fainter (a darker exposure, a softer camera) but stands far above the
+    frame's score noise with a purer colour, and only in the beam's known colour (``config.spot_colour``
+    given, or fixed by a tracker at a clear spot): with the colour open, a faint blob of some colour
+    is what a JPEG frame's chroma makes of red mucosa (21 of 40 spotless held-out views). The noise
+    is the frame's, measured here: a threshold fixed in grey levels is one camera's.
+    """
+    faint_ok = config.spot_colour != "auto"
+    floor = min(config.spot_min_score, _FAINT_SCORE) if faint_ok else config.spot_min_score
+    if float(sm.max()) < floor:
+        return None
+    k = max(3, int(round(2 * d)) | 1)
+    local = (sm >= cv2.dilate(sm, np.ones((k, k), np.uint8))) & (sm >= floor)
+    idx = np.flatnonzero(local)
+    if not len(idx):
+        return None
+    idx = idx[np.argsort(-sm.flat[idx])[:_SPOT_CANDIDATES]]
+    unclipped = im.max(axis=2) < 0.985
+    noise = None
+    for i in idx:
+        v = float(sm.flat[i])
+        purity = _purity(score, channel_diff, unclipped, i, max(0.8, d / 4))
+        # Too clipped to tell its colour: a strong peak counts as it always did, a faint one never.
+        if v >= config.spot_min_score and (purity is None or purity >= _MIN_PURITY):
+            return v, int(i)
+        if purity is None:
+            continue
+        # A beam adds light: it never darkens the other channels (purity above 1: a JPEG block's
+        # chroma, a vessel's rim), and a faint one must be all its own colour.
+        if faint_ok and _FAINT_PURITY <= purity <= _MAX_PURITY and v >= _FAINT_SCORE:
+            if noise is None:
+                lit = im[::3, ::3].max(axis=2) > 0.04
+                rise = cv2.GaussianBlur(np.ascontiguousarray(channel_diff), (0, 0), max(0.8, d / 4))
+                noise = [_robust_z(x, lit) for x in (sm, rise)]
+            # The beam adds light in its colour: its own channel rises far above that channel's
+            # noise too (a JPEG frame's chroma shifts a channel without the light: 10-16 times its
+            # noise on held-out views, faint spots 21-53 on soft ones).
+            if noise[0](v) >= _FAINT_Z and noise[1](float(rise.flat[i])) >= _FAINT_RISE_Z:
+                return v, int(i)
+    return None
+
+
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
               config: DetectorConfig = DetectorConfig()) -> SpotMeasurement | None:
     """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given.
@@ -411,26 +512,30 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     bk = int(2 * np.ceil(2 * d) + 1)
     bg = cv2.blur(im, (bk, bk))
     diff = im - bg
-    # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
-    best = None
+    cands = []
     for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
         sc = _spot_score(diff, colour)
+        # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         sm_c = cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))
-        i = int(np.argmax(sm_c))
-        if best is None or float(sm_c.flat[i]) > best[0]:
-            best = (float(sm_c.flat[i]), colour, sc, sm_c, i)
-    _, colour, score, sm, i = best
-    iy, ix = np.unravel_index(i, sm.shape)
-    peak = float(sm[iy, ix])
-    if peak < config.spot_min_score and near is not None:
+        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, d, config)))
+    passed = [c for c in cands if c[3] is not None]
+    if passed:
+        colour, score, sm, (peak, i) = max(passed, key=lambda c: c[3][0])
+        iy, ix = np.unravel_index(i, sm.shape)
+    elif near is not None:
         # A surgical spot on bright tissue clips to white in its core; its unclipped green halo is a
         # ring. Near where the spot was, a ring at the spot's scale counts (not over the whole frame,
-        # where a clipped white blob may as well be a glint).
+        # where a clipped white blob may as well be a glint), in the colour whose score peaks highest.
+        colour, score, sm, _ = max(cands, key=lambda c: float(c[2].max()))
         ring = cv2.GaussianBlur(score, (0, 0), max(1.2, d / 2))
-        jy, jx = np.unravel_index(int(np.argmax(ring)), ring.shape)
-        if float(ring[jy, jx]) >= 0.5 * config.spot_min_score:
-            iy, ix, peak = jy, jx, config.spot_min_score
-    if peak < config.spot_min_score:
+        iy, ix = np.unravel_index(int(np.argmax(ring)), ring.shape)
+        # The halo is the beam's colour, as any spot is (white structure under a tinted light is not).
+        purity = _purity(score, diff[..., SPOT_COLOURS[colour]], im.max(axis=2) < 0.985,
+                         int(iy) * score.shape[1] + int(ix), max(1.2, d / 2))
+        if float(ring[iy, ix]) < 0.5 * config.spot_min_score or (purity is not None and purity < _MIN_PURITY):
+            return None
+        peak = config.spot_min_score
+    else:
         return None
     rad = int(np.ceil(d)) + 1
     ya, yb = max(0, iy - rad), min(sm.shape[0], iy + rad + 1)

@@ -783,7 +783,7 @@ def test_a_faint_spot_in_the_beams_known_colour_is_found_by_its_contrast_to_the_
         errors.append(np.hypot(m.xy[0] - xy[0], m.xy[1] - xy[1]))
         assert find_spot(image, near=(xy[0] + 6, xy[1] - 4), config=green) is not None
         _, spotless = _look_frame(seed, "soft-raw")
-        assert find_spot(spotless, config=green) is None and find_spot(spotless, near=xy, config=green) is None
+        assert find_spot(spotless, config=green) is None
     assert max(errors) < 0.6
 
 
@@ -802,10 +802,10 @@ def test_another_look_changes_the_frames_and_no_look_changes_nothing():
 
 
 def test_a_surgical_spot_on_a_white_residue_in_strong_light_is_still_tracked():
-    # Where the loop lases, a surgical spot on a white residue clips nearly whole: its colour
-    # cannot be judged from the few unclipped pixels, and judging it anyway lost 26 of 60 such
-    # spots under this look (the loop then lost the spot 30 times in one procedure). Too clipped
-    # to tell, a strong peak counts as it always did.
+    # Where the loop lases, a surgical spot on a white residue clips nearly whole. Judging its
+    # colour from the few unclipped pixels near the last spot lost 26 of 60 such spots under this
+    # look (the loop then lost the spot 30 times in one procedure): the search near the last spot
+    # does not judge colour, and the whole-frame one only where enough pixels are unclipped.
     scene, _ = _look_frame(1000, "train-raw")
     ys, xs = np.nonzero((scene.labels > 0) & ~scene.glints)
     rng = np.random.default_rng(0)

@@ -396,10 +396,9 @@ def _spot_score(diff: np.ndarray, colour: str) -> np.ndarray:
 #: 0-39 of :data:`lasersteer.sim.randomize.LOOKS`; RESULTS.md, vision, 2026-12-24): the share of
 #: the beam channel's rise that the other two channels do not share (:func:`_purity`: a beam adds
 #: one colour; white tissue and glints under a tinted light add all three, 0.02-0.5) must be at
-#: least _MIN_PURITY for a spot that clears ``spot_min_score`` (a surgical spot's halo round its
-#: clipped core: 0.3-0.5 unclipped; near the last spot too: at 0.2 a residue's edge under a soft
-#: camera passed at 0.245, while JPEG's chroma subsampling greys a surgical spot below 0.3: the
-#: safe side is no spot), and _FAINT_PURITY for a fainter spot, which must also stand _FAINT_Z
+#: least _MIN_PURITY for a spot that clears ``spot_min_score`` over the whole frame (a surgical
+#: spot's halo round its clipped core: 0.3-0.5 unclipped), and _FAINT_PURITY for a fainter spot
+#: (whole frame or near the last spot), which must also stand _FAINT_Z
 #: times the frame's own score noise (robust spread) above its median, raise its own channel
 #: _FAINT_RISE_Z times that channel's noise and reach _FAINT_SCORE in absolute terms.
 _MIN_PURITY = 0.3
@@ -443,12 +442,14 @@ def _robust_z(x: np.ndarray, valid: np.ndarray):
 
 
 def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, d: float,
-               config: DetectorConfig) -> tuple[float, int] | None:
+               config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int] | None:
     """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
     (its score, its flat index), or None.
 
     A spot clears ``config.spot_min_score`` with the beam's colour its own (purity at least
-    _MIN_PURITY), or it is fainter (a darker exposure, a softer camera) but stands far above the
+    _MIN_PURITY; judged in whole-frame searches only, ``judge_colour``: near the last spot the
+    test lost a third of the surgical spots on residues under other looks, where the loop lases,
+    for few false spots), or it is fainter (a darker exposure, a softer camera) but stands far above the
     frame's score noise with a purer colour, and only in the beam's known colour (``config.spot_colour``
     given, or fixed by a tracker at a clear spot): with the colour open, a faint blob of some colour
     is what a JPEG frame's chroma makes of red mucosa (21 of 40 spotless held-out views). The noise
@@ -470,7 +471,7 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: 
         v = float(sm.flat[i])
         purity = _purity(score, channel_diff, unclipped, i, max(0.8, d / 4))
         # Too clipped to tell its colour: a strong peak counts as it always did, a faint one never.
-        if v >= config.spot_min_score and (purity is None or purity >= _MIN_PURITY):
+        if v >= config.spot_min_score and (not judge_colour or purity is None or purity >= _MIN_PURITY):
             return v, int(i)
         if purity is None:
             continue
@@ -517,7 +518,8 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         sc = _spot_score(diff, colour)
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         sm_c = cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))
-        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, d, config)))
+        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, d, config,
+                                                   judge_colour=near is None)))
     passed = [c for c in cands if c[3] is not None]
     if passed:
         colour, score, sm, (peak, i) = max(passed, key=lambda c: c[3][0])
@@ -529,10 +531,7 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         colour, score, sm, _ = max(cands, key=lambda c: float(c[2].max()))
         ring = cv2.GaussianBlur(score, (0, 0), max(1.2, d / 2))
         iy, ix = np.unravel_index(int(np.argmax(ring)), ring.shape)
-        # The halo is the beam's colour, as any spot is (white structure under a tinted light is not).
-        purity = _purity(score, diff[..., SPOT_COLOURS[colour]], im.max(axis=2) < 0.985,
-                         int(iy) * score.shape[1] + int(ix), max(1.2, d / 2))
-        if float(ring[iy, ix]) < 0.5 * config.spot_min_score or (purity is not None and purity < _MIN_PURITY):
+        if float(ring[iy, ix]) < 0.5 * config.spot_min_score:
             return None
         peak = config.spot_min_score
     else:

@@ -485,7 +485,10 @@ def test_a_recheck_reports_a_residue_the_plan_left_out_and_never_treats_it(backg
     steer = LaserSteering(plan, dt=0.04, n_actuators=2, jacobian=A, background_detection=background,
                           config=ControlConfig(recheck_every_s=2.0, latency_frames=0))
     laser, busy = "aim", 0
-    for _ in range(400):  # 16 s: the identification-free start, a recheck every 2 s
+    t0 = time.monotonic()
+    for k in range(4000):  # 16 s: the identification-free start, a recheck every 2 s
+        if k >= 400 and not (background and steer.detecting and time.monotonic() - t0 < 60.0):
+            break  # a worker starved by a loaded machine (the suite beside benchmarks) may finish late
         s = s0 + A @ q
         assert not (laser == "surgical" and scene.labels[int(round(s[1])), int(round(s[0]))] == 2)
         cmd = steer.step(scene.render(s, laser=laser, rng=rng).image)

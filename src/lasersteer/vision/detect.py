@@ -441,8 +441,8 @@ def _robust_z(x: np.ndarray, valid: np.ndarray):
     return lambda value: (value - med) / sig
 
 
-def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, d: float,
-               config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int] | None:
+def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, unclipped: np.ndarray,
+               d: float, config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int] | None:
     """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
     (its score, its flat index), or None.
 
@@ -465,13 +465,14 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: 
     if not len(idx):
         return None
     idx = idx[np.argsort(-sm.flat[idx])[:_SPOT_CANDIDATES]]
-    unclipped = im.max(axis=2) < 0.985
     noise = None
     for i in idx:
         v = float(sm.flat[i])
+        if v >= config.spot_min_score and not judge_colour:
+            return v, int(i)
         purity = _purity(score, channel_diff, unclipped, i, max(0.8, d / 4))
         # Too clipped to tell its colour: a strong peak counts as it always did, a faint one never.
-        if v >= config.spot_min_score and (not judge_colour or purity is None or purity >= _MIN_PURITY):
+        if v >= config.spot_min_score and (purity is None or purity >= _MIN_PURITY):
             return v, int(i)
         if purity is None:
             continue
@@ -513,13 +514,16 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     bk = int(2 * np.ceil(2 * d) + 1)
     bg = cv2.blur(im, (bk, bk))
     diff = im - bg
+    # A spot on whitish tissue saturates its core (the surgical beam's always): clipped pixels say
+    # nothing of colour, and the round fit below leaves them out.
+    unclipped = im.max(axis=2) < 0.985
     cands = []
     for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
         sc = _spot_score(diff, colour)
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         sm_c = cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))
-        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, d, config,
-                                                   judge_colour=near is None)))
+        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, unclipped, d,
+                                                   config, judge_colour=near is None)))
     passed = [c for c in cands if c[3] is not None]
     if passed:
         colour, score, sm, (peak, i) = max(passed, key=lambda c: c[3][0])
@@ -547,10 +551,8 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     yy, xx = np.arange(ya, yb)[:, None], np.arange(xa, xb)[None, :]  # np.mgrid's values, cheaper
     x = float((wts * xx).sum() / total)
     y = float((wts * yy).sum() / total)
-    # A spot on whitish tissue saturates its core (the surgical beam's always), and a centroid of
-    # what is left leans away from the clipped side: fit a round profile to the pixels that are not
-    # clipped instead (the centroid stays when the fit does not hold).
-    unclipped = im.max(axis=2) < 0.985
+    # A centroid of what a clipped core leaves leans away from the clipped side: fit a round
+    # profile to the pixels that are not clipped instead (the centroid stays when the fit does not hold).
     fit = _fit_round_spot(score, unclipped, x, y, d)
     sigma, partial = None, False
     if fit is not None:

@@ -80,7 +80,8 @@ class SimConfig:
     look: another look for the whole run (:func:`lasersteer.sim.randomize.random_look`, seeded by
         ``seed``): the mucosa and residues recoloured and every frame passed through a camera
         drawn from the named ranges of :data:`lasersteer.sim.randomize.LOOKS` ('train',
-        'held-out', 'bright', 'soft'); None: the renderer's own colours and camera.
+        'held-out', 'bright', 'soft', each also '-raw': without JPEG); None: the renderer's own
+        colours and camera.
     """
 
     seed: int = 0

@@ -20,6 +20,7 @@ exposure, a redder mucosa, lower-contrast residues), used only to test it, and
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -119,8 +120,7 @@ class CameraLook:
         blur, noise, then clipping (black outside ``fov``)."""
         h, w = img_rgb.shape[:2]
         gain = np.asarray(self.gain_rgb, np.float32)
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        r = np.hypot(xx - w / 2, yy - h / 2) / (0.6 * w)
+        r = _vignette_radius(h, w)
         vig = 1.0 - self.vignetting * r * r
         img = img_rgb * gain[None, None, :] * self.exposure * vig[..., None]
         img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma_px)
@@ -144,11 +144,27 @@ class CameraLook:
         return self.post(self.sensor(image[..., ::-1].astype(np.float32) / 255.0, rng, fov))
 
 
+@lru_cache(maxsize=4)
+def _vignette_radius(h: int, w: int) -> np.ndarray:
+    # Every frame of a looked run needs it; the same for every frame of one size (read-only).
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r = np.hypot(xx - w / 2, yy - h / 2) / (0.6 * w)
+    r.flags.writeable = False
+    return r
+
+
 def _draw_camera(rng: np.random.Generator, ranges: ViewRanges) -> CameraLook:
     # The draws' order is random_view's: the shipped models were trained on those views.
     gain = tuple(_u(rng, g) for g in ranges.light_gain[::-1])  # RGB
     vig = _u(rng, ranges.vignetting)
     return CameraLook(gain, _u(rng, ranges.exposure), vig, _u(rng, ranges.blur_sigma_px), _u(rng, ranges.noise_sigma))
+
+
+def _draw_pipeline(rng: np.random.Generator, ranges: ViewRanges, camera: CameraLook) -> CameraLook:
+    """``camera`` with the image pipeline after its sensor drawn: JPEG quality, then the soft blur."""
+    q = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
+    soft = _u(rng, ranges.soft_sigma_px) if ranges.soft > 0 and rng.uniform() < ranges.soft else None
+    return replace(camera, jpeg_quality=q, soft_sigma_px=soft)
 
 
 def _tool(rng, h: int, w: int, layer: np.ndarray, mask: np.ndarray) -> None:
@@ -220,7 +236,6 @@ def _recolour(rng: np.random.Generator, scene, ranges: ViewRanges):
     are one look), its sensor noise off (the camera adds its own): (scene, pale mucosa, whiteness)."""
     labels = scene.labels
     h, w = labels.shape
-    # Recolour the mucosa and the residues independently (the renderer's own colours are one look).
     alb = scene.albedo.copy()
     lesion = labels > 0
     soft = cv2.GaussianBlur(lesion.astype(np.float32), (0, 0), 1.2)[..., None]
@@ -294,12 +309,11 @@ def random_view(seed: int | np.random.Generator, ranges: ViewRanges = TRAIN_RANG
     # The camera: light colour, exposure, vignetting, blur, noise, JPEG.
     camera = _draw_camera(rng, ranges)
     out = camera.sensor(img, rng, frame.fov)
-    q = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
-    soft = _u(rng, ranges.soft_sigma_px) if ranges.soft > 0 and rng.uniform() < ranges.soft else None
-    out = replace(camera, jpeg_quality=q, soft_sigma_px=soft).post(out)
+    camera = _draw_pipeline(rng, ranges, camera)
+    out = camera.post(out)
     labels = np.where(tools, 0, labels).astype(np.uint8)
     return RandomView(out, labels, tools & frame.fov, frame.glints & ~tools,
-                      {"pale": bool(pale), "whiteness": whiteness, "jpeg": q, "regions": n_reg})
+                      {"pale": bool(pale), "whiteness": whiteness, "jpeg": camera.jpeg_quality, "regions": n_reg})
 
 
 #: The ranges a closed loop's look is drawn from, by name (``SimConfig.look``); '-raw': the same
@@ -320,10 +334,7 @@ def random_look(scene, seed: int | np.random.Generator, ranges: ViewRanges = TRA
     """
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     scene, _, _ = _recolour(rng, scene, ranges)
-    camera = _draw_camera(rng, ranges)
-    q = int(rng.integers(ranges.jpeg_quality[0], ranges.jpeg_quality[1] + 1))
-    soft = _u(rng, ranges.soft_sigma_px) if ranges.soft > 0 and rng.uniform() < ranges.soft else None
-    return scene, replace(camera, jpeg_quality=q, soft_sigma_px=soft)
+    return scene, _draw_pipeline(rng, ranges, _draw_camera(rng, ranges))
 
 
 def native_view(seed: int | np.random.Generator, size_wh: tuple[int, int] = (768, 576)) -> RandomView:

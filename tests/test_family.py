@@ -58,11 +58,25 @@ def test_a_region_out_of_reach_is_skipped_and_the_rest_treated():
     assert m["coverage_pct"] > 45.0
 
 
-def test_a_true_stall_still_stops_the_procedure():
-    m = simulate(SimConfig(faults=(Fault("stall", 2.0, 1e9, 0.0),), **QUICK)).metrics
+@pytest.mark.parametrize("seed", [3, 2, 5])
+def test_a_true_stall_still_stops_the_procedure(seed):
+    # The probe that finds a stall holds the spot still, and the actuation fault clears in those
+    # frames: counted from the fault alone, the count restarted every 1.6 s, and only a lucky seed
+    # (this test's 3, once) reached 8 s before the time limit. A stall a probe has found lasts
+    # until the spot follows again.
+    m = simulate(SimConfig(faults=(Fault("stall", 2.0, 1e9, 0.0),), **dict(QUICK, seed=seed))).metrics
     assert not m["completed"]
     assert "not followed the commands" in m["stop_reason"]
+    assert m["total_time_s"] < 15.0  # the stall began at 2 s: stopped 8 s after the first fault
     assert m["surgical_frames_outside_allowed"] == 0
+
+
+@pytest.mark.xfail(strict=True, reason="known: a stall that leaves the spot under a pixel from the held reference "
+                                       "raises no fault; the reference waits for good (RESULTS.md, closed loop, "
+                                       "2026-12-24 evening)")
+def test_a_stall_that_leaves_the_spot_just_short_of_the_reference_stops_the_procedure():
+    m = simulate(SimConfig(faults=(Fault("stall", 2.0, 1e9, 0.0),), **dict(QUICK, seed=1, max_time_s=30.0))).metrics
+    assert "not followed the commands" in (m["stop_reason"] or "")
 
 
 def test_a_frame_without_an_answer_does_not_end_the_identification():

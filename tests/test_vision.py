@@ -242,7 +242,7 @@ def test_a_red_aiming_beam_is_found_and_the_tracker_keeps_its_colour():
     tracker = Tracker(scene.render((300.0, 300.0)).image, config=CLASSIC)
     state = tracker.update(scene.render((300.0, 300.0)).image)
     assert state.spot is not None and np.hypot(state.spot[0] - 300.0, state.spot[1] - 300.0) < 0.5
-    assert tracker._spot_config.spot_colour == "red"
+    assert tracker.spot_tracker.config.spot_colour == "red"
     with pytest.raises(InputError):
         DetectorConfig(spot_colour="purple")
 
@@ -817,3 +817,69 @@ def test_a_surgical_spot_on_a_white_residue_in_strong_light_is_still_tracked():
         m = find_spot(image, near=xy + rng.uniform(-3, 3, 2))
         found += m is not None and np.hypot(*(np.asarray(m.xy) - xy)) <= 1.5
     assert found >= 15
+
+
+def _followed(seed: int, look: str, tracker) -> tuple[list, list]:
+    """The spot as ``tracker`` follows it under ``look``: the aiming beam crosses from tissue to a
+    residue, the surgical beam scans on there for 12 frames, then the laser is off for 4.
+    (errors of the surgical frames, px, None where no spot; spots claimed in the frames without)."""
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+
+    cfg = SimConfig(seed=seed, n_regions=3 + seed % 3, look=look)
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    rng = np.random.default_rng(seed)
+    ys, xs = np.nonzero(scene.fov & ~scene.glints & (scene.labels > 0))
+    j = rng.integers(len(xs))
+    goal = np.array([xs[j], ys[j]], float)
+    tissue = np.argwhere(scene.fov & (scene.labels == 0) & ~scene.glints)[:, ::-1]
+    start = tissue[np.argmin(np.abs(np.hypot(*(tissue - goal).T) - 30.0))].astype(float)
+    path = [(start + (goal - start) * k / 8, "aim") for k in range(9)]
+    path += [(goal + (k + 1) * np.array([0.8, 0.5]), "surgical") for k in range(12)] + [(None, "off")] * 4
+    errors, claims = [], []
+    for xy, laser in path:
+        frame = scene.render(xy, laser=laser, rng=rng)
+        m = tracker.update(camera(frame.image, frame.fov))
+        if laser == "surgical":
+            errors.append(None if m is None else float(np.hypot(*(np.asarray(m.xy) - xy))))
+        elif laser == "off" and m is not None:
+            claims.append(m)
+    return errors, claims
+
+
+def test_a_surgical_spot_whose_colour_does_not_show_is_tracked_by_the_light_it_adds():
+    # Under this look the surgical beam clips a white residue and the camera's white balance
+    # tints what clipped: the beam's colour hardly shows, and the colour search alone lost 8 and
+    # 12 of these 12 frames (RESULTS.md, vision, 2026-12-24 evening). The tracker's memory of the
+    # tissue without the spot finds it by the light it adds.
+    from lasersteer.vision import SpotTracker
+
+    for seed in (3, 11):
+        errors, _ = _followed(seed, "train-raw", SpotTracker(5.0))
+        assert all(e is not None and e <= 1.0 for e in errors), (seed, errors)
+        blind, _ = _followed(seed, "train-raw", SpotTracker(5.0, remember_tissue=False))
+        assert sum(e is None or e > 1.5 for e in blind) >= 6, seed  # what the colour alone makes of it
+
+
+def test_a_lost_spot_is_not_claimed_where_nothing_adds_light():
+    # The laser off (the spot hidden), the whole-frame search took white tissue under a tinted
+    # light for the beam in each of these frames; the tissue remembered without the spot shows
+    # that nothing there adds light.
+    from lasersteer.vision import SpotTracker
+
+    for seed in (0, 2):
+        errors, claims = _followed(seed, "train-raw", SpotTracker(5.0))
+        assert not claims, (seed, claims)
+        assert sum(e is not None and e <= 1.5 for e in errors) >= 11, errors
+        _, blind = _followed(seed, "train-raw", SpotTracker(5.0, remember_tissue=False))
+        assert len(blind) >= 3, seed  # what the colour alone makes of it
+
+
+def test_a_spot_centred_on_the_light_it_adds_is_as_close_and_the_setting_is_checked():
+    from lasersteer.errors import InputError
+    from lasersteer.vision import SpotTracker
+
+    errors, claims = _followed(3, "train-raw", SpotTracker(5.0, DetectorConfig(spot_centre="added light")))
+    assert all(e is not None and e <= 1.0 for e in errors) and not claims, errors
+    with pytest.raises(InputError):
+        DetectorConfig(spot_centre="centroid")

@@ -26,7 +26,8 @@ _LAZY = {
     "plan_from_regions": "planning.plan", "plan_power": "planning.dose",
     "plan_scan": "pipeline", "check_plan": "pipeline",
     "Region": "regions", "region_from_contour": "regions", "regions_from_labels": "regions",
-    "Tracker": "vision", "TrackState": "vision", "detect_regions": "vision", "detect_spot": "vision",
+    "Tracker": "vision", "TrackState": "vision", "SpotTracker": "vision", "detect_regions": "vision",
+    "detect_spot": "vision",
     "Command": "control", "ControlConfig": "control", "GateConfig": "control", "LaserGate": "control",
     "LaserSteering": "control", "MonitorConfig": "control",
 }

@@ -232,6 +232,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("detector", "spot_min_score"): ("contrast", "no spot below this: never a guess"),
     ("detector", "spot_search_radius_px"): ("px", "the spot moves at most this between frames"),
     ("detector", "spot_colour"): ("", "the aiming beam's colour: green, red, blue, or auto (found at the first clear spot)"),
+    ("detector", "spot_centre"): ("", "a tracked spot's centre: colour, or added light (fitted to what it adds to the remembered tissue)"),
     # planner
     ("planner", "spot_diameter_px"): ("px", "the laser spot's diameter d on the tissue"),
     ("planner", "mm_per_px"): ("mm/px", "the scale on the tissue (the paper's 0.12)"),

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..vision.detect import DetectorConfig, find_spot, with_spot_colour
+from ..vision.detect import DetectorConfig
+from ..vision.track import SpotTracker
 
 __all__ = ["Seen", "Perception"]
 
@@ -48,8 +49,7 @@ class Perception:
         self.shift_every = int(shift_every)
         self.background = bool(background)
         self.tracker = None
-        self._last: np.ndarray | None = None
-        self._spot_config = detector  # its 'auto' spot colour fixed at the first clear spot
+        self._spot = SpotTracker(self.d, detector)  # without tracking
 
     def measure(self, frame: np.ndarray, focus: int | None) -> Seen:
         """Measure ``frame``; ``focus`` is the region being treated (its tracker is updated more often)."""
@@ -64,12 +64,7 @@ class Perception:
             spot = None if st.spot is None else np.array(st.spot)
             return Seen(spot, st.spot_confidence, np.asarray(st.shift_px, float),
                         frozenset(r.id for r in st.regions if r.lost), st.spot_partial)
-        m = find_spot(frame, self._last, self.d, self._spot_config) if self._last is not None else None
-        if m is None:
-            m = find_spot(frame, None, self.d, self._spot_config)
-            self._spot_config = with_spot_colour(self._spot_config, m)
-        if m is not None:
-            self._last = np.array(m.xy)
+        m = self._spot.update(frame)
         return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset(),
                     m is not None and m.partial)
 

@@ -94,7 +94,9 @@ class ControlConfig:
     reidentify_px: with an estimated Jacobian, a spot this far from the path (no fault) means the
         estimate has gone wrong: identify again.
     reach_probe_s: an actuation fault that lasts this long is probed: if the drive moves the spot
-        back, the target is beyond its reach (skipped, reported); if not, it is a stall.
+        back, the target is beyond its reach (skipped, reported); if not, it is a stall, which lasts
+        (counts towards ``actuation_stop_s`` from its onset) until the spot has followed the commands
+        for ``reach_probe_s`` + 1 s.
     id_target_px: a pulse of the identification must move the spot this far.
     id_pulse_s: each pulse of the identification is held this long (whole frames, at least one),
         so that its motion, and what friction takes from it, does not shrink with a faster camera.
@@ -354,6 +356,8 @@ class LaserSteering:
         self._dead_reckoned: np.ndarray | None = None
         self._revisited: list[tuple[float, float]] = []
         self._probe: dict | None = None
+        #: When the actuation fault a probe found to be a stall began (s), until the spot follows again.
+        self._stall_since: float | None = None
         self._refused = False
         self._knocked = False  # the interlock saw a knock and the spot has not been seen since
         self._here: np.ndarray | None = None
@@ -622,13 +626,27 @@ class LaserSteering:
                 self.sup.timer("region-lost", False, self.dt)
             faults = mon.active()
         stuck = self.sup.timer("actuation", "actuation" in faults, self.dt)
-        if stuck > mon.config.actuation_stop_s:
-            self.sup.stop(f"the spot has not followed the commands for {stuck:.1f} s (a stalled motor or a "
+        # A probe that finds a stall holds still for a few frames, and the fault clears in them:
+        # counted from the fault alone, a stall then restarted its count every 1.6 s and never
+        # stopped the procedure (4 of 5 seeds of the stall test ran to their time limit). Once a
+        # probe has called it a stall, it lasts until the spot has followed the commands for
+        # longer than a probe's cycle.
+        followed = self.sup.timer("actuation-clear", "actuation" not in faults and self._probe is None, self.dt)
+        if followed > cfg.reach_probe_s + 1.0:
+            self._stall_since = None
+        stalled = stuck
+        if self._stall_since is not None:
+            # Up to where the spot began to follow again, if it has (a stall that ended is not
+            # longer for the wait that confirms it ended). The next probe waits for the fault's own
+            # count: probing the moment one ends would never let the spot show it follows.
+            stalled = max(stuck, self._t - followed - self._stall_since)
+        if stalled > mon.config.actuation_stop_s:
+            self.sup.stop(f"the spot has not followed the commands for {stalled:.1f} s (a stalled motor or a "
                           "slipping wire)")
             self.done = True
             return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
         if self._probe is not None or (stuck > cfg.reach_probe_s and self.controller == "follow"):
-            out = self._probe_reach(J, meas, inc)
+            out = self._probe_reach(J, meas, inc, stuck)
             if out is not None:
                 return out
             faults = mon.active()
@@ -1068,8 +1086,9 @@ class LaserSteering:
         self._integral[:] = 0
         self.sup.event("revisit", f"going back over {b - a:.1f} px coasted while the spot was lost")
 
-    def _probe_reach(self, J: np.ndarray, meas: np.ndarray, inc) -> Command | None:
-        """After a lasting actuation fault: can the drive move the spot back? Then the target is out of reach."""
+    def _probe_reach(self, J: np.ndarray, meas: np.ndarray, inc, stuck_s: float) -> Command | None:
+        """After a lasting actuation fault (``stuck_s`` seconds so far): can the drive move the spot
+        back? Then the target is out of reach; else it is a stall."""
         cfg = self.config
         pr = self._probe
         if pr is None:
@@ -1078,7 +1097,7 @@ class LaserSteering:
                 return None
             d = away / np.hypot(*away)
             self._probe = pr = {"dir": d, "frames": 0, "pred": 0.0, "start": meas.copy(), "region":
-                                self.current_region() or self.next_region()}
+                                self.current_region() or self.next_region(), "onset_s": self._t - stuck_s}
             self.sup.event("probe", "actuation fault for more than "
                                     f"{cfg.reach_probe_s:.1f} s: testing whether the drive can move the spot back")
         pr["frames"] += 1
@@ -1100,12 +1119,15 @@ class LaserSteering:
             self.sup.timer("actuation", False, self.dt)
             self.monitor._until.pop("actuation", None)
             self.monitor.motion(None, None)
+            self._stall_since = None
             if rid is not None:
                 self._skip_region(rid, "beyond the drive's reach (the spot would not go further, but came back)")
             else:
                 self.sup.event("unreachable", "the path beyond here is out of the drive's reach")
             return None
         self.sup.event("probe", f"the spot moved {seen:.1f} px of {pr['pred']:.1f} px predicted: a stall")
+        if self._stall_since is None:
+            self._stall_since = pr["onset_s"]
         return None
 
     def _skip_region(self, rid: int, reason: str) -> None:

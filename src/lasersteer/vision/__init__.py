@@ -2,7 +2,8 @@
 
 from .detect import DetectorConfig, SpotMeasurement, detect_spot, find_spot, glint_mask, region_mask
 from .residues import METHODS, Candidate, Detection, detect, detect_regions
-from .track import TrackedRegion, Tracker, TrackState
+from .track import SpotTracker, TrackedRegion, Tracker, TrackState
 
 __all__ = ["DetectorConfig", "SpotMeasurement", "detect_regions", "detect", "Detection", "Candidate", "METHODS",
-           "detect_spot", "find_spot", "glint_mask", "region_mask", "TrackedRegion", "Tracker", "TrackState"]
+           "detect_spot", "find_spot", "glint_mask", "region_mask", "TrackedRegion", "Tracker", "TrackState",
+           "SpotTracker"]

@@ -45,7 +45,7 @@ peak (sub-pixel), refined by a round fit to the unclipped pixels.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -60,6 +60,8 @@ __all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "de
 #: project's renderer's (and a KTP or green-diode aiming beam's); many CO2 and diode lasers aim red.
 SPOT_COLOURS = {"blue": 0, "green": 1, "red": 2}
 _AUTO_ORDER = ("green", "red", "blue")  # on a tie (never seen), the renderer's colour
+#: Where a remembered-tissue tracker centres a spot found by its colour (``DetectorConfig.spot_centre``).
+SPOT_CENTRES = ("colour", "added light")
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,13 @@ class DetectorConfig:
         (the default): each search tries all three and takes the colour whose spot stands out
         most; a tracker fixes it at its first clear spot (:func:`with_spot_colour`).
         Give it where it is known: a frame with no spot may show a faint blob in some colour.
+    spot_centre: where a tracker that remembers the tissue (:class:`lasersteer.vision.SpotTracker`)
+        puts a spot found by its colour: 'colour' (the default: the colour score's round fit) or
+        'added light' (a round fit to the light the spot adds to the remembered tissue: free of
+        the tissue's texture, RMS 0.043 against 0.107 px on the renderer's frames, and 11.6
+        against 12.6 µm on the Panda bench; not the default because the steering, seeing the spot
+        better, lases more where a drive runs commands late unannounced, and there the gate let
+        3 frames out in one scene: RESULTS.md, vision, 2026-12-24 evening).
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """
 
@@ -140,8 +149,13 @@ class DetectorConfig:
     spot_min_score: float = 0.08
     spot_search_radius_px: float = 40.0
     spot_colour: str = "auto"
+    spot_centre: str = "colour"
 
     def __post_init__(self):
+        if self.spot_centre not in SPOT_CENTRES:
+            from ..errors import InputError
+
+            raise InputError(f"spot_centre must be one of {', '.join(SPOT_CENTRES)}, got {self.spot_centre!r}")
         if self.spot_colour != "auto" and self.spot_colour not in SPOT_COLOURS:
             from ..errors import InputError
 
@@ -364,6 +378,10 @@ class SpotMeasurement:
     partial: bool = False
     #: The aiming beam's colour it was found in (one of :data:`SPOT_COLOURS`).
     colour: str = "green"
+    #: How it was found: 'colour' (the beam's colour against the tissue round it), 'added light'
+    #: (against the same view without the spot: see ``tissue`` of :func:`find_spot`) or 'ring'
+    #: (a clipped core's halo near the last spot). Only a 'colour' spot tells the beam's colour.
+    method: str = "colour"
 
 
 def with_spot_colour(config: DetectorConfig, spot: SpotMeasurement | None) -> DetectorConfig:
@@ -371,7 +389,8 @@ def with_spot_colour(config: DetectorConfig, spot: SpotMeasurement | None) -> De
     spot is clear (its score at least twice ``spot_min_score``); else ``config`` itself. A tracker
     calls it on each whole-frame find until the colour is fixed: the beam's colour does not change,
     and a fixed colour cannot take a faint blob of another colour for the spot."""
-    if config.spot_colour != "auto" or spot is None or spot.score < 2.0 * config.spot_min_score:
+    if (config.spot_colour != "auto" or spot is None or spot.method != "colour"
+            or spot.score < 2.0 * config.spot_min_score):
         return config
     import dataclasses
 
@@ -492,11 +511,21 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: 
 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
-              config: DetectorConfig = DetectorConfig()) -> SpotMeasurement | None:
+              config: DetectorConfig = DetectorConfig(), tissue: np.ndarray | None = None,
+              tissue_known: np.ndarray | None = None) -> SpotMeasurement | None:
     """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given.
 
     None when there is no spot. A spot partly behind a glint whose round fit fails is returned
     with ``partial`` set (see :class:`SpotMeasurement`).
+
+    ``tissue``: the same view without the spot on it (BGR uint8, the image's shape; a tracker's
+    memory of the tissue, see :class:`lasersteer.vision.SpotTracker`). Near ``near``, where the
+    beam's colour does not show (a surgical spot clipping a white residue under another light:
+    the camera's white balance tints what clipped), the spot is then the light the laser adds:
+    the image less ``tissue``, at the spot's scale, far above that difference's own noise; over
+    the whole frame, a spot found by its colour must add such light too. ``tissue_known``: (H, W)
+    bool, where ``tissue`` holds tissue seen without the spot (default: everywhere); elsewhere
+    nothing is judged by it.
     """
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
@@ -525,24 +554,57 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, unclipped, d,
                                                    config, judge_colour=near is None)))
     passed = [c for c in cands if c[3] is not None]
+    found = None
     if passed:
         colour, score, sm, (peak, i) = max(passed, key=lambda c: c[3][0])
         iy, ix = np.unravel_index(i, sm.shape)
-    elif near is not None:
+        # With the tissue remembered the centre comes from the light added (below): the colour's
+        # own round fit only where that fit fails.
+        found = _locate(score, unclipped, iy, ix, d, peak, colour, "colour", fit=tissue is None)
+    elif near is not None and tissue is None:
         # A surgical spot on bright tissue clips to white in its core; its unclipped green halo is a
         # ring. Near where the spot was, a ring at the spot's scale counts (not over the whole frame,
         # where a clipped white blob may as well be a glint), in the colour whose score peaks highest.
-        colour, score, sm, _ = max(cands, key=lambda c: float(c[2].max()))
+        colour, score, _, _ = max(cands, key=lambda c: float(c[2].max()))
         ring = cv2.GaussianBlur(score, (0, 0), max(1.2, d / 2))
         iy, ix = np.unravel_index(int(np.argmax(ring)), ring.shape)
-        if float(ring[iy, ix]) < 0.5 * config.spot_min_score:
-            return None
-        peak = config.spot_min_score
-    else:
+        if float(ring[iy, ix]) >= 0.5 * config.spot_min_score:
+            found = _locate(score, unclipped, iy, ix, d, config.spot_min_score, colour, "ring")
+    if found is not None:
+        found = replace(found, xy=(found.xy[0] + x0, found.xy[1] + y0))
+    if tissue is None:
+        return found
+    # A colour can be anything's (white tissue under a tinted light, a glint, a white residue's
+    # rim): the spot is also light the laser adds to the tissue remembered without it.
+    if found is not None and _adds_light(image, tissue, tissue_known, found.xy, d,
+                                         min(config.spot_search_radius_px, 4 * d)):
+        # Centred on the light it adds (``spot_centre``), the tissue's own texture is gone from it.
+        refit = _refit_added(image, tissue, tissue_known, found, d) if config.spot_centre == "added light" else None
+        if refit is None:
+            refit = _locate(score, unclipped, iy, ix, d, found.score, found.colour, "colour")
+            refit = None if refit is None else replace(refit, xy=(refit.xy[0] + x0, refit.xy[1] + y0))
+        return refit or found
+    if near is None:
         return None
+    # Near the last spot, where the beam's colour does not show (or shows elsewhere), the light
+    # added is the spot; it stands in for the ring of a clipped core too.
+    ys, xs = slice(y0, y0 + im.shape[0]), slice(x0, x0 + im.shape[1])
+    added = _added_light_spot(im, tissue[ys, xs], None if tissue_known is None else tissue_known[ys, xs],
+                              unclipped, d)
+    if added is None:
+        return None
+    (x, y, sigma), peak, partial = added
+    colour = config.spot_colour if config.spot_colour != "auto" else _AUTO_ORDER[0]
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour, "added light")
+
+
+def _locate(score: np.ndarray, unclipped: np.ndarray, iy: int, ix: int, d: float, peak: float, colour: str,
+            method: str, fit: bool = True) -> SpotMeasurement | None:
+    """The spot's centre round the score's peak (iy, ix): the score-weighted centroid, refined by
+    a round fit to the unclipped pixels (``fit``); None where nothing is left to weigh."""
     rad = int(np.ceil(d)) + 1
-    ya, yb = max(0, iy - rad), min(sm.shape[0], iy + rad + 1)
-    xa, xb = max(0, ix - rad), min(sm.shape[1], ix + rad + 1)
+    ya, yb = max(0, iy - rad), min(score.shape[0], iy + rad + 1)
+    xa, xb = max(0, ix - rad), min(score.shape[1], ix + rad + 1)
     win = score[ya:yb, xa:xb]
     wts = np.clip(win - 0.2 * float(win.max()), 0, None)
     total = float(wts.sum())
@@ -551,15 +613,148 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     yy, xx = np.arange(ya, yb)[:, None], np.arange(xa, xb)[None, :]  # np.mgrid's values, cheaper
     x = float((wts * xx).sum() / total)
     y = float((wts * yy).sum() / total)
+    if not fit:
+        return SpotMeasurement((x, y), peak, None, False, colour, method)
     # A centroid of what a clipped core leaves leans away from the clipped side: fit a round
     # profile to the pixels that are not clipped instead (the centroid stays when the fit does not hold).
-    fit = _fit_round_spot(score, unclipped, x, y, d)
+    got = _fit_round_spot(score, unclipped, x, y, d)
     sigma, partial = None, False
-    if fit is not None:
-        x, y, sigma = fit
+    if got is not None:
+        x, y, sigma = got
     else:
         partial = _partly_clipped(unclipped, x, y, d)
-    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour)
+    return SpotMeasurement((x, y), peak, sigma, partial, colour, method)
+
+
+#: The added light's tests (:func:`_added_light`), chosen on development seeds 0-39 of the
+#: looks (RESULTS.md, vision, 2026-12-24 evening): its peak at the spot's scale must stand
+#: _ADDED_Z robust standard deviations of the difference's own noise above its median and add at
+#: least _ADDED_MIN (3 grey levels: under that an 8-bit frame cannot tell a spot from rounding).
+_ADDED_Z = 10.0
+_ADDED_MIN = 3.0 / 255.0
+
+
+def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d: float):
+    """The light added to ``tissue`` (the same window without the spot, BGR uint8; ``known``:
+    where it holds tissue, None: everywhere) in ``im`` (float BGR 0-1) at the spot's scale: (the
+    most-risen channel's rise per pixel, 0 where not known; its centre-surround at the spot's
+    scale, 0 within the spot's radius of anything not known; and a test of a value of that:
+    whether it stands clear of the difference's own noise), or None where the shapes differ.
+
+    Colour-blind on purpose: whatever the beam's colour and whatever clipping and white balance
+    made of it, a laser adds light where it falls, and nothing else in a frame or two does so at
+    the spot's scale: haze and exposure changes are smooth (the centre-surround takes them out),
+    and the tissue's texture, its residues and glints are in ``tissue`` too.
+    """
+    ref = _as_float_bgr(tissue)
+    if ref.shape != im.shape:
+        return None
+    added = (im - ref).max(axis=2)
+    bk = int(2 * np.ceil(2 * d) + 1)
+    if known is not None and not known.all():
+        added[~known] = 0.0
+    dog = cv2.GaussianBlur(added, (0, 0), max(0.8, d / 4)) - cv2.blur(added, (bk, bk))
+    full = np.ones(dog[::3, ::3].shape, bool)
+    if known is not None and not known.all():
+        k = 2 * int(np.ceil(d)) + 1
+        usable = cv2.erode(known.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        dog[~usable] = 0.0
+        full = usable[::3, ::3]
+    z = _robust_z(dog, full)
+    return added, dog, ref, (lambda v: v >= _ADDED_MIN and z(v) >= _ADDED_Z)
+
+
+def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, unclipped: np.ndarray,
+                      d: float) -> tuple[tuple[float, float, float | None], float, bool] | None:
+    """The spot as the strongest light the laser adds to ``tissue`` (see :func:`_added_light`):
+    ((x, y, fitted width or None), peak added light 0-1, partly behind clipped pixels) in window
+    pixels, or None. Pixels clipped in either frame say nothing of how much was added and are left
+    out of the fit; where they cover part of the spot off its centre (a glint), it is ``partial``
+    (:class:`SpotMeasurement`)."""
+    got = _added_light(im, tissue, known, d)
+    if got is None:
+        return None
+    added, dog, ref, clear = got
+    iy, ix = np.unravel_index(int(np.argmax(dog)), dog.shape)
+    peak = float(dog[iy, ix])
+    if not clear(peak) or not _compact(added, iy, ix, d):
+        return None
+    valid = unclipped & (ref.max(axis=2) < 0.985)
+    fit = _fit_round_spot(added, valid if known is None else valid & known, float(ix), float(iy), d)
+    if fit is not None:
+        return fit, peak, _partly_clipped(valid, fit[0], fit[1], d)
+    rad = int(np.ceil(d)) + 1
+    ya, yb, xa, xb = max(0, iy - rad), iy + rad + 1, max(0, ix - rad), ix + rad + 1
+    win = added[ya:yb, xa:xb]
+    wts = np.clip(win - 0.2 * float(win.max()), 0, None)
+    total = float(wts.sum())
+    if total <= 0:
+        return None
+    yy, xx = np.arange(ya, ya + win.shape[0])[:, None], np.arange(xa, xa + win.shape[1])[None, :]
+    x, y = float((wts * xx).sum() / total), float((wts * yy).sum() / total)
+    return (x, y, None), peak, _partly_clipped(valid, x, y, d)
+
+
+def _refit_added(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, found: SpotMeasurement,
+                 d: float) -> SpotMeasurement:
+    """``found`` re-centred by a round fit to the light it adds to ``tissue`` (pixels clipped in
+    either frame or not known left out); None where that fit does not hold."""
+    h, w = image.shape[:2]
+    r = int(np.ceil(3 * d))
+    cx, cy = int(round(found.xy[0])), int(round(found.xy[1]))
+    x0, x1, y0, y1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
+    im = _as_float_bgr(image[y0:y1, x0:x1])
+    ref = _as_float_bgr(tissue[y0:y1, x0:x1])
+    added = (im - ref).max(axis=2)
+    unclipped = (im.max(axis=2) < 0.985) & (ref.max(axis=2) < 0.985)
+    # Partly behind a glint, the visible part's fit leans away from it (1-3 px in the paper
+    # mode's sweeps over glints): the colour's centre and its ``partial`` flag stand.
+    if _partly_clipped(unclipped, found.xy[0] - x0, found.xy[1] - y0, d):
+        return None
+    valid = unclipped if known is None else unclipped & known[y0:y1, x0:x1]
+    fit = _fit_round_spot(added, valid, found.xy[0] - x0, found.xy[1] - y0, d)
+    if fit is None:
+        return None
+    return replace(found, xy=(fit[0] + x0, fit[1] + y0), sigma_px=fit[2])
+
+
+def _compact(added: np.ndarray, iy: int, ix: int, d: float) -> bool:
+    """Whether the light added round (iy, ix) is a spot's, not the edge of something larger (a
+    burst of glare, a lit instrument coming into view): at 1.6-2.4 d from its centre, at most
+    half of what it adds within d/2 of it (a spot's Gaussian, even one as wide as d/1.2, adds a
+    twentieth there)."""
+    r = int(np.ceil(2.4 * d))
+    h, w = added.shape
+    ya, yb, xa, xb = max(0, iy - r), min(h, iy + r + 1), max(0, ix - r), min(w, ix + r + 1)
+    yy, xx = np.arange(ya, yb)[:, None] - iy, np.arange(xa, xb)[None, :] - ix
+    rr = np.hypot(xx, yy)
+    win = added[ya:yb, xa:xb]
+    inner, outer = win[rr <= max(1.0, d / 2)], win[(rr >= 1.6 * d) & (rr <= 2.4 * d)]
+    return not len(outer) or float(outer.mean()) <= 0.5 * float(inner.mean())
+
+
+def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, xy, d: float,
+                radius_px: float) -> bool:
+    """Whether light is added to ``tissue`` within the spot's radius of ``xy`` (full-frame pixels),
+    judged in a window of ``radius_px`` round it (see :func:`_added_light`); True where the
+    tissue there is not known (nothing to judge by: the colour's word stands)."""
+    h, w = image.shape[:2]
+    r = int(np.ceil(radius_px))
+    cx, cy = int(round(xy[0])), int(round(xy[1]))
+    x0, x1, y0, y1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return True  # too little to judge by: the colour's word stands
+    kn = None if known is None else known[y0:y1, x0:x1]
+    lx, ly = cx - x0, cy - y0
+    rd = int(np.ceil(d))
+    if kn is not None and kn[max(0, ly - rd):ly + rd + 1, max(0, lx - rd):lx + rd + 1].mean() < 0.99:
+        return True
+    got = _added_light(_as_float_bgr(image[y0:y1, x0:x1]), tissue[y0:y1, x0:x1], kn, d)
+    if got is None:
+        return True
+    _, dog, _, clear = got
+    k = int(np.ceil(d / 2))
+    return clear(float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max()))
 
 
 def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:

@@ -35,10 +35,10 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
 from ..regions import Region
-from .detect import DetectorConfig, fill_spot, find_spot, with_spot_colour
+from .detect import DetectorConfig, SpotMeasurement, fill_spot, find_spot, with_spot_colour
 from .residues import detect_regions
 
-__all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "check_frame", "detection_pool"]
+__all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "SpotTracker", "check_frame", "detection_pool"]
 
 #: How much lower than the control loop's the detection worker's scheduling priority is (nice).
 DETECTION_NICE = 10
@@ -107,6 +107,99 @@ class TrackState:
     regions: tuple[TrackedRegion, ...]
     shift_px: tuple[float, float] = (0.0, 0.0)
     spot_partial: bool = False
+
+
+class SpotTracker:
+    """The laser spot followed from frame to frame: searched near its last position, over the
+    whole frame when lost, the beam's colour fixed at the first clear spot (``'auto'``), and a
+    memory of the tissue without the spot, so that a spot whose colour does not show is still
+    found by the light it adds, and a blob of the beam's colour that adds no light (white tissue
+    under a tinted light, a glint) is not taken for it (:func:`~lasersteer.vision.detect.find_spot`'s
+    ``tissue``).
+
+    The memory is the last frame the spot was found in, except within :attr:`keep_out_px` of
+    the spot, where it keeps what it had: the tissue before the spot came, or nothing yet (the
+    first spot's surroundings are unknown until the spot has moved off them; filling them in
+    from round them painted a nearby residue's white into the memory). A frame with no spot
+    found leaves it as it was (a spot missed would be taken into it), and while the spot is lost
+    the search starts near where it was last seen, by the light it adds there, for up to
+    ``forget_after`` frames; then the memory is dropped (lost that long, it may hold the spot
+    itself: a spot once placed wrong leaves the true one in it). It costs a frame copy a frame
+    (~0.2 ms at 768x576).
+
+    Args:
+        spot_diameter_px: the spot's diameter d, pixels.
+        config: detector parameters (``spot_colour``, ``spot_search_radius_px``, ...).
+        remember_tissue: keep the memory (off: the beam's colour only, as before it existed).
+        forget_after: consecutive frames without a spot after which the memory is dropped.
+    """
+
+    def __init__(self, spot_diameter_px: float = 5.0, config: DetectorConfig = DetectorConfig(),
+                 remember_tissue: bool = True, forget_after: int = 25):
+        self.spot_diameter_px = float(spot_diameter_px)
+        self.config = config  # its 'auto' spot colour fixed at the first clear spot
+        self.remember_tissue = bool(remember_tissue)
+        self.forget_after = max(1, int(forget_after))
+        self.last: SpotMeasurement | None = None
+        self._seen: tuple[float, float] | None = None  # where the spot was last found
+        self._tissue: np.ndarray | None = None
+        self._known: np.ndarray | None = None  # where the memory holds tissue seen without the spot
+        self._lost = 0
+
+    @property
+    def keep_out_px(self) -> float:
+        """Radius round the spot the memory is not refreshed in: the surgical beam's halo reaches
+        about 1.4 d; twice d leaves room for a centre a pixel or two off."""
+        return 2.0 * self.spot_diameter_px + 2.0
+
+    @property
+    def xy(self) -> tuple[float, float] | None:
+        """The last spot's centre (x, y) px, or None when the last frame had none."""
+        return None if self.last is None else self.last.xy
+
+    def update(self, frame: np.ndarray) -> SpotMeasurement | None:
+        """The spot in ``frame`` (BGR uint8) or None; remembers it and the tissue round it."""
+        m = None
+        mem = self._tissue is not None and self._tissue.shape == frame.shape
+        tissue, known = (self._tissue, self._known) if mem else (None, None)
+        near = self.xy if self.xy is not None or not mem else self._seen
+        if near is not None:
+            m = find_spot(frame, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+        if m is None:
+            m = find_spot(frame, None, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+            self.config = with_spot_colour(self.config, m)
+        self.last = m
+        self._lost = 0 if m is not None else self._lost + 1
+        if m is not None:
+            self._seen = m.xy
+            if self.remember_tissue:
+                self._remember(frame, m.xy, mem)
+        elif self._lost >= self.forget_after:
+            self._tissue = self._known = self._seen = None
+        return m
+
+    def _remember(self, frame: np.ndarray, xy, mem: bool) -> None:
+        h, w = frame.shape[:2]
+        r = int(np.ceil(self.keep_out_px))
+        cx, cy = int(round(xy[0])), int(round(xy[1]))
+        x0, x1, y0, y1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
+        if not mem:
+            self._tissue = frame.copy()
+            self._known = np.ones((h, w), bool)
+        if x1 <= x0 or y1 <= y0:
+            np.copyto(self._tissue, frame)
+            self._known[:] = True
+            return
+        yy, xx = np.arange(y0, y1)[:, None], np.arange(x0, x1)[None, :]
+        disc = (xx - xy[0]) ** 2 + (yy - xy[1]) ** 2 <= self.keep_out_px ** 2
+        kept, kept_known = self._tissue[y0:y1, x0:x1].copy(), self._known[y0:y1, x0:x1].copy()
+        if mem:
+            np.copyto(self._tissue, frame)  # in place: the memory is this tracker's own array
+            self._known[:] = True
+        else:
+            kept_known[:] = False
+        self._tissue[y0:y1, x0:x1][disc] = kept[disc]
+        self._known[y0:y1, x0:x1][disc] = kept_known[disc]
 
 
 @dataclass(frozen=True, eq=False)
@@ -232,7 +325,8 @@ class Tracker:
                  config: DetectorConfig = DetectorConfig(), pad_px: int = 8, shift_every: int = 1):
         check_frame(frame)
         self.config = config
-        self._spot_config = config  # its 'auto' spot colour fixed at the first clear spot
+        #: The spot's own tracking (its last measurement, the beam's colour once fixed, the tissue memory).
+        self.spot_tracker = SpotTracker(spot_diameter_px, config)
         self.spot_diameter_px = float(spot_diameter_px)
         self.region_every = max(1, int(region_every))
         self.shift_every = max(1, int(shift_every))
@@ -262,7 +356,6 @@ class Tracker:
         self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift, self._pool) for r in regions]
         self._next = 0
         self._frame = 0
-        self._spot: tuple[float, float] | None = None
         self._since_redetect = 0
         self._asked = False
         #: The last full detection after the first (the frame it ran on, its regions, the
@@ -321,13 +414,7 @@ class Tracker:
         """
         check_frame(frame)
         self._frame += 1
-        m = None
-        if self._spot is not None:
-            m = find_spot(frame, self._spot, self.spot_diameter_px, self._spot_config)
-        if m is None:
-            m = find_spot(frame, None, self.spot_diameter_px, self._spot_config)
-            self._spot_config = with_spot_colour(self._spot_config, m)
-        self._spot = None if m is None else m.xy
+        m = self.spot_tracker.update(frame)
         if self._frame % self.shift_every == 0:
             self._shift = self._global_shift(frame)
         for t in self._tracks:
@@ -356,7 +443,7 @@ class Tracker:
             self._asked = False
             self._detect(frame)
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
-        return TrackState(self._frame, self._spot, 0.0 if m is None else m.score, regions,
+        return TrackState(self._frame, None if m is None else m.xy, 0.0 if m is None else m.score, regions,
                           (float(self._shift[0]), float(self._shift[1])), m is not None and m.partial)
 
     def detect_now(self) -> None:
@@ -372,7 +459,7 @@ class Tracker:
     def _detect(self, frame: np.ndarray) -> None:
         shift = (float(self._shift[0]), float(self._shift[1]))
         # The aiming beam is parked on a lost residue while the steering waits for it (fill_spot).
-        frame = fill_spot(frame, self._spot, self.spot_diameter_px)
+        frame = fill_spot(frame, self.spot_tracker.xy, self.spot_diameter_px)
         if self._detector_pool is None:
             self._found(frame, detect_regions(frame, self.config), self._frame, shift)
         else:

@@ -626,8 +626,8 @@ def _locate(score: np.ndarray, unclipped: np.ndarray, iy: int, ix: int, d: float
     return SpotMeasurement((x, y), peak, sigma, partial, colour, method)
 
 
-#: The added light's tests (:func:`_added_light`), chosen on development seeds 0-39 of the
-#: looks (RESULTS.md, vision, 2026-12-24 evening): its peak at the spot's scale must stand
+#: The added light's tests (:func:`_added_light`), set before the development runs and kept after
+#: them (seeds 0-39 of the looks; RESULTS.md, vision, 2026-12-24 evening): its peak at the spot's scale must stand
 #: _ADDED_Z robust standard deviations of the difference's own noise above its median and add at
 #: least _ADDED_MIN (3 grey levels: under that an 8-bit frame cannot tell a spot from rounding).
 _ADDED_Z = 10.0
@@ -696,7 +696,7 @@ def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | No
 
 
 def _refit_added(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, found: SpotMeasurement,
-                 d: float) -> SpotMeasurement:
+                 d: float) -> SpotMeasurement | None:
     """``found`` re-centred by a round fit to the light it adds to ``tissue`` (pixels clipped in
     either frame or not known left out); None where that fit does not hold."""
     h, w = image.shape[:2]

@@ -71,12 +71,36 @@ def test_a_true_stall_still_stops_the_procedure(seed):
     assert m["surgical_frames_outside_allowed"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="known: a stall that leaves the spot under a pixel from the held reference "
-                                       "raises no fault; the reference waits for good (RESULTS.md, closed loop, "
-                                       "2026-12-24 evening)")
 def test_a_stall_that_leaves_the_spot_just_short_of_the_reference_stops_the_procedure():
-    m = simulate(SimConfig(faults=(Fault("stall", 2.0, 1e9, 0.0),), **dict(QUICK, seed=1, max_time_s=30.0))).metrics
+    # Seed 1's stall leaves the spot 0.6 px short of a scan reference the gate's refusal holds; the
+    # commands push it 0.6 px a frame, and the short window's floor (six innovation scales) rose
+    # with that excess, learnt as noise: 0.15 -> 0.6 px in 8 s, no fault, the reference waited for
+    # good. The push window asks no such floor.
+    from lasersteer.control import MonitorConfig
+
+    cfg = dict(QUICK, seed=1, max_time_s=30.0)
+    stall = (Fault("stall", 2.0, 1e9, 0.0),)
+    m = simulate(SimConfig(faults=stall, **cfg)).metrics
     assert "not followed the commands" in (m["stop_reason"] or "")
+    assert m["total_time_s"] < 15.0
+    assert m["surgical_frames_outside_allowed"] == 0
+    # Without the push window it is the case it was.
+    blind = simulate(SimConfig(faults=stall, monitor=MonitorConfig(push_min_px=1e9), **cfg)).metrics
+    assert blind["stop_reason"].startswith("time limit") and blind["fault_events"] == 0
+
+
+def test_a_stall_that_ends_before_its_probe_is_not_taken_for_a_target_out_of_reach():
+    # Seed 1, a 2 s stall from 3 s: the fault's count outlasts the stall (the push window still
+    # holds the stalled frames), the probe comes after the drive works again, and the spot it backs
+    # off comes back: the probe called the target out of reach and skipped the only region (39 %
+    # treated). Now the probe also takes the spot on past where it was stuck, and a drive that
+    # does so has recovered.
+    m = simulate(SimConfig(faults=(Fault("stall", 3.0, 2.0, 0.0),), **dict(QUICK, seed=1))).metrics
+    assert m["completed"], m["stop_reason"]
+    assert m["untreated_regions"] == []
+    assert any(e["event"] == "probe" and "follows again" in e["detail"] for e in m["events"])
+    assert m["coverage_pct"] > 95.0
+    assert m["surgical_frames_outside_allowed"] == 0
 
 
 def test_a_frame_without_an_answer_does_not_end_the_identification():

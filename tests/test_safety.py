@@ -98,6 +98,34 @@ def test_transits_go_round_a_no_fire_zone():
     assert len(straight) == 2
 
 
+def test_a_transit_round_an_instruments_pixel_outline_is_as_short_as_the_full_graphs_and_clear(monkeypatch):
+    # An instrument's mask outline is a pixel staircase: a corner every pixel. The visibility graph
+    # over all of them (0.5 px simplification) took 26 s per transit; its convex corners at 1 px
+    # must give a route as clear and within 1 % as short, from a small share of the corners.
+    import cv2
+
+    import lasersteer.planning.zones as zones
+
+    mask = np.zeros((200, 300), np.uint8)
+    cv2.line(mask, (60, 190), (230, 20), 1, thickness=14)
+    cv2.circle(mask, (150, 100), 22, 1, -1)
+    ob = mask_geometry(mask)
+    a, b = (80.0, 60.0), (220.0, 150.0)
+    route = route_transit(a, b, ob, clearance_px=0.5, bounds=(0, 0, 299, 199))
+    assert len(route) > 2
+    assert not shapely.LineString(route).intersects(ob.buffer(0.45))
+    full_corners = zones._corners(ob, 0.5, simplify_px=0.5, convex_only=False)
+    assert len(zones._corners(ob, 0.5)) < 0.25 * len(full_corners)
+    original = zones._corners
+    monkeypatch.setattr(zones, "_corners", lambda o, c: original(o, c, simplify_px=0.5, convex_only=False))
+    full = route_transit(a, b, ob, clearance_px=0.5, bounds=(0, 0, 299, 199))
+
+    def length(r):
+        return float(np.sum(np.hypot(*np.diff(r, axis=0).T)))
+
+    assert length(full) <= length(route) <= 1.01 * length(full)
+
+
 def test_no_fire_closed_loop_never_fires_in_the_zone():
     m = simulate(SimConfig(seed=4, n_regions=2, region_radius_px=(12.0, 16.0), regions_from="truth",
                            no_fire=True, max_time_s=150.0)).metrics
@@ -575,10 +603,13 @@ def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outsid
     # 3 % of the answers reach the drive a period late and nobody tells the steering: its model's
     # play goes to the wrong side and the spot is thrown about in a limit cycle (Panda). The gate
     # holds the laser back after jumps and asks the error's ellipse to stay inside; the gate before
-    # (both off) fired outside. Which seed shows it is chaotic (any change in how the spot moves
-    # moves it: seed 2 at 2 % until the plan's rings were smoothed, seed 1 at 3 % since), hence two
-    # scenes, and the first assert says when the scenes must be found again.
-    before = dict(gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False))
+    # (both off) fired outside. It also asks the spot to stay inside where it ends if this frame's
+    # command is the late one (the drive runs the one before again): without that, seed 1 fired
+    # 3 frames outside once the spot was centred on the light it adds (it lased 197 frames there,
+    # against none with the colour's centre). Which seed shows it is chaotic (any change in how
+    # the spot moves moves it: seed 2 at 2 % until the plan's rings were smoothed, seed 1 at 3 %
+    # since), hence two scenes, and the first asserts say when the scenes must be found again.
+    before = dict(gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False), control=ControlConfig(late_answer_bound=False))
     original = LaserSteering.drive_ran
     now, old = [], []
     try:
@@ -588,8 +619,11 @@ def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outsid
                        max_time_s=80.0)
             now.append(simulate(SimConfig(**cfg)).metrics)
             old.append(simulate(SimConfig(**cfg, **before)).metrics)
+            if seed == 1:
+                unbounded = simulate(SimConfig(**cfg, control=ControlConfig(late_answer_bound=False))).metrics
     finally:
         LaserSteering.drive_ran = original
     assert sum(m["surgical_frames_outside_allowed"] for m in old) >= 1  # the case really is one that burns outside
+    assert unbounded["surgical_frames_outside_allowed"] >= 1  # and one the late answer's bound is needed in
     assert sum(m["surgical_frames"] for m in now) > 0  # and the gate still lased in it
     assert all(m["surgical_frames_outside_allowed"] == 0 for m in now), [m["outside_allowed_t_s"] for m in now]

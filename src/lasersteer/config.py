@@ -232,7 +232,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("detector", "spot_min_score"): ("contrast", "no spot below this: never a guess"),
     ("detector", "spot_search_radius_px"): ("px", "the spot moves at most this between frames"),
     ("detector", "spot_colour"): ("", "the aiming beam's colour: green, red, blue, or auto (found at the first clear spot)"),
-    ("detector", "spot_centre"): ("", "a tracked spot's centre: colour, or added light (fitted to what it adds to the remembered tissue)"),
+    ("detector", "spot_centre"): ("", "a tracked spot's centre: added light (fitted to what it adds to the remembered tissue), or colour"),
     # planner
     ("planner", "spot_diameter_px"): ("px", "the laser spot's diameter d on the tissue"),
     ("planner", "mm_per_px"): ("mm/px", "the scale on the tissue (the paper's 0.12)"),
@@ -267,6 +267,10 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("monitor", "actuation_tolerance"): ("share", "of the expected motion"),
     ("monitor", "actuation_floor_px"): ("px", "plus at least this"),
     ("monitor", "actuation_sigmas"): ("innovations", "or this many of the estimate's own errors"),
+    ("monitor", "push_window_s"): ("s", "and over this longer window, commands that push the spot one way"),
+    ("monitor", "push_min_px"): ("px", "by more than this"),
+    ("monitor", "push_progress"): ("share", "must take it at least this share of the way (a stall just short of the reference)"),
+    ("monitor", "push_one_way"): ("share", "one way: their sum at least this share of their steps' lengths"),
     ("monitor", "jump_px"): ("px", "a frame's unexplained motion beyond this is a jump"),
     ("monitor", "jump_sigmas"): ("innovations", "or beyond this many of the estimate's own errors"),
     ("monitor", "jump_share"): ("share", "plus this share of the expected step"),
@@ -331,4 +335,5 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "directional_inset"): ("", "the gate's prediction inset uses the error across the edge, not its magnitude"),
     ("control", "prediction_min_samples"): ("frames", "checked predictions before the gate uses their measured error"),
     ("control", "prediction_tail"): ("", "the predicted points moved by any recent slip (an error the scale left out) must stay allowed"),
+    ("control", "late_answer_bound"): ("", "and where the spot ends if this frame's command reaches the drive late (it runs the one before again)"),
 }

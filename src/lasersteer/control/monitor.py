@@ -58,6 +58,13 @@ class MonitorConfig:
         ``actuation_floor_px`` and ``actuation_sigmas`` times the estimate's own per-frame prediction
         error (its innovation scale) over the window. The yardstick is the estimate's uncertainty,
         so a drive that is merely unlike the model's raises nothing.
+    push_window_s, push_min_px, push_progress, push_one_way: over this longer window, when the
+        commands pushed the spot one way (their sum at least ``push_one_way`` of their steps' lengths)
+        by more than ``push_min_px`` and it went less than ``push_progress`` of that way,
+        it does not follow (a stall that leaves the spot just short of a held reference). The
+        short window misses that push: its per-frame excess is learnt into the innovation scale the
+        short window's floor rests on, and this test asks no such floor: in a stall the spot does
+        not move at all, in a drive unlike the model's it still goes most of the way.
     jump_px, jump_sigmas, jump_share: a frame-to-frame spot motion further than the larger of
         ``jump_px`` and ``jump_sigmas`` innovation scales, plus ``jump_share`` of the expected step,
         from the commanded one is a jump (actuation).
@@ -85,6 +92,10 @@ class MonitorConfig:
     actuation_tolerance: float = 0.5
     actuation_floor_px: float = 2.0
     actuation_sigmas: float = 6.0
+    push_window_s: float = 2.0
+    push_min_px: float = 6.0
+    push_progress: float = 0.3
+    push_one_way: float = 0.8
     jump_px: float = 2.0
     jump_sigmas: float = 8.0
     jump_share: float = 0.5
@@ -132,6 +143,8 @@ class FaultMonitor:
         self._ref_contrast: float | None = None
         self._ref_saturated: float | None = None
         self._motion: list[tuple[np.ndarray, np.ndarray]] = []
+        # (measured spot, expected step) over the push window; broken where _motion is.
+        self._push: deque = deque(maxlen=self.frames(config.push_window_s) + 1)
         self._shifts: list[np.ndarray] = []
         self.jumped = False  # this frame's spot motion is a jump, or measured from one (learn nothing)
         self._suspect: tuple | None = None
@@ -202,6 +215,7 @@ class FaultMonitor:
         self.jumped = False
         if measured_px is None or expected_step_px is None:
             self._motion.clear()
+            self._push.clear()
             self._suspect = None
             return
         measured = np.asarray(measured_px, float)
@@ -228,6 +242,8 @@ class FaultMonitor:
                     self._tail.pop()
                 self._motion.clear()
                 self._motion.append((measured, expected))
+                self._push.clear()
+                self._push.append((measured, expected))
                 return
             expected = e_jump + expected  # a glitch: this frame continues from the one before it
         elif self._motion:
@@ -243,7 +259,8 @@ class FaultMonitor:
             innovation = innov
             innovation_vec = step - expected
         self._motion.append((measured, expected))
-        raised = self._window_check()
+        self._push.append((measured, expected))
+        raised = self._window_check() | self._push_check()
         if innovation is not None and not raised and "actuation" not in self.active():
             # The estimate's own per-frame prediction error: a robust running scale, learnt only
             # while the spot follows. Learnt during a stall it would grow with the stall and hide it.
@@ -313,6 +330,26 @@ class FaultMonitor:
         floor = max(cfg.actuation_floor_px, cfg.actuation_sigmas * self.innovation_px * np.sqrt(n))
         if size >= cfg.actuation_min_px and float(np.hypot(*(seen - expected_sum))) > \
                 cfg.actuation_tolerance * travel + floor:
+            self.raise_fault("actuation")
+            return True
+        return False
+
+    def _push_check(self) -> bool:
+        """The push test of :meth:`motion`: over ``push_window_s``, did the commands push the
+        spot one way by more than ``push_min_px`` while it went less than ``push_progress`` of
+        that way? Raises the actuation fault and returns True if so."""
+        cfg = self.config
+        if len(self._push) < self._push.maxlen:
+            return False
+        steps = np.array([e for _, e in list(self._push)[1:]])
+        expected_sum = steps.sum(axis=0)
+        size = float(np.hypot(*expected_sum))
+        # One way: a drive chattering in its play is pushed to and fro, and its model's errors
+        # there are the short window's to judge.
+        if size < cfg.push_min_px or size < cfg.push_one_way * float(np.hypot(*steps.T).sum()):
+            return False
+        seen = self._push[-1][0] - self._push[0][0]
+        if float(seen @ expected_sum) / size < cfg.push_progress * size:
             self.raise_fault("actuation")
             return True
         return False

@@ -166,6 +166,10 @@ class ControlConfig:
         monitor's last ``prediction_tail_s`` that its robust scale left out (slips), must stay allowed
         (family member 4221: a stick-slip drive slipped 1.8 px past a 2-scale inset); False: the
         scale alone.
+    late_answer_bound: (the follower) the spot must stay allowed also where it ends if this frame's
+        command reaches the drive after its period began and the drive runs the one before once
+        more (a transport that does not say so: the steering learns of a late answer only when it
+        is told, after the fact); False: only where this frame's command takes it.
     """
 
     controller: str = "follow"
@@ -219,6 +223,7 @@ class ControlConfig:
     directional_inset: bool = True
     prediction_min_samples: int = 25
     prediction_tail: bool = True
+    late_answer_bound: bool = True
 
 
 @dataclass(frozen=True)
@@ -813,6 +818,11 @@ class LaserSteering:
         end = pred + step  # where this frame's command takes the spot
         self._power = self._dose_power(step, idx, 0.5 * (pred + end), s_ref)
         sweep = np.linspace(pred, end, 5)
+        if cfg.late_answer_bound and self.controller == "follow":
+            # No transport says in advance which answer will be late, but a late one is known to
+            # leave the drive running the command before for one more period: the spot ends there.
+            late = pred + J @ self.model.preview(self._sent)
+            sweep = np.vstack([sweep, np.linspace(pred, late, 3)[1:]])
         fault = bool(faults) or irregular or (region is not None and region in lost_regions)
         # The prediction spans the frames the image does not show yet and this one: its error is
         # the monitor's per-frame innovation scale over that many frames (correlated when a drive
@@ -1088,7 +1098,9 @@ class LaserSteering:
 
     def _probe_reach(self, J: np.ndarray, meas: np.ndarray, inc, stuck_s: float) -> Command | None:
         """After a lasting actuation fault (``stuck_s`` seconds so far): can the drive move the spot
-        back? Then the target is out of reach; else it is a stall."""
+        back? If not, it is a stall. If it can, can it also take the spot on past where it was
+        stuck? Then the fault has passed (a stall that ended while its fault was still being
+        counted); else the target is out of reach."""
         cfg = self.config
         pr = self._probe
         if pr is None:
@@ -1097,38 +1109,61 @@ class LaserSteering:
                 return None
             d = away / np.hypot(*away)
             self._probe = pr = {"dir": d, "frames": 0, "pred": 0.0, "start": meas.copy(), "region":
-                                self.current_region() or self.next_region(), "onset_s": self._t - stuck_s}
+                                self.current_region() or self.next_region(), "onset_s": self._t - stuck_s,
+                                "back": None, "fwd": 0.0}
             self.sup.event("probe", "actuation fault for more than "
                                     f"{cfg.reach_probe_s:.1f} s: testing whether the drive can move the spot back")
         pr["frames"] += 1
         n_cmd = max(1, int(round(0.4 / self.dt)))
-        if pr["frames"] <= n_cmd:
-            v = self.task.rates_for(pr["dir"] * 20.0)
-            from .task import saturate
-
-            v = saturate(v, self.max_rate)
-            u = self._drive(v)
-            pr["pred"] += float(pr["dir"] @ (J @ self.model.preview(u)))
+        settle = self.model.delay + 2
+        if pr["back"] is None:
+            if pr["frames"] <= n_cmd:
+                u, step = self._probe_step(J, pr["dir"])
+                pr["pred"] += step
+                return self._emit(u, "probe", meas, None, None, "aim")
+            if pr["frames"] <= n_cmd + settle:
+                return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
+            seen = float(pr["dir"] @ (meas - pr["start"]))
+            if not (pr["pred"] > 1.0 and seen > 0.5 * pr["pred"]):
+                self._probe = None
+                self.sup.event("probe", f"the spot moved {seen:.1f} px of {pr['pred']:.1f} px predicted: a stall")
+                if self._stall_since is None:
+                    self._stall_since = pr["onset_s"]
+                return None
+            # It came back. A target out of reach stops the spot where it was stuck again; a drive
+            # whose stall has ended (the fault's count outlasts it) takes it on past that point.
+            pr["back"], pr["frames"] = seen, 0
+        if pr["frames"] <= 2 * n_cmd:
+            u, step = self._probe_step(J, -pr["dir"])
+            pr["fwd"] += step
             return self._emit(u, "probe", meas, None, None, "aim")
-        if pr["frames"] <= n_cmd + self.model.delay + 2:
+        if pr["frames"] <= 2 * n_cmd + settle:
             return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
-        seen = float(pr["dir"] @ (meas - pr["start"]))
         self._probe = None
-        if pr["pred"] > 1.0 and seen > 0.5 * pr["pred"]:
-            rid = pr["region"]
-            self.sup.timer("actuation", False, self.dt)
-            self.monitor._until.pop("actuation", None)
-            self.monitor.motion(None, None)
-            self._stall_since = None
-            if rid is not None:
-                self._skip_region(rid, "beyond the drive's reach (the spot would not go further, but came back)")
-            else:
-                self.sup.event("unreachable", "the path beyond here is out of the drive's reach")
+        beyond = float(-pr["dir"] @ (meas - pr["start"]))
+        rid = pr["region"]
+        self.sup.timer("actuation", False, self.dt)
+        self.monitor._until.pop("actuation", None)
+        self.monitor.motion(None, None)
+        self._stall_since = None
+        if beyond > max(1.0, 0.3 * (pr["fwd"] - pr["back"])):
+            self.sup.event("probe", f"the spot came back {pr['back']:.1f} px and went {beyond:.1f} px past where it "
+                                    "was stuck: the drive follows again")
             return None
-        self.sup.event("probe", f"the spot moved {seen:.1f} px of {pr['pred']:.1f} px predicted: a stall")
-        if self._stall_since is None:
-            self._stall_since = pr["onset_s"]
+        if rid is not None:
+            self._skip_region(rid, "beyond the drive's reach (the spot would not go further, but came back)")
+        else:
+            self.sup.event("unreachable", "the path beyond here is out of the drive's reach")
         return None
+
+    def _probe_step(self, J: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
+        """One frame of a reach probe: the drive command that moves the spot along ``direction``
+        at 20 px/s (within the rate limits), and the motion along it the model expects (px)."""
+        from .task import saturate
+
+        v = saturate(self.task.rates_for(direction * 20.0), self.max_rate)
+        u = self._drive(v)
+        return u, float(direction @ (J @ self.model.preview(u)))
 
     def _skip_region(self, rid: int, reason: str) -> None:
         """Give up on region ``rid``: move the reference to the next region still to treat.

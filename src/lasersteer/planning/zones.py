@@ -14,6 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import shapely
+import shapely.geometry.polygon
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from shapely.geometry import LineString, Point
@@ -76,14 +77,7 @@ def route_transit(a, b, obstacle, clearance_px: float = 1.0, bounds=None) -> np.
     grown = obstacle.buffer(clearance_px, join_style="mitre")
     if not LineString(straight).intersects(grown) or grown.contains(Point(a)) or grown.contains(Point(b)):
         return straight
-    # Corners slightly outside the grown obstacle, so that edges between them stay clear of it.
-    outer = obstacle.buffer(clearance_px + 0.5, join_style="mitre").simplify(0.5)
-    corners = []
-    for poly in getattr(outer, "geoms", [outer]):
-        corners.extend(np.asarray(poly.exterior.coords)[:-1])
-        for ring in poly.interiors:
-            corners.extend(np.asarray(ring.coords)[:-1])
-    corners = np.asarray(corners).reshape(-1, 2)
+    corners = _corners(obstacle, clearance_px)
     if bounds is not None:
         x0, y0, x1, y1 = bounds
         corners = corners[(corners[:, 0] >= x0) & (corners[:, 0] <= x1) & (corners[:, 1] >= y0) & (corners[:, 1] <= y1)]
@@ -101,3 +95,30 @@ def route_transit(a, b, obstacle, clearance_px: float = 1.0, bounds=None) -> np.
     while route[-1] != 0:
         route.append(int(pred[route[-1]]))
     return pts[route[::-1]]
+
+
+def _corners(obstacle, clearance_px: float, simplify_px: float = 1.0, convex_only: bool = True) -> np.ndarray:
+    """(N, 2) the corners a shortest route round ``obstacle`` may bend at: those of the obstacle
+    grown by the clearance and a little more, simplified by ``simplify_px``.
+
+    A shortest path bends only at corners that are convex seen from outside the obstacle, and a
+    mask's outline is a pixel staircase with a corner every pixel: all of them at 0.5 px, an
+    instrument's outline gave ~1000 corners and half a million candidate edges (26 s per transit,
+    a plan of three residues beside two instruments took a minute). Its convex corners at 1 px:
+    ~140, 0.3 s, routes 0.2-0.5 % longer than the full graph's. The extra growth (0.25 px beyond the
+    simplification) keeps edges along the outline clear of the obstacle grown by the clearance,
+    which every edge is still tested against."""
+    outer = obstacle.buffer(clearance_px + simplify_px + 0.25, join_style="mitre").simplify(simplify_px)
+    corners = []
+    for poly in getattr(outer, "geoms", [outer]):
+        # Exterior counter-clockwise, holes clockwise: the obstacle is on the left of every ring,
+        # and a corner is convex seen from outside where the ring turns left.
+        poly = shapely.geometry.polygon.orient(poly, 1.0)
+        for ring in [poly.exterior, *poly.interiors]:
+            c = np.asarray(ring.coords)[:-1]
+            if not convex_only or len(c) < 3:
+                corners.append(c)
+                continue
+            u, w = c - np.roll(c, 1, axis=0), np.roll(c, -1, axis=0) - c
+            corners.append(c[u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0] > 1e-12])
+    return np.concatenate(corners).reshape(-1, 2) if corners else np.zeros((0, 2))

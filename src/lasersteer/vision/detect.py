@@ -104,12 +104,12 @@ class DetectorConfig:
         most; a tracker fixes it at its first clear spot (:func:`with_spot_colour`).
         Give it where it is known: a frame with no spot may show a faint blob in some colour.
     spot_centre: where a tracker that remembers the tissue (:class:`lasersteer.vision.SpotTracker`)
-        puts a spot found by its colour: 'colour' (the default: the colour score's round fit) or
-        'added light' (a round fit to the light the spot adds to the remembered tissue: free of
-        the tissue's texture, RMS 0.043 against 0.107 px on the renderer's frames, and 11.6
-        against 12.6 µm on the Panda bench; not the default because the steering, seeing the spot
-        better, lases more where a drive runs commands late unannounced, and there the gate let
-        3 frames out in one scene: RESULTS.md, vision, 2026-12-24 evening).
+        puts a spot found by its colour: 'added light' (the default: a round fit to the light the
+        spot adds to the remembered tissue, free of the tissue's texture: RMS 0.043 against 0.107 px
+        on the renderer's frames; on the Panda bench 11.5 against 12.7 µm, collateral 0.20 against
+        0.60 %) or 'colour' (the colour score's round fit). Where the added light's fit does not
+        hold (pixels clipped or the tissue not known there), the colour's fit stands. RESULTS.md, vision, 2026-12-24
+        evening and closed loop, 2026-12-24 (night).
     The other fields are the classic rules' (see the module docstring) and the spot's.
     """
 
@@ -149,7 +149,7 @@ class DetectorConfig:
     spot_min_score: float = 0.08
     spot_search_radius_px: float = 40.0
     spot_colour: str = "auto"
-    spot_centre: str = "colour"
+    spot_centre: str = "added light"
 
     def __post_init__(self):
         if self.spot_centre not in SPOT_CENTRES:

@@ -105,7 +105,7 @@ def _corners(obstacle, clearance_px: float, simplify_px: float = 1.0, convex_onl
     mask's outline is a pixel staircase with a corner every pixel: all of them at 0.5 px, an
     instrument's outline gave ~1000 corners and half a million candidate edges (26 s per transit,
     a plan of three residues beside two instruments took a minute). Its convex corners at 1 px:
-    ~140, 0.3 s, routes 0.2-0.5 % longer than the full graph's. The extra growth (0.25 px beyond the
+    ~140, 0.3 s, routes the same or up to 0.5 % longer than the full graph's. The extra growth (0.25 px beyond the
     simplification) keeps edges along the outline clear of the obstacle grown by the clearance,
     which every edge is still tested against."""
     outer = obstacle.buffer(clearance_px + simplify_px + 0.25, join_style="mitre").simplify(simplify_px)

@@ -126,6 +126,30 @@ def test_a_transit_round_an_instruments_pixel_outline_is_as_short_as_the_full_gr
     assert length(full) <= length(route) <= 1.01 * length(full)
 
 
+def test_after_a_tissue_shift_the_spot_is_not_measured_against_the_tissue_where_it_was():
+    # The spot is held still while the tissue moves (14 px): the spot tracker's memory kept the
+    # tissue round it from before, and the light the spot seemed to add there was the texture's
+    # displacement, pixels off (the jump test then raised actuation faults on a working drive).
+    # The tracker marks that memory not known when the tissue's shift changes.
+    from lasersteer.vision.track import SpotTracker
+
+    cfg = dict(seed=3, regions_from="detection", faults=(default_fault("tissue-shift"),), max_time_s=14.0)
+
+    def actuation_faults(m):
+        return [e["t_s"] for e in m["events"] if e["event"] == "fault" and e["detail"] == "actuation"]
+
+    m = simulate(SimConfig(**cfg)).metrics
+    assert actuation_faults(m) == [], actuation_faults(m)
+    assert m["surgical_frames_outside_allowed"] == 0
+    original = SpotTracker.tissue_moved
+    try:
+        SpotTracker.tissue_moved = lambda self: None  # a memory that is never told
+        stale = simulate(SimConfig(**cfg)).metrics
+    finally:
+        SpotTracker.tissue_moved = original
+    assert actuation_faults(stale), "the case no longer shows the stale memory: find another"
+
+
 def test_no_fire_closed_loop_never_fires_in_the_zone():
     m = simulate(SimConfig(seed=4, n_regions=2, region_radius_px=(12.0, 16.0), regions_from="truth",
                            no_fire=True, max_time_s=150.0)).metrics

@@ -178,6 +178,15 @@ class SpotTracker:
             self._tissue = self._known = self._seen = None
         return m
 
+    def tissue_moved(self) -> None:
+        """The tissue moved under the view (its global shift changed): what the memory kept round
+        the spot is the tissue where it was, and the light the spot seems to add there would be
+        the texture's displacement. All of it becomes not known; the next frame with a spot
+        refreshes all but the spot's surroundings, which stay not known (the colour's word stands
+        there) until the spot has moved off them."""
+        if self._known is not None:
+            self._known[:] = False
+
     def _remember(self, frame: np.ndarray, xy, mem: bool) -> None:
         h, w = frame.shape[:2]
         r = int(np.ceil(self.keep_out_px))
@@ -353,6 +362,7 @@ class Tracker:
         self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
         self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
         self._shift = np.zeros(2)
+        self._memory_shift = np.zeros(2)  # the shift when the spot's tissue memory was last valid
         self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift, self._pool) for r in regions]
         self._next = 0
         self._frame = 0
@@ -368,6 +378,11 @@ class Tracker:
     # it by 0.6 px from frame to frame (family member 5024: windows of 0.83 px, a false
     # "tissue-moving"); at half size it moves by 0.14 px for 0.3-0.5 ms more a frame.
     _WORK_WIDTH_PX = 384
+    # The spot's tissue memory is declared stale once the shift has moved this far from where it
+    # was when the memory was last made valid: the shift's frame-to-frame noise is ~0.14 px on a
+    # weakly textured view (above), a real motion moves it by many pixels (the fault matrix's
+    # tissue shift: 14 px), and a memory a pixel off shows the texture's edges as added light.
+    _MEMORY_SHIFT_PX = 1.0
 
     def _normalised(self, frame: np.ndarray, scale: int, exact: bool = False) -> np.ndarray:
         # The red channel, clipped below the first frame's brightest tissue: the green aiming
@@ -417,6 +432,9 @@ class Tracker:
         m = self.spot_tracker.update(frame)
         if self._frame % self.shift_every == 0:
             self._shift = self._global_shift(frame)
+            if np.hypot(*(self._shift - self._memory_shift)) > self._MEMORY_SHIFT_PX:
+                self.spot_tracker.tissue_moved()
+                self._memory_shift = self._shift.copy()
         for t in self._tracks:
             t.poll()
         live = [t for t in self._tracks if not t.lost]

@@ -124,8 +124,10 @@ class SpotTracker:
     found leaves it as it was (a spot missed would be taken into it), and while the spot is lost
     the search starts near where it was last seen, by the light it adds there, for up to
     ``forget_after`` frames; then the memory is dropped (lost that long, it may hold the spot
-    itself: a spot once placed wrong leaves the true one in it). With the test of each colour
-    spot's added light it costs ~0.7 ms a frame at 768x576 (RESULTS.md, vision, 2026-12-24 evening).
+    itself: a spot once placed wrong leaves the true one in it). Whoever knows the tissue moved
+    says so (:meth:`tissue_moved`; :class:`Tracker` does, from its global shift). With the test
+    of each colour spot's added light it costs ~0.7 ms a frame at 768x576 (RESULTS.md, vision,
+    2026-12-24 evening).
 
     Args:
         spot_diameter_px: the spot's diameter d, pixels.

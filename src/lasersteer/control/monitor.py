@@ -142,9 +142,9 @@ class FaultMonitor:
         self._frame = 0
         self._ref_contrast: float | None = None
         self._ref_saturated: float | None = None
-        self._motion: list[tuple[np.ndarray, np.ndarray]] = []
-        # (measured spot, expected step) over the push window; broken where _motion is.
-        self._push: deque = deque(maxlen=self.frames(config.push_window_s) + 1)
+        # (measured spot, expected step) per frame, over the longer of the actuation and push
+        # windows (each test takes its own last frames of it); broken by a frame without either.
+        self._motion: deque = deque(maxlen=self.frames(max(config.actuation_window_s, config.push_window_s)) + 1)
         self._shifts: list[np.ndarray] = []
         self.jumped = False  # this frame's spot motion is a jump, or measured from one (learn nothing)
         self._suspect: tuple | None = None
@@ -215,7 +215,6 @@ class FaultMonitor:
         self.jumped = False
         if measured_px is None or expected_step_px is None:
             self._motion.clear()
-            self._push.clear()
             self._suspect = None
             return
         measured = np.asarray(measured_px, float)
@@ -242,8 +241,6 @@ class FaultMonitor:
                     self._tail.pop()
                 self._motion.clear()
                 self._motion.append((measured, expected))
-                self._push.clear()
-                self._push.append((measured, expected))
                 return
             expected = e_jump + expected  # a glitch: this frame continues from the one before it
         elif self._motion:
@@ -259,7 +256,6 @@ class FaultMonitor:
             innovation = innov
             innovation_vec = step - expected
         self._motion.append((measured, expected))
-        self._push.append((measured, expected))
         raised = self._window_check() | self._push_check()
         if innovation is not None and not raised and "actuation" not in self.active():
             # The estimate's own per-frame prediction error: a robust running scale, learnt only
@@ -315,18 +311,17 @@ class FaultMonitor:
         disagree with the commanded motion? Raises the actuation fault and returns True if so."""
         cfg = self.config
         n = self.frames(cfg.actuation_window_s)
-        if len(self._motion) > n + 1:
-            self._motion.pop(0)
-        if len(self._motion) <= n:
+        window = self._last_frames(n)
+        if window is None:
             return False
-        seen = self._motion[-1][0] - self._motion[0][0]
-        expected_sum = np.sum([e for _, e in self._motion[1:]], axis=0)
+        seen = window[-1][0] - window[0][0]
+        expected_sum = np.sum([e for _, e in window[1:]], axis=0)
         size = float(np.hypot(*expected_sum))
         # The tolerance scales with the way the spot was expected to travel, not with where it was
         # expected to end up: a window that spans a stop (or a turn back) expects little net motion,
         # and a lag the model gets slightly wrong then shows as an error of the speed it stopped
         # from. A stalled drive is pushed one way, so there both are the same.
-        travel = float(np.sum([np.hypot(*e) for _, e in self._motion[1:]]))
+        travel = float(np.sum([np.hypot(*e) for _, e in window[1:]]))
         floor = max(cfg.actuation_floor_px, cfg.actuation_sigmas * self.innovation_px * np.sqrt(n))
         if size >= cfg.actuation_min_px and float(np.hypot(*(seen - expected_sum))) > \
                 cfg.actuation_tolerance * travel + floor:
@@ -334,21 +329,29 @@ class FaultMonitor:
             return True
         return False
 
+    def _last_frames(self, n: int) -> list | None:
+        """The last ``n`` + 1 (measured, expected) entries (``n`` frames of motion), or None while
+        fewer are held."""
+        if len(self._motion) <= n:
+            return None
+        return list(self._motion)[-(n + 1):]
+
     def _push_check(self) -> bool:
         """The push test of :meth:`motion`: over ``push_window_s``, did the commands push the
         spot one way by more than ``push_min_px`` while it went less than ``push_progress`` of
         that way? Raises the actuation fault and returns True if so."""
         cfg = self.config
-        if len(self._push) < self._push.maxlen:
+        window = self._last_frames(self.frames(cfg.push_window_s))
+        if window is None:
             return False
-        steps = np.array([e for _, e in list(self._push)[1:]])
+        steps = np.array([e for _, e in window[1:]])
         expected_sum = steps.sum(axis=0)
         size = float(np.hypot(*expected_sum))
         # One way: a drive chattering in its play is pushed to and fro, and its model's errors
         # there are the short window's to judge.
         if size < cfg.push_min_px or size < cfg.push_one_way * float(np.hypot(*steps.T).sum()):
             return False
-        seen = self._push[-1][0] - self._push[0][0]
+        seen = window[-1][0] - window[0][0]
         if float(seen @ expected_sum) / size < cfg.push_progress * size:
             self.raise_fault("actuation")
             return True

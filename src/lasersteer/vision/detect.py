@@ -683,15 +683,11 @@ def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | No
     fit = _fit_round_spot(added, valid if known is None else valid & known, float(ix), float(iy), d)
     if fit is not None:
         return fit, peak, _partly_clipped(valid, fit[0], fit[1], d)
-    rad = int(np.ceil(d)) + 1
-    ya, yb, xa, xb = max(0, iy - rad), iy + rad + 1, max(0, ix - rad), ix + rad + 1
-    win = added[ya:yb, xa:xb]
-    wts = np.clip(win - 0.2 * float(win.max()), 0, None)
-    total = float(wts.sum())
-    if total <= 0:
+    # Where the round fit fails, the added light's weighted centroid (the colour's rule).
+    c = _locate(added, valid, iy, ix, d, peak, "", "added light", fit=False)
+    if c is None:
         return None
-    yy, xx = np.arange(ya, ya + win.shape[0])[:, None], np.arange(xa, xa + win.shape[1])[None, :]
-    x, y = float((wts * xx).sum() / total), float((wts * yy).sum() / total)
+    x, y = c.xy
     return (x, y, None), peak, _partly_clipped(valid, x, y, d)
 
 

@@ -875,6 +875,41 @@ def test_a_lost_spot_is_not_claimed_where_nothing_adds_light():
         assert len(blind) >= 3, seed  # what the colour alone makes of it
 
 
+def test_a_colour_peak_beside_the_light_the_spot_adds_is_not_taken_for_the_spot():
+    # Under this look a residue clips white, and its rim against pink tissue scores as the beam's
+    # colour in the centre-surround. With the aiming spot on a residue's outer pass, the colour's
+    # peak sat on that rim 2-3 px from the spot, passed the added-light test (the spot's light is
+    # within its radius), and the closed loop burned outside the allowed area in 33 frames
+    # (seed 2001, RESULTS.md, vision, 2026-12-24 late). The light added, where it disagrees, is
+    # the spot; the check against the colour's centre is what this test fails without.
+    import cv2
+
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+
+    cfg = SimConfig(seed=2001, look="train-raw")
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    rng = np.random.default_rng(0)
+    depth = cv2.distanceTransform((scene.labels > 0).astype(np.uint8), cv2.DIST_L2, 5)
+    far_from_glints = cv2.dilate(scene.glints.astype(np.uint8), np.ones((9, 9), np.uint8)) == 0
+    ys, xs = np.nonzero((depth > 2.0) & (depth < 2.6) & scene.fov & far_from_glints)  # the outer pass
+    first = scene.render(None, laser="off", rng=rng)
+    memory = camera(first.image, first.fov)
+    errors, unflagged = [], []
+    for laser in ("aim", "surgical"):
+        for _ in range(12):
+            j = rng.integers(len(xs))
+            xy = np.array([xs[j], ys[j]], float) + rng.uniform(-0.5, 0.5, 2)
+            frame = scene.render(xy, laser=laser, rng=rng)
+            m = find_spot(camera(frame.image, frame.fov), near=xy + rng.uniform(-2, 2, 2), tissue=memory)
+            assert m is not None, (laser, xy)
+            errors.append(round(float(np.hypot(*(np.asarray(m.xy) - xy))), 2))
+            unflagged.append(errors[-1] if not m.partial else 0.0)
+    # A surgical spot nearly all behind the residue's clipped white has only its halo on the
+    # tissue side to be seen by, and a centre off towards that side: flagged ``partial``.
+    assert max(unflagged) <= 1.5 and sum(e <= 1.5 for e in errors) >= 22, str(errors)
+
+
 def test_a_spot_centred_on_the_light_it_adds_is_as_close_and_the_setting_is_checked():
     from lasersteer.errors import InputError
     from lasersteer.vision import SpotTracker

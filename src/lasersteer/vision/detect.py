@@ -523,7 +523,9 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     beam's colour does not show (a surgical spot clipping a white residue under another light:
     the camera's white balance tints what clipped), the spot is then the light the laser adds:
     the image less ``tissue``, at the spot's scale, far above that difference's own noise; over
-    the whole frame, a spot found by its colour must add such light too. ``tissue_known``: (H, W)
+    the whole frame, a spot found by its colour must add such light too, and where the light
+    added makes a spot of its own more than a quarter of the spot's diameter from the colour's, that
+    is the spot (the colour's score kept: the beam's presence is its word). ``tissue_known``: (H, W)
     bool, where ``tissue`` holds tissue seen without the spot (default: everywhere); elsewhere
     nothing is judged by it.
     """
@@ -576,14 +578,25 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         return found
     # A colour can be anything's (white tissue under a tinted light, a glint, a white residue's
     # rim): the spot is also light the laser adds to the tissue remembered without it.
-    if found is not None and _adds_light(image, tissue, tissue_known, found.xy, d,
-                                         min(config.spot_search_radius_px, 4 * d)):
+    judged = None if found is None else _adds_light(image, tissue, tissue_known, found.xy, d,
+                                                    min(config.spot_search_radius_px, 4 * d))
+    if judged:
         # Centred on the light it adds (``spot_centre``), the tissue's own texture is gone from it.
         refit = _refit_added(image, tissue, tissue_known, found, d) if config.spot_centre == "added light" else None
         if refit is None:
             refit = _locate(score, unclipped, iy, ix, d, found.score, found.colour, "colour")
             refit = None if refit is None else replace(refit, xy=(refit.xy[0] + x0, refit.xy[1] + y0))
-        return refit or found
+        answer = refit or found
+        own = judged[1]
+        if own is not None and np.hypot(own.xy[0] - answer.xy[0], own.xy[1] - answer.xy[1]) > _DISAGREE * d:
+            # Light is added, but its own spot lies elsewhere than the colour's: the colour's peak
+            # is something else's beside the spot (a clipped white residue's rim against pink
+            # tissue scores as the beam's colour in the centre-surround; with the spot on that rim
+            # it was measured 2-3 px off for seconds and the gate burned outside the allowed area:
+            # RESULTS.md, vision, 2026-12-24 late), or a fit started there slid onto a wider blob.
+            # The light added is the spot; that a beam is there is the colour's word (its score).
+            return replace(own, colour=found.colour, score=found.score)
+        return answer
     if near is None:
         return None
     # Near the last spot, where the beam's colour does not show (or shows elsewhere), the light
@@ -632,6 +645,13 @@ def _locate(score: np.ndarray, unclipped: np.ndarray, iy: int, ix: int, d: float
 #: least _ADDED_MIN (3 grey levels: under that an 8-bit frame cannot tell a spot from rounding).
 _ADDED_Z = 10.0
 _ADDED_MIN = 3.0 / 255.0
+#: Where the light added makes a spot of its own more than this share of the spot's diameter from
+#: a colour spot's centre, the colour's is not the spot (:func:`find_spot`). Measured before it was
+#: set (the closed loop's frames under the `train-raw` look, seed 2001): where the colour's centre
+#: and the added light's own spot lay more than 0.75 px apart, the colour's was 1.4-2.8 px off
+#: (median) and the added light's 0.06-0.7 px; on the renderer's own frames they lie over 0.75 px
+#: apart in 2 of 746 colour spots and never over 1.25 (RESULTS.md, vision, 2026-12-24 late).
+_DISAGREE = 0.25
 
 
 def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d: float):
@@ -665,13 +685,13 @@ def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d
 
 
 def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, unclipped: np.ndarray,
-                      d: float) -> tuple[tuple[float, float, float | None], float, bool] | None:
+                      d: float, got=None) -> tuple[tuple[float, float, float | None], float, bool] | None:
     """The spot as the strongest light the laser adds to ``tissue`` (see :func:`_added_light`):
     ((x, y, fitted width or None), peak added light 0-1, partly behind clipped pixels) in window
     pixels, or None. Pixels clipped in either frame say nothing of how much was added and are left
     out of the fit; where they cover part of the spot off its centre (a glint), it is ``partial``
-    (:class:`SpotMeasurement`)."""
-    got = _added_light(im, tissue, known, d)
+    (:class:`SpotMeasurement`). ``got``: :func:`_added_light` of the same window, where already made."""
+    got = _added_light(im, tissue, known, d) if got is None else got
     if got is None:
         return None
     added, dog, ref, clear = got
@@ -730,27 +750,36 @@ def _compact(added: np.ndarray, iy: int, ix: int, d: float) -> bool:
 
 
 def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, xy, d: float,
-                radius_px: float) -> bool:
+                radius_px: float) -> tuple[bool, SpotMeasurement | None] | None:
     """Whether light is added to ``tissue`` within the spot's radius of ``xy`` (full-frame pixels),
-    judged in a window of ``radius_px`` round it (see :func:`_added_light`); True where the
-    tissue there is not known (nothing to judge by: the colour's word stands)."""
+    judged in a window of ``radius_px`` round it (see :func:`_added_light`): None where not (a
+    falsy value), else (True, the spot the light added in that window makes by itself, full-frame
+    pixels, or None where it makes none: :func:`_added_light_spot`). (True, None) where the tissue
+    there is not known (nothing to judge by: the colour's word stands)."""
     h, w = image.shape[:2]
     r = int(np.ceil(radius_px))
     cx, cy = int(round(xy[0])), int(round(xy[1]))
     x0, x1, y0, y1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
     if x1 - x0 < 8 or y1 - y0 < 8:
-        return True  # too little to judge by: the colour's word stands
+        return True, None  # too little to judge by: the colour's word stands
     kn = None if known is None else known[y0:y1, x0:x1]
     lx, ly = cx - x0, cy - y0
     rd = int(np.ceil(d))
     if kn is not None and kn[max(0, ly - rd):ly + rd + 1, max(0, lx - rd):lx + rd + 1].mean() < 0.99:
-        return True
-    got = _added_light(_as_float_bgr(image[y0:y1, x0:x1]), tissue[y0:y1, x0:x1], kn, d)
+        return True, None
+    im = _as_float_bgr(image[y0:y1, x0:x1])
+    got = _added_light(im, tissue[y0:y1, x0:x1], kn, d)
     if got is None:
-        return True
+        return True, None
     _, dog, _, clear = got
     k = int(np.ceil(d / 2))
-    return clear(float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max()))
+    if not clear(float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max())):
+        return None
+    own = _added_light_spot(im, tissue[y0:y1, x0:x1], kn, im.max(axis=2) < 0.985, d, got)
+    if own is None:
+        return True, None
+    (x, y, sigma), peak, partial = own
+    return True, SpotMeasurement((x + x0, y + y0), peak, sigma, partial, "", "added light")
 
 
 def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:

@@ -129,25 +129,35 @@ def test_a_transit_round_an_instruments_pixel_outline_is_as_short_as_the_full_gr
 def test_after_a_tissue_shift_the_spot_is_not_measured_against_the_tissue_where_it_was():
     # The spot is held still while the tissue moves (14 px): the spot tracker's memory kept the
     # tissue round it from before, and the light the spot seemed to add there was the texture's
-    # displacement, pixels off (the jump test then raised actuation faults on a working drive).
-    # The tracker marks that memory not known when the tissue's shift changes.
+    # displacement, pixels off for seconds (the jump test then raised actuation faults on a working
+    # drive, until the added light's own spot was checked against the colour's as well). The
+    # tracker marks that memory not known when the tissue's shift changes.
     from lasersteer.vision.track import SpotTracker
 
     cfg = dict(seed=3, regions_from="detection", faults=(default_fault("tissue-shift"),), max_time_s=14.0)
 
-    def actuation_faults(m):
-        return [e["t_s"] for e in m["events"] if e["event"] == "fault" and e["detail"] == "actuation"]
+    def after_the_shift(run):
+        """p90 of the measured spot's distance from the true one the image shows (px), over the 6 s
+        after the tissue began to move; and the actuation faults raised."""
+        rows = run.trajectory
+        start = next(r["t_s"] for r in rows if abs(r["tissue_dx"]) + abs(r["tissue_dy"]) > 0.5)
+        errors = [np.hypot(r["measured_x"] - shown["true_x"], r["measured_y"] - shown["true_y"])
+                  for shown, r in zip(rows, rows[1:])  # one frame of latency: the image shows the one before
+                  if r["measured_x"] is not None and start <= r["t_s"] < start + 6.0]
+        faults = [e["t_s"] for e in run.metrics["events"] if e["event"] == "fault" and e["detail"] == "actuation"]
+        return float(np.percentile(errors, 90)), faults
 
-    m = simulate(SimConfig(**cfg)).metrics
-    assert actuation_faults(m) == [], actuation_faults(m)
-    assert m["surgical_frames_outside_allowed"] == 0
+    run = simulate(SimConfig(**cfg))
+    p90, faults = after_the_shift(run)
+    assert p90 <= 0.5 and faults == [], (p90, faults)
+    assert run.metrics["surgical_frames_outside_allowed"] == 0
     original = SpotTracker.tissue_moved
     try:
         SpotTracker.tissue_moved = lambda self: None  # a memory that is never told
-        stale = simulate(SimConfig(**cfg)).metrics
+        stale, _ = after_the_shift(simulate(SimConfig(**cfg)))
     finally:
         SpotTracker.tissue_moved = original
-    assert actuation_faults(stale), "the case no longer shows the stale memory: find another"
+    assert stale >= 1.5, f"the case no longer shows the stale memory ({stale:.2f} px): find another"
 
 
 def test_no_fire_closed_loop_never_fires_in_the_zone():

@@ -127,7 +127,8 @@ class SpotTracker:
     itself: a spot once placed wrong leaves the true one in it). Whoever knows the tissue moved
     says so (:meth:`tissue_moved`; :class:`Tracker` does, from its global shift). With the test
     of each colour spot's added light it costs ~0.7 ms a frame at 768x576 (RESULTS.md, vision,
-    2026-12-24 evening).
+    2026-12-24 evening), and about as much again since that test also fits the added light's own
+    spot, to catch a colour peak beside the spot (2026-12-24 late).
 
     Args:
         spot_diameter_px: the spot's diameter d, pixels.

@@ -649,8 +649,10 @@ _ADDED_MIN = 3.0 / 255.0
 #: a colour spot's centre, the colour's is not the spot (:func:`find_spot`). Measured before it was
 #: set (the closed loop's frames under the `train-raw` look, seed 2001): where the colour's centre
 #: and the added light's own spot lay more than 0.75 px apart, the colour's was 1.4-2.8 px off
-#: (median) and the added light's 0.06-0.7 px; on the renderer's own frames they lie over 0.75 px
-#: apart in 2 of 746 colour spots and never over 1.25 (RESULTS.md, vision, 2026-12-24 late).
+#: (median) and the added light's 0.06-0.7 px; on the renderer's own frames of that seed they lie
+#: over 0.75 px apart in 2 of 746 colour spots and never over 1.25. It errs too: in the Panda
+#: bench's scenario 105 it took 2 of 999 spots partly behind a glint from the added light, flagged
+#: ``partial`` and 1.3-1.7 px off, where the colour's was right (RESULTS.md, vision, 2026-12-24 late).
 _DISAGREE = 0.25
 
 

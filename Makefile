@@ -24,8 +24,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/lasersteer demo --out out/demo
 
+# Two workers: the suite's runs are single-threaded simulations (one core each), and CI has two.
+TEST_WORKERS ?= 2
+
 test: $(TSTAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS)
 
 bench: $(TSTAMP)
 	$(PY) -m pip install -q -e '.[all]'

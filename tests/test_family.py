@@ -84,8 +84,15 @@ def test_a_stall_that_leaves_the_spot_just_short_of_the_reference_stops_the_proc
     assert "not followed the commands" in (m["stop_reason"] or "")
     assert m["total_time_s"] < 15.0
     assert m["surgical_frames_outside_allowed"] == 0
-    # Without the push window it is the case it was.
-    blind = simulate(SimConfig(faults=stall, monitor=MonitorConfig(push_min_px=1e9), **cfg)).metrics
+    # Without the push window the account of commanded motion the spot did not show (which holds
+    # the drive still beyond four spot diameters) still stops it; without both it is the case it was.
+    from lasersteer.control import ControlConfig
+
+    no_push = MonitorConfig(push_min_px=1e9)
+    one = simulate(SimConfig(faults=stall, monitor=no_push, **cfg)).metrics
+    assert "not followed the commands" in (one["stop_reason"] or "") and one["total_time_s"] < 15.0
+    blind = simulate(SimConfig(faults=stall, monitor=no_push, control=ControlConfig(unfollowed_spots=1e9),
+                               **cfg)).metrics
     assert blind["stop_reason"].startswith("time limit") and blind["fault_events"] == 0
 
 

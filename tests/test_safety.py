@@ -131,7 +131,9 @@ def test_after_a_tissue_shift_the_spot_is_not_measured_against_the_tissue_where_
     # tissue round it from before, and the light the spot seemed to add there was the texture's
     # displacement, pixels off for seconds (the jump test then raised actuation faults on a working
     # drive, until the added light's own spot was checked against the colour's as well). The
-    # tracker marks that memory not known when the tissue's shift changes.
+    # tracker marks that memory not known when the tissue's shift changes; and on its own, when
+    # the tissue just round what the memory keeps changes from one frame to the next far more than
+    # the view does (either suffices here: each is broken in turn below, then both).
     from lasersteer.vision.track import SpotTracker
 
     cfg = dict(seed=3, regions_from="detection", faults=(default_fault("tissue-shift"),), max_time_s=14.0)
@@ -151,13 +153,18 @@ def test_after_a_tissue_shift_the_spot_is_not_measured_against_the_tissue_where_
     p90, faults = after_the_shift(run)
     assert p90 <= 0.5 and faults == [], (p90, faults)
     assert run.metrics["surgical_frames_outside_allowed"] == 0
-    original = SpotTracker.tissue_moved
+    told, looks = SpotTracker.tissue_moved, SpotTracker._changed_round
     try:
-        SpotTracker.tissue_moved = lambda self: None  # a memory that is never told
+        SpotTracker.tissue_moved = lambda self: None  # a memory that is never told ...
+        untold, _ = after_the_shift(simulate(SimConfig(**cfg)))
+        SpotTracker._changed_round = lambda self, *a: False  # ... nor looks round it
         stale, _ = after_the_shift(simulate(SimConfig(**cfg)))
+        SpotTracker.tissue_moved = told  # told, but does not look
+        blind, _ = after_the_shift(simulate(SimConfig(**cfg)))
     finally:
-        SpotTracker.tissue_moved = original
+        SpotTracker.tissue_moved, SpotTracker._changed_round = told, looks
     assert stale >= 1.5, f"the case no longer shows the stale memory ({stale:.2f} px): find another"
+    assert untold <= 0.5 and blind <= 0.5, (untold, blind)
 
 
 def test_no_fire_closed_loop_never_fires_in_the_zone():
@@ -212,6 +219,50 @@ def test_spot_knocked_out_of_view_recovers_and_only_the_knock_frame_can_burn_out
             # Away from the knock itself (which the one-frame-old image cannot show), on residue.
             x, y = int(round(row["true_x"])), int(round(row["true_y"]))
             assert r.labels[y, x] > 0
+
+
+def _excursion_px(run) -> float:
+    """How far (px) the true spot went from where it started."""
+    t = run.trajectory
+    x0, y0 = t[0]["true_x"], t[0]["true_y"]
+    return max(float(np.hypot(row["true_x"] - x0, row["true_y"] - y0)) for row in t)
+
+
+def test_a_false_spot_that_stands_still_does_not_drive_the_tool_away():
+    # Under the 'bright-raw' look the whole-frame search takes a bright blob 60 px from the beam
+    # for the spot in the first frame. The follower regulated that still blob at full gain; the
+    # actuation fault it raised lapsed whenever the commands paused, so nothing bounded them, and
+    # the true spot went ~900 px (about 100 mm at the tissue) before the stall's stop at 8 s. The
+    # motion the spot does not show is now accounted until it follows, and the drive held beyond
+    # four spot diameters of it.
+    cfg = dict(seed=2001, look="bright-raw", regions_from="truth", max_time_s=20.0)
+    r = simulate(SimConfig(**cfg))
+    assert "not followed the commands" in (r.metrics["stop_reason"] or "")
+    assert _excursion_px(r) < 60.0, _excursion_px(r)
+    assert r.metrics["surgical_frames_outside_allowed"] == 0
+    unbounded = simulate(SimConfig(control=ControlConfig(unfollowed_spots=1e9), **cfg))
+    assert _excursion_px(unbounded) > 300.0, "the case no longer shows the false spot: find another"
+
+
+def test_the_account_of_unexplained_motion_grows_only_where_the_spot_does_not_follow():
+    from lasersteer.control.monitor import FaultMonitor
+
+    step = np.array([2.0, 1.0])
+    follows, still = FaultMonitor(dt_s=0.04), FaultMonitor(dt_s=0.04)
+    rng = np.random.default_rng(0)
+    spot = np.array([100.0, 100.0])
+    for k in range(100):
+        spot = spot + step
+        seen = spot + rng.normal(0, 0.2, 2)
+        for mon, at in ((follows, seen), (still, np.array([100.0, 100.0]))):
+            mon.tick()
+            mon.commanded(step, at)
+            mon.motion(at, step)
+    assert follows.unexplained_px < 1.5  # each window that sees the spot follow starts it again
+    # (counted from the first measurement: 99 steps after it)
+    assert still.unexplained_px == pytest.approx(99 * np.hypot(*step), rel=0.01)
+    # Past the first window's faults the still spot keeps raising them; its account never lapses.
+    assert "actuation" in still.active()
 
 
 def test_spot_that_never_comes_back_stops_the_procedure_with_a_report():

@@ -306,6 +306,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "lost_advance_s"): ("s", "the reference advances the first part of that (revisited later)"),
     ("control", "reidentify_px"): ("px", "a spot running this far from the path: identify again"),
     ("control", "reach_probe_s"): ("s", "an actuation fault this long is probed: out of reach, or a stall"),
+    ("control", "unfollowed_spots"): ("spot diameters", "commanded this far beyond where the spot is seen to go: hold still, probe"),
     ("control", "id_target_px"): ("px", "identification pulses must move the spot this far"),
     ("control", "id_pulse_s"): ("s", "identification pulses are held this long (whole frames, at least one)"),
     ("control", "broyden_gain"): ("share", "of each secant's correction"),

@@ -9,7 +9,10 @@ frame the monitor looks at what arrived and raises named faults:
 ``glare``            far more of the view is saturated than at the start (a burst of reflections);
 ``tissue-moving``    the tissue moves in the image (phase correlation of quarter-size frames);
 ``actuation``        the spot does not move as commanded over the last frames (a stalled motor, a
-                     slipping wire): measured and expected image motion disagree;
+                     slipping wire): measured and expected image motion disagree. Beside it,
+                     an account of the commanded motion the spot has not shown since it last
+                     followed (:attr:`FaultMonitor.unexplained_px`), which does not lapse as the
+                     fault's hold does: the steering holds the drive still beyond its bound;
 ``spot-lost``        the laser spot is not found for longer than a glint can hide it (out of view),
                      and no glint lies where the model puts it (a glint streak along the path hides
                      the spot for as long as it takes to cross it: not a fault);
@@ -145,6 +148,16 @@ class FaultMonitor:
         # (measured spot, expected step) per frame, over the longer of the actuation and push
         # windows (each test takes its own last frames of it); broken by a frame without either.
         self._motion: deque = deque(maxlen=self.frames(max(config.actuation_window_s, config.push_window_s)) + 1)
+        # The commanded image motion summed over every frame, and (spot seen, that sum) when the
+        # spot last followed: what :attr:`unexplained_px` measures from. Kept across the frames the
+        # window tests cannot judge (a lost or partial spot, a pause), which a fault's hold lapses in.
+        self._commanded = np.zeros(2)
+        self._travel = 0.0  # ... and the length of the path it was commanded along
+        self._seen: np.ndarray | None = None
+        self._anchor: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._window_followed = False
+        #: How many times the account of :attr:`unexplained_px` has started again.
+        self.account_epoch = 0
         self._shifts: list[np.ndarray] = []
         self.jumped = False  # this frame's spot motion is a jump, or measured from one (learn nothing)
         self._suspect: tuple | None = None
@@ -256,7 +269,10 @@ class FaultMonitor:
             innovation = innov
             innovation_vec = step - expected
         self._motion.append((measured, expected))
+        self._window_followed = False
         raised = self._window_check() | self._push_check()
+        if self._window_followed and not raised:
+            self.followed()
         if innovation is not None and not raised and "actuation" not in self.active():
             # The estimate's own per-frame prediction error: a robust running scale, learnt only
             # while the spot follows. Learnt during a stall it would grow with the stall and hide it.
@@ -264,6 +280,50 @@ class FaultMonitor:
             cap = 2 * self.innovation_px
             e = innovation_vec * (min(1.0, cap / innovation) if innovation > 0 else 1.0)
             self.innovation_cov_px2 = 0.98 * self.innovation_cov_px2 + 0.02 * np.outer(e, e)
+
+    def commanded(self, step_px, measured_px=None, travel: bool = True) -> None:
+        """The image motion the commands made this frame (px, from the model: None when it is not
+        known) and the spot's measured position (None when not measured, or not trusted: partly
+        hidden): the account :attr:`unexplained_px` keeps. Call once per frame, whatever else.
+        ``travel`` False: the step does not count to :attr:`travel_px` (a probe's to and fro)."""
+        if step_px is not None:
+            step = np.asarray(step_px, float)
+            self._commanded = self._commanded + step
+            if travel:
+                self._travel += float(np.hypot(*step))
+        if measured_px is not None:
+            self._seen = np.asarray(measured_px, float).copy()
+            if self._anchor is None:
+                self._anchor = (self._seen.copy(), self._commanded.copy(), self._travel)
+
+    def followed(self, at_next: bool = False) -> None:
+        """The spot follows the commands (a window test passed, a probe saw it): the account
+        of :attr:`unexplained_px` starts again from here (``at_next``: from the next measurement,
+        where motion since the last one was not accounted)."""
+        self._anchor = None if at_next or self._seen is None else (self._seen.copy(), self._commanded.copy(),
+                                                                   self._travel)
+        self.account_epoch += 1
+        if at_next:
+            self._seen = None
+
+    @property
+    def unexplained_px(self) -> float:
+        """How far (px) the commands have moved the spot, by the model, beyond where it is seen to
+        have gone since it last followed them. A stall, a false spot held still (a glint taken
+        for the spot) and a slipping wire grow it; a drive that follows keeps it near zero, since
+        each window test that passes starts it again. A fault's hold lapses once the commands
+        stop; this does not, until the spot is seen to follow."""
+        if self._anchor is None or self._seen is None:
+            return 0.0
+        seen0, commanded0, _ = self._anchor
+        return float(np.hypot(*((self._commanded - commanded0) - (self._seen - seen0))))
+
+    @property
+    def travel_px(self) -> float:
+        """The length (px) of the path the commands moved the spot along, by the model, over the
+        account of :attr:`unexplained_px`: a model's error grows with it (a lag, a gain a little
+        off, while the spot is lost and searched for), a spot that does not follow errs by all of it."""
+        return 0.0 if self._anchor is None else self._travel - self._anchor[2]
 
     def innovation_floor(self, px: float) -> None:
         """Raise the innovation's scale (and its isotropic second moment) to at least ``px``: the
@@ -322,12 +382,25 @@ class FaultMonitor:
         # and a lag the model gets slightly wrong then shows as an error of the speed it stopped
         # from. A stalled drive is pushed one way, so there both are the same.
         travel = float(np.sum([np.hypot(*e) for _, e in window[1:]]))
-        floor = max(cfg.actuation_floor_px, cfg.actuation_sigmas * self.innovation_px * np.sqrt(n))
-        if size >= cfg.actuation_min_px and float(np.hypot(*(seen - expected_sum))) > \
-                cfg.actuation_tolerance * travel + floor:
+        floor = self.actuation_floor
+        if size < cfg.actuation_min_px:
+            return False
+        err = float(np.hypot(*(seen - expected_sum)))
+        if err > cfg.actuation_tolerance * travel + floor:
             self.raise_fault("actuation")
             return True
+        # Followed, which asks more than "no fault": the floor lets a spot that did not move at all
+        # pass a window of small commands (a false spot held still, pushed slowly).
+        if err <= 0.5 * size:
+            self._window_followed = True
         return False
+
+    @property
+    def actuation_floor(self) -> float:
+        """The window test's floor now (px): what it lets pass whatever the travel."""
+        cfg = self.config
+        return max(cfg.actuation_floor_px, cfg.actuation_sigmas * self.innovation_px *
+                   np.sqrt(self.frames(cfg.actuation_window_s)))
 
     def _last_frames(self, n: int) -> list | None:
         """The last ``n`` + 1 (measured, expected) entries (``n`` frames of motion), or None while

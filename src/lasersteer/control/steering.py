@@ -97,6 +97,14 @@ class ControlConfig:
         back, the target is beyond its reach (skipped, reported); if not, it is a stall, which lasts
         (counts towards ``actuation_stop_s`` from its onset) until the spot has followed the commands
         for ``reach_probe_s`` + 1 s.
+    unfollowed_spots: how far the commands may move the spot, by the model, beyond where it is
+        seen to go since it last followed them (spot diameters; at least twice what the monitor's
+        window test lets pass, and half the path commanded since, as that test allows): beyond, the drive holds still and is probed (aiming laser only),
+        the actuation fault stands until the spot is seen to follow, and the procedure stops after
+        ``MonitorConfig.actuation_stop_s``. A fault alone does not bound it: it lapses within
+        ``hold_s`` of the commands stopping, and a spot taken for the laser's that stays still
+        (a glint, a highlight) would otherwise be regulated at full gain, driving the tool away
+        (``bright-raw`` closed loop, seeds 2001-2002: ~900 px in 8 s before the stop).
     id_target_px: a pulse of the identification must move the spot this far.
     id_pulse_s: each pulse of the identification is held this long (whole frames, at least one),
         so that its motion, and what friction takes from it, does not shrink with a faster camera.
@@ -196,6 +204,7 @@ class ControlConfig:
     lost_advance_s: float = 1.6
     reidentify_px: float = 25.0
     reach_probe_s: float = 1.0
+    unfollowed_spots: float = 4.0
     id_target_px: float = 4.0
     id_pulse_s: float = 0.04
     broyden_gain: float = 0.3
@@ -363,6 +372,13 @@ class LaserSteering:
         self._probe: dict | None = None
         #: When the actuation fault a probe found to be a stall began (s), until the spot follows again.
         self._stall_since: float | None = None
+        #: Frames left whose motion the monitor's account cannot know (a missed period shows late).
+        self._unaccounted = 0
+        #: The monitor's account (its epoch) that passed its bound: should it fall back near zero,
+        #: the spot is seen where the commands put it after all, and what stood still was the measurement.
+        self._unfollowed_epoch: int | None = None
+        #: The last reach probe: (its direction, when it ended (s), whether it found a stall).
+        self._last_probe: tuple[np.ndarray, float, bool] | None = None
         self._refused = False
         self._knocked = False  # the interlock saw a knock and the spot has not been seen since
         self._here: np.ndarray | None = None
@@ -579,6 +595,8 @@ class LaserSteering:
             self._integral[:] = 0
             self._last_meas = None
             mon.motion(None, None)
+            shown = self.model.motion_shown()
+            self._account_motion(None if shown is None else J @ shown, meas, irregular)
             held = self.sup.timer("paused", not self._operator_pause, self.dt)
             if held > mon.config.pause_stop_s:
                 self.sup.stop(f"paused for {held:.1f} s ({', '.join(sorted(pause))})")
@@ -596,6 +614,7 @@ class LaserSteering:
         partial = seen is not None and seen.partial
         doubtful = partial or self._last_partial
         self._last_partial = partial
+        self._account_motion(inc, None if partial else meas, irregular)
         mon.motion(None if partial else meas, inc if meas is not None and not irregular and not partial else None)
         self._check_predictions(None if partial else meas, irregular)
         if self._delay_watch is not None:
@@ -620,6 +639,10 @@ class LaserSteering:
         if meas is None:
             return self._lost(J, secondary, frame)
         self._recovered()
+        unfollowed = mon.unexplained_px > self._unfollowed_bound()
+        if unfollowed:
+            # Evidence every frame, so that the fault cannot lapse while the account stands.
+            mon.raise_fault("actuation")
         faults = mon.active()
         current = self.current_region()
         lost_regions = seen.lost_regions
@@ -646,15 +669,36 @@ class LaserSteering:
             # count: probing the moment one ends would never let the spot show it follows.
             stalled = max(stuck, self._t - followed - self._stall_since)
         if stalled > mon.config.actuation_stop_s:
-            self.sup.stop(f"the spot has not followed the commands for {stalled:.1f} s (a stalled motor or a "
-                          "slipping wire)")
+            self.sup.stop(f"the spot has not followed the commands for {stalled:.1f} s (a stalled motor, a "
+                          "slipping wire, or a bright spot taken for the laser's)")
             self.done = True
             return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
-        if self._probe is not None or (stuck > cfg.reach_probe_s and self.controller == "follow"):
+        if unfollowed:
+            self._unfollowed_epoch = mon.account_epoch
+        # Only an account that ran on from there counts: one started again (a window that saw the
+        # spot follow a probe's motion) says nothing of where the spot was sent before.
+        if self._unfollowed_epoch == mon.account_epoch and mon.unexplained_px <= mon.actuation_floor:
+            # The spot is seen where the commands put it after all: what stood still was a spot
+            # that is not the laser's (a false one the tracker held), not the drive.
+            self._release(f"the spot is seen where the commands put it again "
+                          f"({mon.unexplained_px:.1f} px off): the measurement had stuck, not the drive")
+            unfollowed = False
+            faults = mon.active()
+        last = self._last_probe
+        rested = last is None or self._t - last[1] >= cfg.reach_probe_s
+        if self._probe is not None or (self.controller == "follow" and rested and
+                                       (stuck > cfg.reach_probe_s or unfollowed)):
             out = self._probe_reach(J, meas, inc, stuck)
             if out is not None:
                 return out
             faults = mon.active()
+            unfollowed = mon.unexplained_px > self._unfollowed_bound()
+        if unfollowed:
+            # The spot has not gone where it was sent: sending it on would drive the tool away
+            # from a spot that is not the laser's, or strain a stalled one. Hold still between probes.
+            self._integral[:] = 0
+            self._freeze = True
+            return self._emit(np.zeros(self.n), "paused", meas, None, None, "aim")
         # While any fault is active the reference waits: nothing is skipped, only delayed.
         self._freeze = bool(faults) or irregular
         pred = meas + J @ self.model.unseen()
@@ -895,6 +939,8 @@ class LaserSteering:
                              cfg.identified_backlash_share * result.backlash if cfg.backlash is None else None,
                              result.stiction if cfg.stiction is None else None)
         self.monitor.innovation_floor(2 * result.noise_px)
+        # The identification saw the spot follow its pulses, which the account never saw sent.
+        self.monitor.followed(at_next=True)
         self._schedule_gains()
         self._restart_from_spot()
         bad = np.flatnonzero(~result.usable)
@@ -1105,6 +1151,10 @@ class LaserSteering:
         pr = self._probe
         if pr is None:
             away = -self._last_push
+            if self._last_probe is not None and self._last_probe[2]:
+                # After a stall's verdict the next probe goes the other way: whatever the drive did
+                # in the last one (a spot that is not the laser's shows nothing), it is undone.
+                away = -self._last_probe[0]
             if np.hypot(*away) < 1e-9:
                 return None
             d = away / np.hypot(*away)
@@ -1126,6 +1176,7 @@ class LaserSteering:
             seen = float(pr["dir"] @ (meas - pr["start"]))
             if not (pr["pred"] > 1.0 and seen > 0.5 * pr["pred"]):
                 self._probe = None
+                self._last_probe = (pr["dir"], self._t, True)
                 self.sup.event("probe", f"the spot moved {seen:.1f} px of {pr['pred']:.1f} px predicted: a stall")
                 if self._stall_since is None:
                     self._stall_since = pr["onset_s"]
@@ -1140,6 +1191,8 @@ class LaserSteering:
         if pr["frames"] <= 2 * n_cmd + settle:
             return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
         self._probe = None
+        self._last_probe = (pr["dir"], self._t, False)
+        self.monitor.followed()  # it came back as commanded
         beyond = float(-pr["dir"] @ (meas - pr["start"]))
         rid = pr["region"]
         self.sup.timer("actuation", False, self.dt)
@@ -1155,6 +1208,42 @@ class LaserSteering:
         else:
             self.sup.event("unreachable", "the path beyond here is out of the drive's reach")
         return None
+
+    def _release(self, why: str) -> None:
+        """End a probe, a hold and a stall's count: the spot follows the commands."""
+        self._probe = None
+        self._unfollowed_epoch = None
+        self._stall_since = None
+        self._last_probe = None
+        self.sup.timer("actuation", False, self.dt)
+        self.monitor._until.pop("actuation", None)
+        self.monitor.motion(None, None)
+        self.monitor.followed()
+        self.sup.event("probe", why)
+
+    def _account_motion(self, inc, meas, irregular: bool) -> None:
+        """Give the monitor's account of unexplained motion this frame's commanded image motion
+        and measured spot. A missed period moved the drive by what the model can only guess,
+        and the image shows it ``delay`` frames later: the account starts again after that."""
+        if irregular:
+            self._unaccounted = self.model.delay + 1
+        if self._unaccounted > 0:
+            self._unaccounted -= 1
+            self.monitor.followed(at_next=True)
+        # A probe's to and fro (and a hold) is no travel: counted, it would loosen the bound it
+        # answers to, and every probe would let the drive on further.
+        holding = self._probe is not None or self._unfollowed_epoch == self.monitor.account_epoch
+        self.monitor.commanded(inc, meas, travel=not holding)
+
+    def _unfollowed_bound(self) -> float:
+        """How far (px) the commands may have moved the spot beyond where it is seen to go before
+        the drive holds still: ``unfollowed_spots`` diameters, twice the window test's floor, or
+        the window test's share of the path commanded since (``actuation_tolerance``: a drive
+        that goes half the way it is sent follows; a model's error grows with the path, a spot
+        that does not follow errs by all of it), whichever is largest."""
+        mon = self.monitor
+        return max(self.config.unfollowed_spots * float(self.plan.spot_diameter_px), 2.0 * mon.actuation_floor,
+                   mon.config.actuation_tolerance * mon.travel_px)
 
     def _probe_step(self, J: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
         """One frame of a reach probe: the drive command that moves the spot along ``direction``

@@ -1192,13 +1192,9 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
         self._probe = None
         self._last_probe = (pr["dir"], self._t, False)
-        self.monitor.followed()  # it came back as commanded
+        self._actuation_cleared()  # it came back as commanded
         beyond = float(-pr["dir"] @ (meas - pr["start"]))
         rid = pr["region"]
-        self.sup.timer("actuation", False, self.dt)
-        self.monitor._until.pop("actuation", None)
-        self.monitor.motion(None, None)
-        self._stall_since = None
         if beyond > max(1.0, 0.3 * (pr["fwd"] - pr["back"])):
             self.sup.event("probe", f"the spot came back {pr['back']:.1f} px and went {beyond:.1f} px past where it "
                                     "was stuck: the drive follows again")
@@ -1213,13 +1209,18 @@ class LaserSteering:
         """End a probe, a hold and a stall's count: the spot follows the commands."""
         self._probe = None
         self._unfollowed_epoch = None
-        self._stall_since = None
         self._last_probe = None
+        self._actuation_cleared()
+        self.sup.event("probe", why)
+
+    def _actuation_cleared(self) -> None:
+        """The spot follows the commands again: the actuation fault, its count, a stall's, the
+        monitor's motion window and its account of unexplained motion all start afresh."""
         self.sup.timer("actuation", False, self.dt)
         self.monitor._until.pop("actuation", None)
         self.monitor.motion(None, None)
         self.monitor.followed()
-        self.sup.event("probe", why)
+        self._stall_since = None
 
     def _account_motion(self, inc, meas, irregular: bool) -> None:
         """Give the monitor's account of unexplained motion this frame's commanded image motion

@@ -211,7 +211,7 @@ class SpotTracker:
         disc = (xx - xy[0]) ** 2 + (yy - xy[1]) ** 2 <= self.keep_out_px ** 2
         kept, kept_known = self._tissue[y0:y1, x0:x1].copy(), self._known[y0:y1, x0:x1].copy()
         if mem:
-            if self._changed_round(frame, xy, disc, (x0, x1, y0, y1)):
+            if self._changed_round(frame, xy):
                 kept_known[:] = False
             np.copyto(self._tissue, frame)  # in place: the memory is this tracker's own array
             self._known[:] = True
@@ -226,33 +226,34 @@ class SpotTracker:
     _STALE_CHANGE = 6.0
     _STALE_SHARE = 0.15
 
-    def _changed_round(self, frame: np.ndarray, xy, kept: np.ndarray, box) -> bool:
-        """Whether the tissue just round what the memory keeps under the spot changed since the
-        last frame far more than the view's noise (blood flooding in or washed off, a light
-        turned up): then what it keeps is the tissue as it was, not as it is, and would show as
-        light the spot adds (or takes away) all round it."""
-        x0, x1, y0, y1 = box
+    def _changed_round(self, frame: np.ndarray, xy) -> bool:
+        """Whether the tissue just round what the memory keeps under the spot (a ring one spot
+        diameter wide outside :attr:`keep_out_px`) changed since the last frame far more than the
+        view's noise (blood flooding in or washed off, a light turned up): then what it keeps is
+        the tissue as it was, not as it is, and would show as light the spot adds (or takes away)
+        all round it."""
         h, w = frame.shape[:2]
         d = self.spot_diameter_px
-        r_out = self.keep_out_px + d
+        r_in, r_out = self.keep_out_px, self.keep_out_px + d
         r = int(np.ceil(r_out))
         cx, cy = int(round(xy[0])), int(round(xy[1]))
         bx0, bx1, by0, by1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
         if bx1 <= bx0 or by1 <= by0:
             return False
         yy, xx = np.arange(by0, by1)[:, None], np.arange(bx0, bx1)[None, :]
-        ring = (xx - xy[0]) ** 2 + (yy - xy[1]) ** 2 <= r_out ** 2
+        d2 = (xx - xy[0]) ** 2 + (yy - xy[1]) ** 2
         # Not what the memory keeps (its change is the spot's own light), nor what it does not know.
-        ix0, ix1, iy0, iy1 = max(bx0, x0), min(bx1, x1), max(by0, y0), min(by1, y1)
-        if ix1 > ix0 and iy1 > iy0:
-            ring[iy0 - by0:iy1 - by0, ix0 - bx0:ix1 - bx0] &= ~kept[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
-        ring &= self._known[by0:by1, bx0:bx1]
+        ring = (d2 <= r_out ** 2) & (d2 > r_in ** 2) & self._known[by0:by1, bx0:bx1]
         if ring.sum() < 4 * d:
             return False
         change = np.abs(frame[by0:by1, bx0:bx1].astype(np.int16) - self._tissue[by0:by1, bx0:bx1]).max(axis=2)
         step = 16  # ~1700 samples: enough for a median, and 0.1 ms (every 8th pixel: 0.4 ms)
-        whole = np.abs(frame[::step, ::step].astype(np.int16) - self._tissue[::step, ::step]).max(axis=2)
-        noise = float(np.median(whole[self._known[::step, ::step]])) if self._known[::step, ::step].any() else 0.0
+        known = self._known[::step, ::step]
+        if not known.any():
+            noise = 0.0
+        else:
+            whole = np.abs(frame[::step, ::step].astype(np.int16) - self._tissue[::step, ::step]).max(axis=2)
+            noise = float(np.median(whole[known]))
         return float(np.mean(change[ring] > self._STALE_CHANGE * max(noise, 1.0))) > self._STALE_SHARE
 
 

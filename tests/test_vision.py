@@ -631,6 +631,16 @@ def test_the_cnn_run_in_windows_round_candidates_equals_the_whole_frame_there():
         inside[y:y + h, x:x + w] = True
     assert np.abs(part[inside] - full[inside]).max() < 1e-4
     assert not part[:100, 300:500].any()  # not run far from every box
+    # Two windows that overlap a little stay two (their bounding window would run twice the
+    # pixels): the map is the whole frame's inside both boxes, and the off-diagonal corner of
+    # their bounding box is not run.
+    near = [(100, 100, 30, 30), (300, 300, 30, 30)]
+    part = m.probabilities(img, boxes=near)
+    inside = np.zeros(img.shape[:2], bool)
+    for x, y, w, h in near:
+        inside[y:y + h, x:x + w] = True
+    assert np.abs(part[inside] - full[inside]).max() < 1e-4
+    assert not part[20:60, 380:440].any() and not part[380:440, 20:60].any()
     # Windows that would cover most of the frame: the whole frame runs instead.
     many = [(x, y, 30, 30) for x in range(40, 740, 140) for y in range(40, 560, 140)]
     assert np.allclose(m.probabilities(img, boxes=many), full, atol=1e-6)

@@ -46,14 +46,15 @@ def cnn_input(image: np.ndarray, scale: float = CNN_SCALE) -> np.ndarray:
     """(CNN_CHANNELS, h, w) float32 network input of a BGR uint8 frame at ``scale`` of its size."""
     img = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     f = img.astype(np.float32) * (1.0 / 255.0)
-    lit = f.max(axis=2) > 0.06
+    planes = cv2.split(f)  # contiguous channels: NumPy's reductions over a last axis of 3 are slow
+    lit = cv2.max(cv2.max(planes[0], planes[1]), planes[2]) > 0.06
     if lit.sum() < 100:
         lit = np.ones_like(lit)
     out = np.empty((CNN_CHANNELS,) + lit.shape, np.float32)
     sub = f[::3, ::3][lit[::3, ::3]]
     med = np.median(sub, axis=0) if len(sub) else np.full(3, 0.5, np.float32)
     for c in range(3):
-        out[c] = np.log((f[..., c] + 0.01) / (float(med[c]) + 0.01))
+        np.log((planes[c] + 0.01) / (float(med[c]) + 0.01), out=out[c])
     np.clip(out[:3], -3.0, 3.0, out=out[:3])
     out[:3, ~lit] = 0.0
     out[3] = lit
@@ -114,13 +115,14 @@ class CnnModel:
             windows = self._windows(boxes, x.shape[1:], (H, W))
             if windows is not None:
                 out = np.zeros((H, W, 3), np.float32)
-                for y0, y1, x0, x1 in windows:
+                for (y0, y1, x0, x1), (cy0, cy1, cx0, cx1) in windows:
                     p = cv2.resize(self._run(x[:, y0:y1, x0:x1]), None, fx=2.0, fy=2.0,
                                    interpolation=cv2.INTER_LINEAR)
-                    # Bilinear upsampling reads one input pixel beyond the window: its outer ring
-                    # is not the whole frame's, and the windows' margins cover that.
-                    Y0, X0 = 2 * y0, 2 * x0
-                    out[Y0:Y0 + p.shape[0], X0:X0 + p.shape[1]] = p[:H - Y0, :W - X0]
+                    # Only the window's core is the whole frame's map: its margin is not (and
+                    # bilinear upsampling reads one input pixel beyond the core, which the
+                    # margin covers).
+                    Y0, X0, Y1, X1 = 2 * cy0, 2 * cx0, min(H, 2 * cy1), min(W, 2 * cx1)
+                    out[Y0:Y1, X0:X1] = p[Y0 - 2 * y0:Y1 - 2 * y0, X0 - 2 * x0:X1 - 2 * x0]
                 return out
         p = self._run(x)
         if full_size:
@@ -128,37 +130,49 @@ class CnnModel:
         return p
 
     def _windows(self, boxes, hw_in: tuple[int, int], hw_full: tuple[int, int]):
-        """Windows (y0, y1, x0, x1) of the network's input that cover ``boxes`` (full-size x, y, w, h)
-        with the network's reach round them, on its downsampling grid; None where running the whole
+        """Windows of the network's input that cover ``boxes`` (full-size x, y, w, h), each as
+        ((y0, y1, x0, x1) run, (y0, y1, x0, x1) core): the core holds its boxes, the run has the
+        network's reach round the core, on its downsampling grid; None where running the whole
         frame is cheaper."""
         h, w = hw_in
         H, W = hw_full
         if H != 2 * h or W != 2 * w or CNN_SCALE != 0.5 or self.reach_px >= _REACH_PROBE - 1:
             return None
         m = self.reach_px + 2
-        rects = []
-        for bx, by, bw, bh in boxes:
-            y0 = max(0, (int(by) // 2 - m) // _MULTIPLE * _MULTIPLE)
-            x0 = max(0, (int(bx) // 2 - m) // _MULTIPLE * _MULTIPLE)
-            y1 = min(h, -(-(int(np.ceil(by + bh)) // 2 + 1 + m) // _MULTIPLE) * _MULTIPLE)
-            x1 = min(w, -(-(int(np.ceil(bx + bw)) // 2 + 1 + m) // _MULTIPLE) * _MULTIPLE)
-            rects.append([y0, y1, x0, x1])
+
+        def run_of(core):
+            y0, y1, x0, x1 = core
+            return (max(0, (y0 - m) // _MULTIPLE * _MULTIPLE), min(h, -(-(y1 + m) // _MULTIPLE) * _MULTIPLE),
+                    max(0, (x0 - m) // _MULTIPLE * _MULTIPLE), min(w, -(-(x1 + m) // _MULTIPLE) * _MULTIPLE))
+
+        def area(r):
+            return (r[1] - r[0]) * (r[3] - r[2])
+
+        cores = [[int(by) // 2, int(np.ceil(by + bh)) // 2 + 1, int(bx) // 2, int(np.ceil(bx + bw)) // 2 + 1]
+                 for bx, by, bw, bh in boxes]
         merged = True
-        while merged:  # overlapping windows become one: no pixel is run twice
+        while merged:
+            # Two windows become one where the one costs no more than the two: overlapping runs
+            # are each paid for in full, and one bounding window round two far corners of the
+            # frame would run most of it (six residues ran 81-92 % of the frame as one window).
             merged = False
-            for i in range(len(rects)):
-                for j in range(i + 1, len(rects)):
-                    a, b = rects[i], rects[j]
-                    if a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]:
-                        rects[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
-                        del rects[j]
+            for i in range(len(cores)):
+                for j in range(i + 1, len(cores)):
+                    a, b = cores[i], cores[j]
+                    both = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
+                    if area(run_of(both)) <= area(run_of(a)) + area(run_of(b)):
+                        cores[i] = both
+                        del cores[j]
                         merged = True
                         break
                 if merged:
                     break
-        if sum((r[1] - r[0]) * (r[3] - r[2]) for r in rects) > 0.6 * h * w:
+        runs = [run_of(c) for c in cores]
+        # Each run has a fixed cost beside its pixels (measured: 0.92 of the frame in windows took
+        # 0.87 of its time); past 0.9 the whole frame is run.
+        if sum(area(r) for r in runs) > 0.9 * h * w:
             return None
-        return [tuple(r) for r in rects]
+        return [(r, tuple(c)) for r, c in zip(runs, cores)]
 
     def save(self, path: str | Path) -> Path:
         """Write the model as ``.onnx`` with its record and second stage in the metadata (atomically)."""

@@ -96,7 +96,6 @@ def pixel_features(image: np.ndarray, scale: float = WORK_SCALE, *, with_lit: bo
     v15 = cv2.GaussianBlur(v_rel, (0, 0), 1.5)
     v4 = cv2.GaussianBlur(v_rel, (0, 0), 4.0)
     hue = cv2.cvtColor(img, cv2.COLOR_BGR2HSV_FULL)[..., 0].astype(np.float32) * (2 * np.pi / 256.0)
-    out = np.empty(value.shape + (len(FEATURE_NAMES),), np.float32)
     cols = [
         lambda: b / total, lambda: g / total, lambda: white, lambda: white - med_w,
         lambda: white - local(white, 4), lambda: white - local(white, 12), lambda: white - local(white, 30),
@@ -111,7 +110,8 @@ def pixel_features(image: np.ndarray, scale: float = WORK_SCALE, *, with_lit: bo
         lambda: value / (local(value, 60) + 1e-3), lambda: sat - local(sat, 60),
         lambda: _ridge(white, 2.0), lambda: _ridge(white, 5.0),
     ]
-    for i, col in enumerate(cols):
-        out[..., i] = col()
+    # One interleaving merge of the planes: writing them one by one into the (h, w, F) array
+    # strides across it F times (7.1 against 2.7 ms a frame).
+    out = cv2.merge([np.asarray(col(), np.float32) for col in cols])
     out[~lit] = 0.0
     return (out, lit) if with_lit else out

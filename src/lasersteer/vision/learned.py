@@ -126,10 +126,13 @@ class PixelModel:
         z -= z.max(axis=0)
         np.exp(z, out=z)
         z /= z.sum(axis=0)
-        p = np.empty((h * w, z.shape[0]), np.float32)
-        p[lit_rows] = z[:, :-1].T
-        p[~lit_rows] = z[:, -1]
-        p = p.reshape(h, w, -1)
+        # Scattered back class by class (contiguous planes) and interleaved once.
+        planes = []
+        for zc in z:
+            q = np.full(h * w, zc[-1], np.float32)
+            q[lit_rows] = zc[:-1]
+            planes.append(q.reshape(h, w))
+        p = cv2.merge(planes)
         if full_size:
             H, W = image.shape[:2]
             p = cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR)

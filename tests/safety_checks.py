@@ -32,6 +32,9 @@ class IgnoresRegion(LaserGate):
     def allowed(self, region_id, xy, inset_px: float = 0.0, inset_cov_px2=None, tail_px=None) -> bool:
         return xy is not None
 
+    def all_allowed(self, region_id, points, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
+        return True
+
 
 class IgnoresFaults(LaserGate):
     """Fires through an active fault."""

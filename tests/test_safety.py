@@ -45,6 +45,63 @@ def test_gate_never_fires_outside_the_allowed_area(seed, margin, stream_seed):
     assert fired > 0  # the stream reaches the surgical branch: the invariant was really tested
 
 
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), pts_seed=st.integers(0, 2**31), with_cov=st.booleans(),
+       inset=st.sampled_from([0.0, 1.5]))
+def test_the_gate_tests_a_sweep_as_it_tests_each_of_its_points(seed, pts_seed, with_cov, inset):
+    # A decision tests the points ahead of the spot together (all_allowed); it must answer as the
+    # points tested one by one, near the outline (where the insets and the ellipse decide) and on
+    # a no-fire band. Points may not all be in one region, as a sweep leaving it is not.
+    labels = safety_checks._labels(seed)
+    plan = plan_scan(labels=labels, start=(1.0, 1.0), small_regions="treat", no_fire=_band(seed))
+    gate = LaserGate(plan.regions, 5.0, no_fire=plan.no_fire)
+    rng = np.random.default_rng(pts_seed)
+    r = plan.regions[int(rng.integers(len(plan.regions)))]
+    edge = shapely.get_coordinates(r.polygon.boundary)
+    cov = None
+    if with_cov:
+        a = rng.normal(0.0, 0.6, (2, 2)) * rng.uniform(0.2, 1.5, (2, 1))  # often elongated
+        cov = a @ a.T + 0.01 * np.eye(2)
+    centre = np.asarray(r.centroid, float)
+    for _ in range(12):
+        # A short sweep from inside towards the outline and past it: its first points pass, the
+        # later ones meet the insets, the ellipse and the edge.
+        e = edge[int(rng.integers(len(edge)))]
+        inward = (centre - e) / max(float(np.hypot(*(centre - e))), 1e-9)
+        start = e + inward * rng.uniform(0.5, 6.0)
+        way = (-inward + rng.normal(0.0, 0.7, 2)) * rng.uniform(0.0, 8.0)
+        pts = start + np.outer(np.linspace(0.0, 1.0, int(rng.integers(1, 9))), way)
+        together = gate.all_allowed(r.id, pts, inset, cov)
+        assert together == all(gate.all_allowed(r.id, [p], inset, cov) for p in pts)
+        assert together == all(gate.allowed(r.id, p, inset, cov) for p in pts)
+    assert gate.all_allowed(r.id, []) and not gate.all_allowed(None, [r.centroid])
+    assert not gate.all_allowed(r.id, [r.centroid, (np.nan, 1.0)])
+
+
+def test_the_error_s_ellipse_is_tested_round_every_point_of_a_sweep():
+    # Where the error is long along an edge the nearest one is not (beside a corner), that edge's
+    # normal passes a point whose error ellipse crosses the other: only the ellipse refuses it, and
+    # it must wherever in the sweep the point lies.
+    import dataclasses
+
+    labels = np.zeros(SHAPE, np.uint8)
+    labels[20:100, 20:50] = 1
+    labels[70:100, 20:130] = 1  # an L
+    plan = plan_scan(labels=labels, start=(1.0, 1.0), small_regions="treat")
+    (r,) = plan.regions
+    gate = LaserGate(plan.regions, 5.0)
+    normal_only = LaserGate(plan.regions, 5.0, dataclasses.replace(gate.config, ellipse_inset=False))
+    cov = np.diag([4.0, 0.05])  # long across the image
+    grid = [(x, y) for x in np.arange(15.0, 135.0, 0.5) for y in np.arange(15.0, 105.0, 0.5)]
+    by_ellipse = [p for p in grid if normal_only.allowed(r.id, p, 0.0, cov) and not gate.allowed(r.id, p, 0.0, cov)]
+    assert by_ellipse  # the ellipse decides somewhere here: the case is really tested
+    inside = (35.0, 85.0)
+    assert gate.allowed(r.id, inside, 0.0, cov)
+    for p in by_ellipse[:: max(1, len(by_ellipse) // 10)]:
+        assert not gate.all_allowed(r.id, [inside, p], 0.0, cov)
+        assert not gate.all_allowed(r.id, [p, inside], 0.0, cov)
+
+
 def test_gate_margin_is_at_most_half_the_spot():
     regions = plan_scan(labels=_labels(1), start=(1.0, 1.0), small_regions="treat").regions
     with pytest.raises(PlanningError, match="half the spot"):

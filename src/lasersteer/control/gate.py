@@ -89,43 +89,57 @@ class LaserGate:
         ``tail_px`` (N, 2), when given: recent prediction errors (px); ``xy`` moved by any one of
         them must still lie in the allowed area and off the keep-out zone (a scale does not bound
         a stick-slip drive's rare slips; their own worst values do, edge, corner or narrow neck)."""
-        if region_id is None or region_id not in self._allowed or xy is None:
+        if xy is None or not self.all_allowed(region_id, [(float(xy[0]), float(xy[1]))], inset_px, inset_cov_px2):
             return False
-        x, y = float(xy[0]), float(xy[1])
-        if not (np.isfinite(x) and np.isfinite(y)):
+        return tail_px is None or self._survives(region_id, (float(xy[0]), float(xy[1])),
+                                                  np.asarray(tail_px, float).reshape(-1, 2))
+
+    def all_allowed(self, region_id: int | None, points, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
+        """Whether every spot centre of ``points`` (N, 2) may burn in region ``region_id``: the
+        tests of :meth:`allowed` (its ``tail_px`` aside), on all the points at once (a decision
+        tests eight points of the sweep ahead; one by one, that was a millisecond a frame)."""
+        pts = np.asarray(points, float).reshape(-1, 2)
+        if not len(pts):
+            return True
+        if region_id is None or region_id not in self._allowed or not np.isfinite(pts).all():
             return False
-        if self._no_fire is not None and shapely.intersects_xy(self._no_fire, x, y):
+        x, y = pts[:, 0], pts[:, 1]
+        area = self._allowed[region_id]
+        if self._no_fire is not None and shapely.intersects_xy(self._no_fire, x, y).any():
             return False
-        if not shapely.contains_xy(self._allowed[region_id], x, y):
+        if not shapely.contains_xy(area, x, y).all():
             return False
         if inset_cov_px2 is not None:
-            p = shapely.Point(x, y)
+            p = shapely.points(pts)
             for edge in (self._edges[region_id], self._no_fire):
                 if edge is None:
                     continue
-                qx, qy = shapely.get_coordinates(shapely.shortest_line(edge, p))[0]
-                away = np.array([x - qx, y - qy])
-                dist = float(np.hypot(*away))
-                if dist <= 1e-9:
+                # Each point's nearest point on the edge: the first end of its shortest line.
+                near = shapely.get_coordinates(shapely.shortest_line(edge, p)).reshape(-1, 2, 2)[:, 0]
+                away = pts - near
+                dist = np.hypot(away[:, 0], away[:, 1])
+                if (dist <= 1e-9).any():
                     return False
-                if dist < self.config.prediction_sigmas * directional_scale(inset_cov_px2, away):
+                if any(dist[i] < self.config.prediction_sigmas * directional_scale(inset_cov_px2, away[i])
+                       for i in range(len(pts))):
                     return False
             # The nearest edge's normal is not the only way out: an error along the edge leaves
             # a curved or cornered area too (a drive chattering across the path near a bend).
             # The error's ellipse, at the same sigmas, must lie inside along both its axes.
-            if self.config.ellipse_inset and not self._ellipse_inside(region_id, x, y, inset_cov_px2):
+            if self.config.ellipse_inset and not self._ellipse_inside(region_id, pts, inset_cov_px2):
                 return False
         elif inset_px > 0:
-            p = shapely.Point(x, y)
-            if shapely.distance(self._edges[region_id], p) < inset_px:
+            p = shapely.points(pts)
+            if (shapely.distance(self._edges[region_id], p) < inset_px).any():
                 return False
-            if self._no_fire is not None and shapely.distance(self._no_fire, p) < inset_px:
+            if self._no_fire is not None and (shapely.distance(self._no_fire, p) < inset_px).any():
                 return False
-        return tail_px is None or self._survives(region_id, (x, y), np.asarray(tail_px, float).reshape(-1, 2))
+        return True
 
-    def _ellipse_inside(self, region_id: int, x: float, y: float, cov_px2) -> bool:
-        """The ends of the error ellipse's axes round (x, y), at ``prediction_sigmas`` of the
-        error's scale along each, lie in the allowed area and off the keep-out zone."""
+    def _ellipse_inside(self, region_id: int, pts: np.ndarray, cov_px2) -> bool:
+        """The ends of the error ellipse's axes round each of ``pts`` (N, 2), at
+        ``prediction_sigmas`` of the error's scale along each, lie in the allowed area and off the
+        keep-out zone."""
         c = np.asarray(cov_px2, float)
         key = c.tobytes()
         if self._ellipse is None or self._ellipse[0] != key:
@@ -133,7 +147,7 @@ class LaserGate:
             lam, axes = np.linalg.eigh(0.5 * (c + c.T))
             reach = self.config.prediction_sigmas * _MEAN_NORM * np.sqrt(np.maximum(lam, 0.0))
             self._ellipse = (key, np.concatenate([(axes * reach).T, -(axes * reach).T]))
-        ends = np.array([[x, y]]) + self._ellipse[1]
+        ends = (pts[:, None, :] + self._ellipse[1][None]).reshape(-1, 2)
         if not shapely.contains_xy(self._allowed[region_id], ends[:, 0], ends[:, 1]).all():
             return False
         return self._no_fire is None or not shapely.intersects_xy(self._no_fire, ends[:, 0], ends[:, 1]).any()
@@ -195,7 +209,7 @@ class LaserGate:
             return "aim", "off the path"
         ahead = ([] if predicted_xy is None else [predicted_xy]) + ([] if sweep_xy is None else
                                                                    list(np.asarray(sweep_xy, float)))
-        if not all(self.allowed(region_id, p, inset, cov) for p in ahead):
+        if not self.all_allowed(region_id, ahead, inset, cov):
             return "aim", "leaving the region"
         # The points are allowed (above): only the slips are left to test.
         if tail is not None and not all(self._survives(region_id, p, tail) for p in ahead):

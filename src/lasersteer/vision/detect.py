@@ -46,6 +46,7 @@ peak (sub-pixel), refined by a round fit to the unclipped pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -182,10 +183,64 @@ def _as_float_bgr(image: np.ndarray) -> np.ndarray:
     raise ImageError(f"frame has dtype {image.dtype}; give uint8, uint16 or float pixels")
 
 
+def channel_max(x: np.ndarray) -> np.ndarray:
+    """The largest channel of an (..., C) array: the same values as ``x.max(axis=-1)``, which NumPy
+    reduces 20 times slower over a last axis of 3 (260 against 13 µs on an 81x81 crop, the spot's
+    search window, several times a frame)."""
+    out = np.maximum(x[..., 0], x[..., 1])
+    for c in range(2, x.shape[-1]):
+        np.maximum(out, x[..., c], out=out)
+    return out
+
+
+def channel_min(x: np.ndarray) -> np.ndarray:
+    """The smallest channel of an (..., C) array (``x.min(axis=-1)``'s values; see :func:`channel_max`)."""
+    out = np.minimum(x[..., 0], x[..., 1])
+    for c in range(2, x.shape[-1]):
+        np.minimum(out, x[..., c], out=out)
+    return out
+
+
+def median_1d(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array of finite values, bit for bit, by a partition: the per-frame spot
+    search takes several medians of a few hundred values, where np.median's own overhead is most
+    of the cost."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    if np.issubdtype(x.dtype, np.integer):  # NumPy averages integers in float64
+        return (float(part[k - 1]) + float(part[k])) / 2
+    return float((part[k - 1] + part[k]) / 2)
+
+
+def percentile_1d(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (linear interpolation) of a 1-D array of finite values, bit for bit,
+    by a partition (see :func:`median_1d`)."""
+    n = len(x)
+    v = (n - 1) * (q / 100.0)
+    i = int(np.floor(v))
+    j = min(i + 1, n - 1)
+    g = v - i
+    part = np.partition(x, (i, j) if j != i else i)
+    a, b = part[i], part[j]
+    diff = b - a
+    # NumPy's own lerp: from the nearer end, so that g = 1 gives b exactly.
+    return float(a + diff * g if g < 0.5 else b - diff * (1 - g))
+
+
+@lru_cache(maxsize=1)
+def _gesv():
+    from scipy.linalg.lapack import dgesv
+
+    return dgesv
+
+
 def glint_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) -> np.ndarray:
     """Boolean mask of specular glints: all three channels near saturation."""
     im = _as_float_bgr(image)
-    return im.min(axis=2) >= config.glint_min_channel
+    return channel_min(im) >= config.glint_min_channel
 
 
 def _masked_blur(x: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
@@ -198,8 +253,8 @@ def region_mask(image: np.ndarray, config: DetectorConfig = DetectorConfig()) ->
     """Boolean (H, W) mask of the residues found in ``image`` (steps 1-6 of the module docstring)."""
     im = _as_float_bgr(image)
     b, g, r = im[..., 0], im[..., 1], im[..., 2]
-    value = im.max(axis=2)
-    glint = im.min(axis=2) >= config.glint_min_channel
+    value = channel_max(im)
+    glint = channel_min(im) >= config.glint_min_channel
     k = 2 * config.glint_margin_px + 1
     near_glint = cv2.dilate(glint.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
     valid = (value > config.dark_level) & ~near_glint
@@ -455,8 +510,8 @@ def _robust_z(x: np.ndarray, valid: np.ndarray):
     """z(value): how many robust standard deviations (1.4826 MAD) of ``x[::3, ::3]`` over ``valid``
     (the lit view, subsampled alike; all of it where it is tiny) a value lies above their median."""
     vals = x[::3, ::3][valid] if valid.sum() >= 50 else x[::3, ::3].ravel()
-    med = float(np.median(vals))
-    sig = 1.4826 * float(np.median(np.abs(vals - med))) + 1e-6
+    med = median_1d(vals)
+    sig = 1.4826 * median_1d(np.abs(vals - med)) + 1e-6
     return lambda value: (value - med) / sig
 
 
@@ -499,7 +554,7 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: 
         # chroma, a vessel's rim), and a faint one must be all its own colour.
         if faint_ok and _FAINT_PURITY <= purity <= _MAX_PURITY and v >= _FAINT_SCORE:
             if noise is None:
-                lit = im[::3, ::3].max(axis=2) > 0.04
+                lit = channel_max(im[::3, ::3]) > 0.04
                 rise = cv2.GaussianBlur(np.ascontiguousarray(channel_diff), (0, 0), max(0.8, d / 4))
                 noise = [_robust_z(x, lit) for x in (sm, rise)]
             # The beam adds light in its colour: its own channel rises far above that channel's
@@ -547,7 +602,7 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     diff = im - bg
     # A spot on whitish tissue saturates its core (the surgical beam's always): clipped pixels say
     # nothing of colour, and the round fit below leaves them out.
-    unclipped = im.max(axis=2) < 0.985
+    unclipped = channel_max(im) < 0.985
     cands = []
     for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
         sc = _spot_score(diff, colour)
@@ -671,7 +726,7 @@ def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d
     ref = _as_float_bgr(tissue)
     if ref.shape != im.shape:
         return None
-    added = (im - ref).max(axis=2)
+    added = channel_max(im - ref)
     bk = int(2 * np.ceil(2 * d) + 1)
     if known is not None and not known.all():
         added[~known] = 0.0
@@ -701,7 +756,7 @@ def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | No
     peak = float(dog[iy, ix])
     if not clear(peak) or not _compact(added, iy, ix, d):
         return None
-    valid = unclipped & (ref.max(axis=2) < 0.985)
+    valid = unclipped & (channel_max(ref) < 0.985)
     fit = _fit_round_spot(added, valid if known is None else valid & known, float(ix), float(iy), d)
     if fit is not None:
         return fit, peak, _partly_clipped(valid, fit[0], fit[1], d)
@@ -723,8 +778,8 @@ def _refit_added(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None
     x0, x1, y0, y1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
     im = _as_float_bgr(image[y0:y1, x0:x1])
     ref = _as_float_bgr(tissue[y0:y1, x0:x1])
-    added = (im - ref).max(axis=2)
-    unclipped = (im.max(axis=2) < 0.985) & (ref.max(axis=2) < 0.985)
+    added = channel_max(im - ref)
+    unclipped = (channel_max(im) < 0.985) & (channel_max(ref) < 0.985)
     # Partly behind a glint, the visible part's fit leans away from it (1-3 px in the paper
     # mode's sweeps over glints): the colour's centre and its ``partial`` flag stand.
     if _partly_clipped(unclipped, found.xy[0] - x0, found.xy[1] - y0, d):
@@ -777,7 +832,7 @@ def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None,
     k = int(np.ceil(d / 2))
     if not clear(float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max())):
         return None
-    own = _added_light_spot(im, tissue[y0:y1, x0:x1], kn, im.max(axis=2) < 0.985, d, got)
+    own = _added_light_spot(im, tissue[y0:y1, x0:x1], kn, channel_max(im) < 0.985, d, got)
     if own is None:
         return True, None
     (x, y, sigma), peak, partial = own
@@ -819,8 +874,9 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
     iy, ix = np.nonzero(ok)
     Z = score[ya:yb, xa:xb][iy, ix].astype(np.float64)
     X, Y = ix + float(xa), iy + float(ya)
-    b = float(np.percentile(Z, 20))
+    b = percentile_1d(Z, 20)
     p = np.array([x, y, max(0.6, d / 3.0), float(Z.max() - b), b])
+    gesv = _gesv()
     for _ in range(iterations):
         dx, dy = X - p[0], Y - p[1]
         r2 = dx * dx + dy * dy
@@ -835,12 +891,14 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
         Jm[:, 3] = e
         Jm[:, 4] = 1.0
         H = Jm.T @ Jm
-        try:
-            step = np.linalg.solve(H + 1e-9 * np.trace(H) * np.eye(5), Jm.T @ res)
-        except np.linalg.LinAlgError:
+        # LAPACK's gesv, as np.linalg.solve calls it (the same step, bit for bit), without its
+        # wrapper's 40 µs: a fit takes 3-5 steps, twice a frame.
+        H.flat[::6] += 1e-9 * np.trace(H)  # H + 1e-9 tr(H) I, in place
+        _, _, step, info = gesv(H, Jm.T @ res)
+        if info != 0:  # a singular system: np.linalg.solve's LinAlgError
             return None
         p = p + step
-        if not np.all(np.isfinite(p)) or p[2] <= 0.2 or p[3] <= 0:
+        if not np.isfinite(p).all() or p[2] <= 0.2 or p[3] <= 0:
             return None
         if abs(step[0]) + abs(step[1]) < 2e-3:
             break

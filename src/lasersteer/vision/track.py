@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
 from ..regions import Region
-from .detect import DetectorConfig, SpotMeasurement, fill_spot, find_spot, with_spot_colour
+from .detect import DetectorConfig, SpotMeasurement, channel_max, fill_spot, find_spot, median_1d, with_spot_colour
 from .residues import detect_regions
 
 __all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "SpotTracker", "check_frame", "detection_pool"]
@@ -246,14 +246,14 @@ class SpotTracker:
         ring = (d2 <= r_out ** 2) & (d2 > r_in ** 2) & self._known[by0:by1, bx0:bx1]
         if ring.sum() < 4 * d:
             return False
-        change = np.abs(frame[by0:by1, bx0:bx1].astype(np.int16) - self._tissue[by0:by1, bx0:bx1]).max(axis=2)
+        change = channel_max(np.abs(frame[by0:by1, bx0:bx1].astype(np.int16) - self._tissue[by0:by1, bx0:bx1]))
         step = 16  # ~1700 samples: enough for a median, and 0.1 ms (every 8th pixel: 0.4 ms)
         known = self._known[::step, ::step]
         if not known.any():
             noise = 0.0
         else:
-            whole = np.abs(frame[::step, ::step].astype(np.int16) - self._tissue[::step, ::step]).max(axis=2)
-            noise = float(np.median(whole[known]))
+            whole = channel_max(np.abs(frame[::step, ::step].astype(np.int16) - self._tissue[::step, ::step]))
+            noise = median_1d(whole[known])
         return float(np.mean(change[ring] > self._STALE_CHANGE * max(noise, 1.0))) > self._STALE_SHARE
 
 

@@ -206,6 +206,8 @@ def median_1d(x: np.ndarray) -> float:
     search takes several medians of a few hundred values, where np.median's own overhead is most
     of the cost."""
     n = len(x)
+    if n == 0:
+        return float("nan")  # as np.median of nothing (without its warning)
     k = n // 2
     if n % 2:
         return float(np.partition(x, k)[k])

@@ -928,3 +928,38 @@ def test_a_spot_centred_on_the_light_it_adds_is_as_close_and_the_setting_is_chec
     assert all(e is not None and e <= 1.0 for e in errors) and not claims, errors
     with pytest.raises(InputError):
         DetectorConfig(spot_centre="centroid")
+
+
+def test_the_spot_search_s_fast_statistics_are_numpy_s_bit_for_bit():
+    # The per-frame spot search replaced NumPy's slow paths by cheaper ones that must give the
+    # same values exactly: a different last bit moves a closed loop's whole trajectory.
+    from lasersteer.vision.detect import channel_max, channel_min, median_1d, percentile_1d
+
+    rng = np.random.default_rng(7)
+    for t in range(400):
+        n = int(rng.integers(1, 300))
+        dtype = (np.float32, np.float64, np.int16)[t % 3]
+        x = rng.normal(0.0, rng.uniform(0.01, 50.0), n)
+        x = (np.round(x) if dtype is np.int16 else np.round(x, 1) if t % 5 == 0 else x).astype(dtype)
+        assert median_1d(x) == float(np.median(x))
+        if dtype is not np.int16:
+            q = float(rng.choice([20.0, 50.0, 97.0, rng.uniform(0, 100)]))
+            assert percentile_1d(x.astype(np.float64), q) == float(np.percentile(x.astype(np.float64), q))
+    assert np.isnan(median_1d(np.zeros(0, np.float32)))
+    im = rng.uniform(0, 1, (17, 23, 3)).astype(np.float32)
+    assert np.array_equal(channel_max(im), im.max(axis=2)) and np.array_equal(channel_min(im), im.min(axis=2))
+    d = rng.integers(-255, 256, (9, 11, 3)).astype(np.int16)
+    assert np.array_equal(channel_max(d), d.max(axis=2))
+
+
+def test_the_round_spot_fit_refuses_a_singular_system():
+    # LAPACK's gesv is called directly (np.linalg.solve's wrapper cost most of the fit): a flat
+    # score gives a singular system, which must end the fit (None) as the LinAlgError did.
+    from lasersteer.vision.detect import _fit_round_spot
+
+    flat = np.zeros((30, 30))
+    assert _fit_round_spot(flat, np.ones((30, 30), bool), 15.0, 15.0, 5.0) is None
+    yy, xx = np.mgrid[0:30, 0:30]
+    spot = np.exp(-((xx - 14.3) ** 2 + (yy - 15.6) ** 2) / (2 * 1.7 ** 2))
+    fit = _fit_round_spot(spot, np.ones((30, 30), bool), 15.0, 15.0, 5.0)
+    assert fit is not None and abs(fit[0] - 14.3) < 1e-3 and abs(fit[1] - 15.6) < 1e-3 and abs(fit[2] - 1.7) < 1e-3

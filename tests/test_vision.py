@@ -954,7 +954,7 @@ def test_the_spot_search_s_fast_statistics_are_numpy_s_bit_for_bit():
 
 def test_the_round_spot_fit_refuses_a_singular_system():
     # LAPACK's gesv is called directly (np.linalg.solve's wrapper cost most of the fit): a flat
-    # score gives a singular system, which must end the fit (None) as the LinAlgError did.
+    # score (a singular system) must end the fit with None, as before, and a round spot still fits.
     from lasersteer.vision.detect import _fit_round_spot
 
     flat = np.zeros((30, 30))

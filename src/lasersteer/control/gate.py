@@ -89,10 +89,12 @@ class LaserGate:
         ``tail_px`` (N, 2), when given: recent prediction errors (px); ``xy`` moved by any one of
         them must still lie in the allowed area and off the keep-out zone (a scale does not bound
         a stick-slip drive's rare slips; their own worst values do, edge, corner or narrow neck)."""
-        if xy is None or not self.all_allowed(region_id, [(float(xy[0]), float(xy[1]))], inset_px, inset_cov_px2):
+        if xy is None:
             return False
-        return tail_px is None or self._survives(region_id, (float(xy[0]), float(xy[1])),
-                                                  np.asarray(tail_px, float).reshape(-1, 2))
+        p = (float(xy[0]), float(xy[1]))
+        if not self.all_allowed(region_id, [p], inset_px, inset_cov_px2):
+            return False
+        return tail_px is None or self._survives(region_id, p, np.asarray(tail_px, float).reshape(-1, 2))
 
     def all_allowed(self, region_id: int | None, points, inset_px: float = 0.0, inset_cov_px2=None) -> bool:
         """Whether every spot centre of ``points`` (N, 2) may burn in region ``region_id``: the

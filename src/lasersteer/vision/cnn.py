@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .detect import channel_max
 from .learned import candidate_scores
 
 __all__ = ["CnnModel", "cnn_input", "load_cnn", "default_cnn", "DEFAULT_CNN_PATH", "CNN_SCALE", "CNN_CHANNELS"]
@@ -46,15 +47,14 @@ def cnn_input(image: np.ndarray, scale: float = CNN_SCALE) -> np.ndarray:
     """(CNN_CHANNELS, h, w) float32 network input of a BGR uint8 frame at ``scale`` of its size."""
     img = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     f = img.astype(np.float32) * (1.0 / 255.0)
-    planes = cv2.split(f)  # contiguous channels: NumPy's reductions over a last axis of 3 are slow
-    lit = cv2.max(cv2.max(planes[0], planes[1]), planes[2]) > 0.06
+    lit = channel_max(f) > 0.06
     if lit.sum() < 100:
         lit = np.ones_like(lit)
     out = np.empty((CNN_CHANNELS,) + lit.shape, np.float32)
     sub = f[::3, ::3][lit[::3, ::3]]
     med = np.median(sub, axis=0) if len(sub) else np.full(3, 0.5, np.float32)
     for c in range(3):
-        np.log((planes[c] + 0.01) / (float(med[c]) + 0.01), out=out[c])
+        np.log((f[..., c] + 0.01) / (float(med[c]) + 0.01), out=out[c])
     np.clip(out[:3], -3.0, 3.0, out=out[:3])
     out[:3, ~lit] = 0.0
     out[3] = lit

@@ -134,4 +134,6 @@ def test_simulate_and_bench_commands(tmp_path, capsys):
 
 def test_simulate_rejects_an_unknown_look_before_it_starts(capsys, tmp_path):
     _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--look", "sepia"], "unknown look")
+    _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--plan-start", "middle"],
+                    "unknown plan start")
     assert not (tmp_path / "run").exists()

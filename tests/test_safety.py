@@ -1,6 +1,7 @@
 """Safety: the gate's invariant (property-based), no-fire zones, fault scenarios, bad input."""
 
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -212,7 +213,7 @@ def test_after_a_tissue_shift_the_spot_is_not_measured_against_the_tissue_where_
     assert run.metrics["surgical_frames_outside_allowed"] == 0
     told, looks = SpotTracker.tissue_moved, SpotTracker._changed_round
     try:
-        SpotTracker.tissue_moved = lambda self: None  # a memory that is never told ...
+        SpotTracker.tissue_moved = lambda self, by_px=None: None  # a memory that is never told ...
         untold, _ = after_the_shift(simulate(SimConfig(**cfg)))
         SpotTracker._changed_round = lambda self, *a: False  # ... nor looks round it
         stale, _ = after_the_shift(simulate(SimConfig(**cfg)))
@@ -292,13 +293,61 @@ def test_a_false_spot_that_stands_still_does_not_drive_the_tool_away():
     # the true spot went ~900 px (about 100 mm at the tissue) before the stall's stop at 8 s. The
     # motion the spot does not show is now accounted until it follows, and the drive held beyond
     # four spot diameters of it.
+    # (The probe's search for the light that moved, which finds the true spot here, is off: this
+    # test is of the bound, for a false spot the search cannot see past.)
     cfg = dict(seed=2001, look="bright-raw", regions_from="truth", max_time_s=20.0)
-    r = simulate(SimConfig(**cfg))
+    r = simulate(SimConfig(control=ControlConfig(relocate_by_motion=False), **cfg))
     assert "not followed the commands" in (r.metrics["stop_reason"] or "")
     assert _excursion_px(r) < 60.0, _excursion_px(r)
     assert r.metrics["surgical_frames_outside_allowed"] == 0
-    unbounded = simulate(SimConfig(control=ControlConfig(unfollowed_spots=1e9), **cfg))
+    unbounded = simulate(SimConfig(control=ControlConfig(unfollowed_spots=1e9, relocate_by_motion=False), **cfg))
     assert _excursion_px(unbounded) > 300.0, "the case no longer shows the false spot: find another"
+
+
+def test_a_probe_finds_the_true_spot_by_the_motion_it_gives_it():
+    # The same run: the false spot (a glint 60 px from the beam) stands still through the probe,
+    # while the true, faint spot moves as the probe tells it to. The light that moved is the
+    # spot: the tracker follows it, and the steering drives the true spot from there.
+    # With the Jacobian estimated, the identification's pulses move the true spot and not the
+    # glint: the identification never ended (40 s) before a growing pulse that showed nothing
+    # made it look for the light that moved.
+    for jacobian, why in (("model", "probe"), ("estimated", "identification pulse")):
+        r = simulate(SimConfig(seed=2001, look="bright-raw", regions_from="truth", jacobian=jacobian, max_time_s=3.0))
+        moved = [e for e in r.metrics["events"] if e["event"] == "relocated"]
+        assert moved and (why in moved[0]["detail"] or why == "probe"), (jacobian, r.metrics["events"])
+        t0 = moved[0]["t_s"]
+        T = r.trajectory
+        # The camera's frame shows the spot a frame or two before the row's true position (the
+        # identification's pulses move it fast): each measurement against the nearest of those.
+        off = [min(np.hypot(row["measured_x"] - T[j]["true_x"], row["measured_y"] - T[j]["true_y"])
+                   for j in range(max(0, i - 2), i + 1))
+               for i, row in enumerate(T) if t0 <= row["t_s"] <= t0 + 0.4 and row["measured_x"] is not None]
+        assert len(off) >= 5 and max(off) < 1.5, (jacobian, off)
+        before = [row for row in r.trajectory if row["t_s"] < t0 and row["measured_x"] is not None]
+        assert min(np.hypot(row["measured_x"] - row["true_x"], row["measured_y"] - row["true_y"])
+                   for row in before) > 10, jacobian  # what was measured until then: the glint
+        assert r.metrics["surgical_frames_outside_allowed"] == 0
+
+
+def test_a_spot_no_search_sees_is_found_by_the_motion_the_drive_gives_it():
+    # Under this look (a camera that softens after it clips) the aiming spot is too faint for a
+    # search whose beam colour is still open: the plan cannot find it (`plan_start="drive"` stands
+    # for the user's --start) and the steering saw nothing, held still and stopped after 5 s (model
+    # Jacobian) or 15 s (estimated). Moving the drive a little, aiming laser only, shows it.
+    for jacobian in ("model", "estimated"):
+        cfg = SimConfig(seed=2005, look="soft-raw", regions_from="truth", jacobian=jacobian, max_time_s=1.6,
+                        plan_start="drive")
+        r = simulate(cfg)
+        moved = [e for e in r.metrics["events"] if e["event"] == "relocated"]
+        assert moved, (jacobian, r.metrics["events"])
+        T = r.trajectory
+        assert all(row["measured_x"] is None for row in T if row["t_s"] < moved[0]["t_s"] - 0.05)  # never seen
+        off = [min(np.hypot(row["measured_x"] - T[j]["true_x"], row["measured_y"] - T[j]["true_y"])
+                   for j in range(max(0, i - 2), i + 1))
+               for i, row in enumerate(T) if row["t_s"] >= moved[0]["t_s"] and row["measured_x"] is not None]
+        assert len(off) >= 10 and np.median(off) < 0.75 and max(off) < 1.5, (jacobian, off)
+        blind = simulate(replace(cfg, control=ControlConfig(relocate_by_motion=False)))
+        assert all(row["measured_x"] is None for row in blind.trajectory), jacobian
 
 
 def test_the_account_of_unexplained_motion_grows_only_where_the_spot_does_not_follow():

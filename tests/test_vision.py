@@ -963,3 +963,112 @@ def test_the_round_spot_fit_refuses_a_singular_system():
     spot = np.exp(-((xx - 14.3) ** 2 + (yy - 15.6) ** 2) / (2 * 1.7 ** 2))
     fit = _fit_round_spot(spot, np.ones((30, 30), bool), 15.0, 15.0, 5.0)
     assert fit is not None and abs(fit[0] - 14.3) < 1e-3 and abs(fit[1] - 15.6) < 1e-3 and abs(fit[2] - 1.7) < 1e-3
+
+
+def _moved_frames(seed: int, look: str | None, rng: np.random.Generator):
+    """The spot on tissue, then moved 8 px, then back where it was, under ``look``: (frames,
+    where it was, the motion, a point on tissue for a decoy)."""
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+
+    cfg = SimConfig(seed=seed, n_regions=3 + seed % 3, look=look)
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    ys, xs = np.nonzero(scene.fov & ~scene.glints & (scene.labels == 0))
+    j, k = rng.integers(len(xs), size=2)
+    p = np.array([xs[j], ys[j]], float)
+    a = rng.uniform(0, 2 * np.pi)
+    mv = 8.0 * np.array([np.cos(a), np.sin(a)])
+    frames = []
+    for xy in (p, p + mv, p):
+        f = scene.render(xy, laser="aim", rng=rng)
+        frames.append(camera(f.image, f.fov))
+    return frames, p, mv, (float(xs[k]), float(ys[k]))
+
+
+def test_the_spot_is_found_by_the_motion_the_drive_gave_it_and_a_still_view_gives_none():
+    # A steering whose measured spot stands still while the drive is told to move it (a glint
+    # taken for a faint beam: the bright-raw closed loop, seed 2001) asks where the light that
+    # moved is. Under the looks' report seeds the spot moved 8 px is found within a pixel; two
+    # frames with the spot still never give one, JPEG looks included, whose blocks change by
+    # 10-20 grey levels where they flip (the pair of a light gone and come, its share of what
+    # stands out there, and the spot search's own word are what hold them off).
+    from lasersteer.vision import SpotTracker
+
+    rng = np.random.default_rng(7)
+    found, claimed = [], []
+    for look in ("train-raw", "held-out-raw", "bright-raw", None):
+        for seed in (1000, 1001, 1002):
+            (f0, f1, f2), p, mv, decoy = _moved_frames(seed, look, rng)
+            m = SpotTracker(5.0).relocate(f0, f1, mv, decoy)
+            found.append(None if m is None else round(float(np.hypot(*(np.asarray(m.xy) - p - mv))), 2))
+            claimed.append(SpotTracker(5.0).relocate(f0, f2, mv, decoy))
+    for look in ("train", "held-out", "bright"):
+        for seed in (1000, 1001, 1002, 1003):
+            (f0, _, f2), p, mv, decoy = _moved_frames(seed, look, rng)
+            claimed.append(SpotTracker(5.0).relocate(f0, f2, mv, decoy))
+    assert sum(e is not None and e <= 1.0 for e in found) >= 11, found
+    assert not any(claimed), [c for c in claimed if c is not None]
+
+
+def test_a_relocated_tracker_follows_the_moved_spot_and_never_takes_the_decoy_again():
+    from lasersteer.vision import SpotTracker
+    from lasersteer.vision.detect import find_moved_spot
+
+    rng = np.random.default_rng(3)
+    (f0, f1, _), p, mv, _ = _moved_frames(1001, "train-raw", rng)
+    # A decoy the whole-frame search prefers: a brighter green blob, the same in every frame.
+    decoy = (float(p[0]) + 60.0, float(p[1]))
+    if not (0 < decoy[0] < f0.shape[1] - 10):
+        decoy = (float(p[0]) - 60.0, float(p[1]))
+    frames = []
+    for f in (f0, f1):
+        g = f.copy()
+        cv2.circle(g, (int(decoy[0]), int(decoy[1])), 3, (40, 255, 40), -1)
+        frames.append(g)
+    t = SpotTracker(5.0)
+    first = t.update(frames[0])
+    assert first is not None and np.hypot(first.xy[0] - decoy[0], first.xy[1] - decoy[1]) < 2.0  # taken
+    m = t.relocate(frames[0], frames[1], mv, first.xy)
+    assert m is not None and np.hypot(*(np.asarray(m.xy) - p - mv)) <= 1.0
+    assert t.decoys and np.hypot(t.decoys[0][0] - decoy[0], t.decoys[0][1] - decoy[1]) < 2.0
+    lost = SpotTracker(5.0)
+    lost.decoys = list(t.decoys)
+    again = lost.update(frames[1])  # a whole-frame search with the decoy known
+    assert again is None or np.hypot(*(np.asarray(again.xy) - p - mv)) <= 1.5
+    assert find_moved_spot(frames[0], frames[0], 5.0, mv) is None
+    with pytest.raises(ImageError):
+        find_moved_spot(frames[0], frames[1][:10], 5.0, mv)
+
+
+def test_a_glint_brighter_than_a_faint_spot_beside_it_is_passed_over_for_the_spot():
+    # Under the bright-raw look a glint 45 px from the faint aiming spot scores higher in the
+    # beam's colour. Where the tissue memory round the spot is not known yet (a spot just taken
+    # up), the near search took the glint's peak, found it adds no light, and gave up: the spot
+    # stayed lost for seconds (closed loop, seed 2001). The next strongest peak is the spot.
+    import cv2
+
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+    import importlib
+
+    det = importlib.import_module("lasersteer.vision.detect")  # the module, not vision's detect()
+    cfg = SimConfig(seed=2001, look="bright-raw")
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    rng = np.random.default_rng(0)
+    p = np.array([372.0, 295.0])
+    first = scene.render(None, laser="off", rng=rng)
+    memory = camera(first.image, first.fov)
+    known = np.ones(memory.shape[:2], bool)
+    cv2.circle(known.view(np.uint8), (372, 295), 12, 0, -1)
+    frame = scene.render(p, laser="aim", rng=rng)
+    image = camera(frame.image, frame.fov)
+    green = DetectorConfig(spot_colour="green")
+    assert np.hypot(*(np.asarray(find_spot(image, p + 2, config=green).xy) - p)) > 30  # the glint, without memory
+    m = find_spot(image, p + 2, config=green, tissue=memory, tissue_known=known)
+    assert m is not None and np.hypot(*(np.asarray(m.xy) - p)) <= 1.0, m
+    old = det._SKIPPED_PEAKS
+    try:
+        det._SKIPPED_PEAKS = 0
+        assert find_spot(image, p + 2, config=green, tissue=memory, tissue_known=known) is None
+    finally:
+        det._SKIPPED_PEAKS = old

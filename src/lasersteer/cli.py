@@ -387,6 +387,9 @@ def simulate(
     look: str = typer.Option("none", "--look", help="Another look for the run: the tissue recoloured and every frame "
                              "through another camera (train | held-out | bright | soft, each also -raw: "
                              "without JPEG); none: the renderer's own."),
+    plan_start: str = typer.Option("image", "--plan-start", help="Where the plan starts: image (the spot found in the "
+                                   "first frame) | drive (where the drive puts it, as --start tells plan; for a "
+                                   "look whose aiming spot the first frame does not show)."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
     import dataclasses
@@ -399,6 +402,7 @@ def simulate(
         config = dataclasses.replace(config, interlock=True)
     if look != "none":
         config = dataclasses.replace(config, look=_choice(look, LOOKS, "--look", "look"))
+    config = dataclasses.replace(config, plan_start=_choice(plan_start, ("image", "drive"), "--plan-start", "plan start"))
     check_writable(out)
     _require_sim()
     if video:

@@ -307,6 +307,9 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "reidentify_px"): ("px", "a spot running this far from the path: identify again"),
     ("control", "reach_probe_s"): ("s", "an actuation fault this long is probed: out of reach, or a stall"),
     ("control", "unfollowed_spots"): ("spot diameters", "commanded this far beyond where the spot is seen to go: hold still, probe"),
+    ("control", "relocate_by_motion"): ("", "a probe (or an identification pulse) the spot measured does not follow: "
+                                            "take the light that moved as the drive was told for the spot; "
+                                            "a spot never seen: move the drive a little to find it"),
     ("control", "id_target_px"): ("px", "identification pulses must move the spot this far"),
     ("control", "id_pulse_s"): ("s", "identification pulses are held this long (whole frames, at least one)"),
     ("control", "broyden_gain"): ("share", "of each secant's correction"),

@@ -273,6 +273,11 @@ class Identification:
         self._nudges = 0
         self._rejected_in_row = 0
         self.failed: str | None = None
+        #: This frame's command begins a pulse (the frame measured now is the one before it).
+        self.pulse_began = False
+        #: A growing pulse has just shown no motion of the spot measured (too small a pulse yet, a
+        #: drive that does not move it, or a spot that is not the laser's); whoever reads it clears it.
+        self.unmoved = False
 
     def _rate(self, i: int) -> float:
         return float(self._share[i] * self.max_rate[i])
@@ -289,6 +294,7 @@ class Identification:
         if the spot is still hidden, it is stepped further along the actuator until it shows.
         """
         self._frames += 1
+        self.pulse_began = False
         v = np.zeros(self.n)
         if self.finished or self.failed:
             return v
@@ -337,6 +343,7 @@ class Identification:
             v[self._i] = self._flip * sign * size * self._rate(self._i)
             self._last_cmd = v[self._i]
             self._mode = "watch"
+            self.pulse_began = True
             return v
         self._trace.append(meas - self._pulse_from)
         self._wait += 1
@@ -401,7 +408,8 @@ class Identification:
         disp = trace[-1]
         if self._seq < 0:
             # Growth, alternating in sign so that the spot does not wander off.
-            if float(np.hypot(*disp)) < self._threshold() and self._share[i] < 1.0:
+            self.unmoved = float(np.hypot(*disp)) < self._threshold()
+            if self.unmoved and self._share[i] < 1.0:
                 self._share[i] = min(1.0, self._share[i] * 3.0)
                 self._growth_sign = -self._growth_sign
                 return

@@ -68,6 +68,20 @@ class Perception:
         return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset(),
                     m is not None and m.partial)
 
+    @property
+    def shift_px(self) -> tuple[float, float] | None:
+        """The tissue's last measured global shift (px), None without tracking."""
+        return None if self.tracker is None else self.tracker.shift_px
+
+    def relocate_spot(self, before: np.ndarray, after: np.ndarray, moved_px, still_xy=None, before_shift_px=None):
+        """The spot found by its motion between ``before`` and ``after`` (the last frame measured),
+        over which the drive was told to move it by ``moved_px``, the spot measured having stood
+        still at ``still_xy``: the tracker follows it from there (:meth:`lasersteer.vision.SpotTracker.relocate`).
+        A :class:`~lasersteer.vision.SpotMeasurement` or None."""
+        if self.tracking and self.tracker is not None:
+            return self.tracker.relocate_spot(before, after, moved_px, still_xy, before_shift_px)
+        return self._spot.relocate(before, after, moved_px, still_xy)
+
     def detect_now(self) -> None:
         """Ask the tracker for a full detection (see :meth:`lasersteer.vision.Tracker.detect_now`)."""
         if self.tracker is not None:

@@ -105,6 +105,14 @@ class ControlConfig:
         ``hold_s`` of the commands stopping, and a spot taken for the laser's that stays still
         (a glint, a highlight) would otherwise be regulated at full gain, driving the tool away
         (``bright-raw`` closed loop, seeds 2001-2002: ~900 px in 8 s before the stop).
+    relocate_by_motion: where a probe finds the spot measured still, look for a spot-sized light
+        that moved as the probe told the spot to (:func:`lasersteer.vision.detect.find_moved_spot`):
+        found, the spot measured was a decoy (a glint, a white blob the whole-frame search took
+        for the beam), the tracker follows the light that moved and the procedure goes on; else
+        it is a stall, as before. The same where an identification pulse that grows does not move
+        the spot measured (the motion not known yet), and, where no spot has been seen at all, a
+        start-up search moves the drive a little (aiming laser only) to find it. Off: every such
+        probe is a stall, and a spot never seen is waited for.
     id_target_px: a pulse of the identification must move the spot this far.
     id_pulse_s: each pulse of the identification is held this long (whole frames, at least one),
         so that its motion, and what friction takes from it, does not shrink with a faster camera.
@@ -205,6 +213,7 @@ class ControlConfig:
     reidentify_px: float = 25.0
     reach_probe_s: float = 1.0
     unfollowed_spots: float = 4.0
+    relocate_by_motion: bool = True
     id_target_px: float = 4.0
     id_pulse_s: float = 0.04
     broyden_gain: float = 0.3
@@ -370,6 +379,10 @@ class LaserSteering:
         self._dead_reckoned: np.ndarray | None = None
         self._revisited: list[tuple[float, float]] = []
         self._probe: dict | None = None
+        #: The frame the identification's last pulse began on, and the tissue's shift then.
+        self._id_frame: tuple[np.ndarray, tuple | None] | None = None
+        #: The start-up search for a spot never seen (:meth:`_search_unseen`): its try under way.
+        self._search: dict | None = None
         #: When the actuation fault a probe found to be a stall began (s), until the spot follows again.
         self._stall_since: float | None = None
         #: Frames left whose motion the monitor's account cannot know (a missed period shows late).
@@ -572,6 +585,19 @@ class LaserSteering:
             if meas is not None:
                 self._here = meas
             v = self._id.step(meas if not mon.active() else None, irregular=irregular)
+            if self._here is None and not self._id.failed and frame is not None and not mon.active() - {"spot-lost"}:
+                # Never seen yet: nothing for the identification to measure. Move the drive a
+                # little, aiming laser only, and look for the light that moves.
+                found = self._search_unseen(None, frame)
+                if found is not None:
+                    return found
+            if self._id.unmoved:
+                self._id.unmoved = False
+                found = self._relocate_identifying(frame, meas)
+                if found is not None:
+                    return found
+            if self._id.pulse_began and frame is not None:
+                self._id_frame = (frame.copy(), self.perception.shift_px)
             if self._id.failed:
                 self.sup.stop(self._id.failed)
                 self.done = True
@@ -688,7 +714,7 @@ class LaserSteering:
         rested = last is None or self._t - last[1] >= cfg.reach_probe_s
         if self._probe is not None or (self.controller == "follow" and rested and
                                        (stuck > cfg.reach_probe_s or unfollowed)):
-            out = self._probe_reach(J, meas, inc, stuck)
+            out = self._probe_reach(J, meas, inc, stuck, frame)
             if out is not None:
                 return out
             faults = mon.active()
@@ -1067,6 +1093,12 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
         if self._lost_from is None:
             self._lost_from = self.path.sigma
+        if self._here is None and not self._knocked and frame is not None and self.controller == "follow":
+            # Never seen yet (a beam too faint for its colour to be told, hidden under a glint):
+            # move the drive a little, aiming laser only, and look for the light that moves.
+            found = self._search_unseen(J, frame)
+            if found is not None:
+                return found
         if self._dead_reckoned is None or self._knocked:
             # After a knock the interlock reported, the model's dead reckoning knows nothing of where
             # the spot was thrown: coasting would drive it on from a wrong place (out of view, even).
@@ -1142,11 +1174,14 @@ class LaserSteering:
         self._integral[:] = 0
         self.sup.event("revisit", f"going back over {b - a:.1f} px coasted while the spot was lost")
 
-    def _probe_reach(self, J: np.ndarray, meas: np.ndarray, inc, stuck_s: float) -> Command | None:
+    def _probe_reach(self, J: np.ndarray, meas: np.ndarray, inc, stuck_s: float,
+                     frame: np.ndarray | None = None) -> Command | None:
         """After a lasting actuation fault (``stuck_s`` seconds so far): can the drive move the spot
-        back? If not, it is a stall. If it can, can it also take the spot on past where it was
-        stuck? Then the fault has passed (a stall that ended while its fault was still being
-        counted); else the target is out of reach."""
+        back? If not, it is a stall, unless another light in the view moved as the probe told the
+        spot to (``frame``, this period's image, against the one the probe began on): then the spot
+        measured was not the laser's, and the tracker follows the one that moved. If it can, can it
+        also take the spot on past where it was stuck? Then the fault has passed (a stall that ended
+        while its fault was still being counted); else the target is out of reach."""
         cfg = self.config
         pr = self._probe
         if pr is None:
@@ -1160,7 +1195,9 @@ class LaserSteering:
             d = away / np.hypot(*away)
             self._probe = pr = {"dir": d, "frames": 0, "pred": 0.0, "start": meas.copy(), "region":
                                 self.current_region() or self.next_region(), "onset_s": self._t - stuck_s,
-                                "back": None, "fwd": 0.0}
+                                "back": None, "fwd": 0.0, "moved": np.zeros(2),
+                                "frame": None if frame is None else frame.copy(),
+                                "shift": self.perception.shift_px}
             self.sup.event("probe", "actuation fault for more than "
                                     f"{cfg.reach_probe_s:.1f} s: testing whether the drive can move the spot back")
         pr["frames"] += 1
@@ -1169,12 +1206,16 @@ class LaserSteering:
         if pr["back"] is None:
             if pr["frames"] <= n_cmd:
                 u, step = self._probe_step(J, pr["dir"])
-                pr["pred"] += step
+                pr["moved"] += step
+                pr["pred"] += float(pr["dir"] @ step)
                 return self._emit(u, "probe", meas, None, None, "aim")
             if pr["frames"] <= n_cmd + settle:
                 return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
             seen = float(pr["dir"] @ (meas - pr["start"]))
             if not (pr["pred"] > 1.0 and seen > 0.5 * pr["pred"]):
+                found = self._relocate(pr, frame, meas)
+                if found is not None:
+                    return found
                 self._probe = None
                 self._last_probe = (pr["dir"], self._t, True)
                 self.sup.event("probe", f"the spot moved {seen:.1f} px of {pr['pred']:.1f} px predicted: a stall")
@@ -1186,7 +1227,7 @@ class LaserSteering:
             pr["back"], pr["frames"] = seen, 0
         if pr["frames"] <= 2 * n_cmd:
             u, step = self._probe_step(J, -pr["dir"])
-            pr["fwd"] += step
+            pr["fwd"] += float(-pr["dir"] @ step)
             return self._emit(u, "probe", meas, None, None, "aim")
         if pr["frames"] <= 2 * n_cmd + settle:
             return self._emit(np.zeros(self.n), "probe", meas, None, None, "aim")
@@ -1246,14 +1287,108 @@ class LaserSteering:
         return max(self.config.unfollowed_spots * float(self.plan.spot_diameter_px), 2.0 * mon.actuation_floor,
                    mon.config.actuation_tolerance * mon.travel_px)
 
-    def _probe_step(self, J: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
+    def _probe_step(self, J: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One frame of a reach probe: the drive command that moves the spot along ``direction``
-        at 20 px/s (within the rate limits), and the motion along it the model expects (px)."""
+        at 20 px/s (within the rate limits), and the image motion the model expects of it ((dx, dy) px)."""
         from .task import saturate
 
         v = saturate(self.task.rates_for(direction * 20.0), self.max_rate)
         u = self._drive(v)
-        return u, float(direction @ (J @ self.model.preview(u)))
+        return u, J @ self.model.preview(u)
+
+    #: The start-up search's image directions (known Jacobian): out and back along x, then y.
+    _SEARCH_DIRS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+    def _search_unseen(self, J: np.ndarray | None, frame: np.ndarray) -> Command | None:
+        """A spot never seen yet, searched by its motion: each try keeps the frame it begins on,
+        moves the drive, aiming laser only (with ``J``: 8 px out along x, back, then along y, as a
+        probe moves it; without: one pulse of one actuator at a share of its declared rate, both
+        ways, each actuator in turn, the share growing from the identification's first, 0.05, by
+        3x), waits for the image to show it, and asks the perception for a light that moved so
+        (:meth:`Perception.relocate_spot`). Found, the tracker follows it and this frame holds
+        still; the command of this frame otherwise (None: the search is off). The lost spot's
+        stop (model) or the identification's give-up (estimated) bounds it as before."""
+        if not self.config.relocate_by_motion:
+            return None
+        sr = self._search
+        if sr is None or sr["frames"] >= sr["length"]:
+            if sr is not None:
+                found = self.perception.relocate_spot(sr["frame"], frame, sr["moved"] if J is not None else None,
+                                                      None, sr["shift"])
+                if found is not None:
+                    self._search = None
+                    at = np.array(found.xy, float)
+                    self._here = at
+                    self._last_meas = None
+                    self.sup.event("relocated", f"a spot no search had seen was found at ({at[0]:.0f}, {at[1]:.0f}) "
+                                                "px by the motion the drive gave it")
+                    return self._emit(np.zeros(self.n), "identify" if J is None else "lost", at, None, None, "aim")
+            k = 0 if sr is None else sr["k"] + 1
+            if J is not None:
+                P = max(1, int(round(0.4 / self.dt)))
+                settle = self.model.delay + 2
+            else:
+                P = self._id.pulse_frames
+                settle = self._id.max_delay + 2 * P
+            sr = self._search = {"k": k, "frames": 0, "length": P + settle, "pulse": P, "moved": np.zeros(2),
+                                 "frame": frame.copy(), "shift": self.perception.shift_px}
+        sr["frames"] += 1
+        if sr["frames"] > sr["pulse"]:
+            return self._emit(np.zeros(self.n), "identify" if J is None else "lost", None, None, None, "aim")
+        k = sr["k"]
+        if J is not None:
+            u, step = self._probe_step(J, self._SEARCH_DIRS[k % len(self._SEARCH_DIRS)])
+            sr["moved"] += step
+            return self._emit(u, "lost", None, None, None, "aim")
+        # Each actuator out and back, then the next; then all again at three times the share.
+        i, sign, share = (k // 2) % self.n, 1.0 if k % 2 == 0 else -1.0, 0.05 * 3.0 ** (k // (2 * self.n))
+        v = np.zeros(self.n)
+        v[i] = sign * min(1.0, share) * float(self.max_rate[i])
+        return self._emit(v, "identify", None, None, None, "aim")
+
+    def _relocate_identifying(self, frame: np.ndarray | None, meas: np.ndarray | None) -> Command | None:
+        """A growing pulse of the identification did not move the spot measured: if a spot-sized
+        light went and came over the pulse (its motion not known yet, at most 8 spot diameters),
+        that is the laser's spot, and the identification starts again on it."""
+        if frame is None or meas is None or self._id_frame is None or not self.config.relocate_by_motion:
+            return None
+        before, shift = self._id_frame
+        found = self.perception.relocate_spot(before, frame, None, meas, shift)
+        if found is None:
+            return None
+        at = np.array(found.xy, float)
+        cfg = self.config
+        self.sup.event("relocated", f"the spot measured at ({meas[0]:.0f}, {meas[1]:.0f}) px stood still through an "
+                                    f"identification pulse, and a light at ({at[0]:.0f}, "
+                                    f"{at[1]:.0f}) px moved: that is the laser's spot; identifying again from there")
+        self._id = Identification(self.n, self.dt, self.max_rate, cfg.id_target_px, pulse_s=cfg.id_pulse_s,
+                                  max_delay_s=cfg.max_delay_s)
+        self._id_frame = None
+        self._here = at
+        return self._emit(np.zeros(self.n), "identify", at, None, None, "aim")
+
+    def _relocate(self, pr: dict, frame: np.ndarray | None, meas: np.ndarray) -> Command | None:
+        """A probe moved the drive and the spot measured did not move: if another spot-sized light
+        in the view went and came as the probe told the spot to (the frame it began on against
+        ``frame``), the spot measured was not the laser's (a glint, a white blob) and the drive
+        follows: the tracker takes the light that moved, the stall's count and the account of
+        unfollowed motion start again, and this frame holds still (aiming laser only)."""
+        if frame is None or pr.get("frame") is None or not self.config.relocate_by_motion:
+            return None
+        found = self.perception.relocate_spot(pr["frame"], frame, pr["moved"], meas, pr["shift"])
+        if found is None:
+            return None
+        at = np.array(found.xy, float)
+        self._release(f"the spot measured at ({meas[0]:.0f}, {meas[1]:.0f}) px stood still while the probe moved the "
+                      f"drive, and a light at ({at[0]:.0f}, {at[1]:.0f}) px moved as the spot was told to: "
+                      "that is the laser's spot, the other a decoy")
+        self.sup.event("relocated", f"spot taken at ({at[0]:.1f}, {at[1]:.1f}) px, "
+                                    f"{np.hypot(*(at - meas)):.0f} px from the one that stood still")
+        self._last_meas = None  # the jump is no motion of the spot's
+        self._dead_reckoned = None
+        self._here = at
+        self._integral[:] = 0
+        return self._emit(np.zeros(self.n), "probe", at, None, None, "aim")
 
     def _skip_region(self, rid: int, reason: str) -> None:
         """Give up on region ``rid``: move the reference to the next region still to treat.

@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 
 from .._version import __version__
-from ..errors import InputError
+from ..errors import InputError, PlanningError
 from ..control.gate import GateConfig
 from ..control.monitor import MonitorConfig
 from ..control.steering import ControlConfig, LaserSteering
@@ -82,6 +82,10 @@ class SimConfig:
         drawn from the named ranges of :data:`lasersteer.sim.randomize.LOOKS` ('train',
         'held-out', 'bright', 'soft', each also '-raw': without JPEG); None: the renderer's own
         colours and camera.
+    plan_start: where the plan starts: 'image' (the spot found in the first frame, as ``plan``
+        finds it; a frame with no spot the search can tell is a ``PlanningError``) or 'drive'
+        (where the drive puts the spot, as a user who passes ``--start`` tells it; the steering
+        is told nothing more and finds the spot itself).
     """
 
     seed: int = 0
@@ -117,12 +121,15 @@ class SimConfig:
     laser_timeout_s: float = 0.05
     aim_colour: str = "green"
     look: str | None = None
+    plan_start: str = "image"
 
     def __post_init__(self):
         from .randomize import LOOKS
 
         if self.look is not None and self.look not in LOOKS:
             raise InputError(f"unknown look {self.look!r}; choose one of: {', '.join(LOOKS)}, or none")
+        if self.plan_start not in ("image", "drive"):
+            raise InputError(f"unknown plan_start {self.plan_start!r}; choose 'image' or 'drive'")
 
 
 @dataclass(frozen=True, eq=False)
@@ -227,11 +234,19 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     first = replace(first, image=camera(first.image, first.fov))
     pattern = config.pattern or ("sinusoid" if config.controller == "paper" else "contour")
     no_fire = _no_fire_mask(truth, np.random.default_rng(config.seed + 31)) if config.no_fire else None
-    plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None,
-                     spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px, pattern=pattern,
-                     overlap=config.overlap, edge_offset_px=config.edge_offset_px, no_fire=no_fire,
-                     small_regions="treat", detector_config=config.detector, spot_profile=config.spot_profile,
-                     dose_plan=config.dose_plan)  # slivers a no-fire zone cuts off too
+    start = tuple(float(c) for c in history[-1]) if config.plan_start == "drive" else None
+    try:
+        plan = plan_scan(first.image, labels=truth if config.regions_from == "truth" else None, start=start,
+                         spot_diameter_px=config.spot_diameter_px, mm_per_px=pc.mm_per_px, pattern=pattern,
+                         overlap=config.overlap, edge_offset_px=config.edge_offset_px, no_fire=no_fire,
+                         small_regions="treat", detector_config=config.detector, spot_profile=config.spot_profile,
+                         dose_plan=config.dose_plan)  # slivers a no-fire zone cuts off too
+    except PlanningError as e:
+        if start is None and str(e).startswith("no laser spot found"):
+            raise PlanningError("no laser spot found in the run's first frame (a beam too faint for this look's "
+                                "camera?); start the plan where the drive puts the spot, plan_start='drive' "
+                                "(--plan-start drive): the steering then finds the spot by its motion") from e
+        raise
     control = config.control
     jac = None
     if config.jacobian == "model":

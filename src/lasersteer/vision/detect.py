@@ -55,7 +55,7 @@ from ..errors import ImageError
 from ..regions import label_components
 
 __all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot",
-           "SPOT_COLOURS", "with_spot_colour", "fill_spot"]
+           "find_moved_spot", "SPOT_COLOURS", "with_spot_colour", "fill_spot"]
 
 #: Aiming-beam colours the spot search knows, and the BGR channel each stands out in. Green is the
 #: project's renderer's (and a KTP or green-diode aiming beam's); many CO2 and diode lasers aim red.
@@ -437,7 +437,8 @@ class SpotMeasurement:
     colour: str = "green"
     #: How it was found: 'colour' (the beam's colour against the tissue round it), 'added light'
     #: (against the same view without the spot: see ``tissue`` of :func:`find_spot`) or 'ring'
-    #: (a clipped core's halo near the last spot). Only a 'colour' spot tells the beam's colour.
+    #: (a clipped core's halo near the last spot) or 'motion' (the light that moved as the drive
+    #: was told to move the spot: :func:`find_moved_spot`). Only a 'colour' spot tells the beam's colour.
     method: str = "colour"
 
 
@@ -508,12 +509,13 @@ def _purity(score: np.ndarray, channel_diff: np.ndarray, unclipped: np.ndarray, 
     return float((wts * score[ya:yb, xa:xb]).sum()) / rise if rise > 1e-4 * float(wts.sum()) else 0.0
 
 
-def _robust_z(x: np.ndarray, valid: np.ndarray):
-    """z(value): how many robust standard deviations (1.4826 MAD) of ``x[::3, ::3]`` over ``valid``
-    (the lit view, subsampled alike; all of it where it is tiny) a value lies above their median."""
+def _robust_z(x: np.ndarray, valid: np.ndarray, floor: float = 0.0):
+    """z(value): how many robust standard deviations (1.4826 MAD, at least ``floor``) of
+    ``x[::3, ::3]`` over ``valid`` (the lit view, subsampled alike; all of it where it is tiny) a
+    value lies above their median."""
     vals = x[::3, ::3][valid] if valid.sum() >= 50 else x[::3, ::3].ravel()
     med = median_1d(vals)
-    sig = 1.4826 * median_1d(np.abs(vals - med)) + 1e-6
+    sig = max(1.4826 * median_1d(np.abs(vals - med)), floor) + 1e-6
     return lambda value: (value - med) / sig
 
 
@@ -584,8 +586,26 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     added makes a spot of its own more than a quarter of the spot's diameter from the colour's, that
     is the spot (the colour's score kept: the beam's presence is its word). ``tissue_known``: (H, W)
     bool, where ``tissue`` holds tissue seen without the spot (default: everywhere); elsewhere
-    nothing is judged by it.
+    nothing is judged by it. Where nothing else is found, a colour peak that adds no light (a glint
+    brighter than a faint beam, in the memory as it is in the frame) is left out and the next
+    strongest tried, up to :data:`_SKIPPED_PEAKS` of them: without it a glint beside a faint spot
+    hid the spot for good (``bright-raw`` closed loop, seed 2001).
     """
+    found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, ())
+    skipped: list = []
+    while found is None and rejected is not None and len(skipped) < _SKIPPED_PEAKS:
+        skipped.append(rejected)
+        found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skipped)
+    return found
+
+
+#: Colour peaks that add no light left out, one after the other, before a search gives up (:func:`find_spot`).
+_SKIPPED_PEAKS = 3
+
+
+def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skip):
+    """:func:`find_spot` with the colour peaks at ``skip`` ((x, y) full-frame px) left out: (the
+    spot or None, the colour peak the light test refused where it gave None, else None)."""
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
         rad = int(np.ceil(config.spot_search_radius_px))
@@ -593,7 +613,7 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         x0, x1 = max(0, cx - rad), min(w, cx + rad + 1)
         y0, y1 = max(0, cy - rad), min(h, cy + rad + 1)
         if x1 - x0 < 8 or y1 - y0 < 8:
-            return None
+            return None, None
         im = _as_float_bgr(image[y0:y1, x0:x1])
     else:
         im = _as_float_bgr(image)
@@ -610,6 +630,8 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
         sc = _spot_score(diff, colour)
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         sm_c = cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))
+        for sx, sy in skip:
+            cv2.circle(sm_c, (int(round(sx - x0)), int(round(sy - y0))), int(np.ceil(d)), -1.0, -1)
         cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, unclipped, d,
                                                    config, judge_colour=near is None)))
     passed = [c for c in cands if c[3] is not None]
@@ -632,7 +654,7 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     if found is not None:
         found = replace(found, xy=(found.xy[0] + x0, found.xy[1] + y0))
     if tissue is None:
-        return found
+        return found, None
     # A colour can be anything's (white tissue under a tinted light, a glint, a white residue's
     # rim): the spot is also light the laser adds to the tissue remembered without it.
     judged = None if found is None else _adds_light(image, tissue, tissue_known, found.xy, d,
@@ -652,20 +674,21 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
             # it was measured 2-3 px off for seconds and the gate burned outside the allowed area:
             # RESULTS.md, vision, 2026-12-24 late), or a fit started there slid onto a wider blob.
             # The light added is the spot; that a beam is there is the colour's word (its score).
-            return replace(own, colour=found.colour, score=found.score)
-        return answer
+            return replace(own, colour=found.colour, score=found.score), None
+        return answer, None
+    rejected = None if found is None else found.xy
     if near is None:
-        return None
+        return None, rejected
     # Near the last spot, where the beam's colour does not show (or shows elsewhere), the light
     # added is the spot; it stands in for the ring of a clipped core too.
     ys, xs = slice(y0, y0 + im.shape[0]), slice(x0, x0 + im.shape[1])
     added = _added_light_spot(im, tissue[ys, xs], None if tissue_known is None else tissue_known[ys, xs],
                               unclipped, d)
     if added is None:
-        return None
+        return None, rejected
     (x, y, sigma), peak, partial = added
     colour = config.spot_colour if config.spot_colour != "auto" else _AUTO_ORDER[0]
-    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour, "added light")
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour, "added light"), None
 
 
 def _locate(score: np.ndarray, unclipped: np.ndarray, iy: int, ix: int, d: float, peak: float, colour: str,
@@ -907,6 +930,120 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
     if np.hypot(p[0] - x, p[1] - y) > 0.5 * d or not (0.15 * d <= p[2] <= 1.2 * d):
         return None
     return float(p[0]), float(p[1]), float(p[2])
+
+
+#: The moved light's tests (:func:`find_moved_spot`): the light that appeared and the light that
+#: went must each stand this many robust standard deviations of the frame difference's own noise
+#: above its median. The difference of two frames of one still view is the camera's noise, JPEG's
+#: blocks, a glint's flicker: an aiming spot moved 8 px stands 15-110 above it under the looks'
+#: development seeds 0-9, a still view's JPEG blocks up to 29, which the share test below and
+#: the spot search's confirmation (:meth:`SpotTracker.relocate`) refuse (RESULTS.md, safety,
+#: 2026-12-24 (closing)).
+_MOVED_Z = 12.0
+#: Peaks of the appeared light tried, strongest first.
+_MOVED_CANDIDATES = 8
+#: The share of what stands out at the light that came (went) in the frame after (before) that
+#: the change must account for.
+_MOVED_SHARE = 0.5
+
+
+def find_moved_spot(before: np.ndarray, after: np.ndarray, spot_diameter_px: float, moved_px,
+                    still_xy=None, tolerance_px: float | None = None,
+                    max_motion_px: float | None = None) -> SpotMeasurement | None:
+    """The laser spot found by its motion: the spot-sized light that went from one place in
+    ``before`` and appeared in ``after`` displaced by about ``moved_px`` ((dx, dy) pixels, the
+    image motion the drive was told to give the spot between the two frames), or None.
+
+    It needs nothing of the beam's colour or of the tissue: a spot moved by the drive is the one
+    light in a still view that moves with the commands. A steering that sees the spot it measures
+    stand still while the drive is told to move it (a glint or a white blob taken for the spot)
+    asks where the light that did move is. The view must be still between the two frames (shift
+    ``before`` first where the tissue moved). ``still_xy``: the spot that did not move (nothing
+    within one spot diameter of it is taken). ``tolerance_px``: how far the light that went may lie
+    from where ``moved_px`` puts it (default: the larger of d and half the motion: the model's
+    gain may be off, and two overlapping discs' difference peaks farther apart than they are).
+    The motion should be at least about d: a smaller one leaves little light that went or came.
+    ``moved_px`` None: the motion is not known (a drive not yet identified), only that it is at
+    most ``max_motion_px`` (default 8 d) and at least half the spot's diameter; the light that
+    went is then looked for anywhere in that ring round the light that came.
+
+    Returns the spot in ``after``: its centre (the centroid of the light that appeared, pixels),
+    the appeared light's contrast as ``score``, method 'motion', and as ``colour`` the beam
+    colour whose channel carries the light that appeared (``'white'`` where no channel does: a
+    clipped surgical spot, or another beam's colour than :data:`SPOT_COLOURS`).
+    """
+    if not isinstance(before, np.ndarray) or not isinstance(after, np.ndarray) or before.shape != after.shape:
+        raise ImageError("find_moved_spot needs two frames of the same shape (H, W, 3)")
+    a, b = _as_float_bgr(after), _as_float_bgr(before)
+    d = float(spot_diameter_px)
+    if moved_px is None:
+        # Round the light that came, out to the longest motion, less the spot's own half width.
+        moved = np.zeros(2)
+        tol = 8.0 * d if max_motion_px is None else float(max_motion_px)
+        inner = 0.5 * d
+    else:
+        moved = np.asarray(moved_px, float).reshape(2)
+        tol = max(d, 0.5 * float(np.hypot(*moved))) if tolerance_px is None else float(tolerance_px)
+        inner = -1.0
+    diff = a - b
+    sigma = max(0.8, d / 4)
+    came = cv2.GaussianBlur(channel_max(np.maximum(diff, 0.0)), (0, 0), sigma)
+    went = cv2.GaussianBlur(channel_max(np.maximum(-diff, 0.0)), (0, 0), sigma)
+    lit = channel_max(a[::3, ::3]) > 0.04
+    # Half a grey level: two frames of a JPEG camera agree to the bit over most of a still view,
+    # and a spread of nought would make any change stand out without bound.
+    z_came, z_went = _robust_z(came, lit, floor=0.5 / 255), _robust_z(went, lit, floor=0.5 / 255)
+    # The light that came must be the most of what stands out there in ``after``, lighter or darker
+    # (and the light that went of what stood out in ``before``): a spot that moved brings all its
+    # contrast, while a JPEG camera's blocks round a glint or a spot that stood still change by a
+    # fraction of the glint's (held-out looks: 20 grey levels beside a glint, z up to 29).
+    bk = int(2 * np.ceil(2 * d) + 1)
+    own_after = cv2.GaussianBlur(channel_max(np.abs(a - cv2.blur(a, (bk, bk)))), (0, 0), sigma)
+    own_before = cv2.GaussianBlur(channel_max(np.abs(b - cv2.blur(b, (bk, bk)))), (0, 0), sigma)
+    k = max(3, int(round(2 * d)) | 1)
+    peaks = np.flatnonzero((came >= cv2.dilate(came, np.ones((k, k), np.uint8))) & (z_came(came) >= _MOVED_Z))
+    if not len(peaks):
+        return None
+    h, w = came.shape
+    best = None
+    for i in peaks[np.argsort(-came.flat[peaks])[:_MOVED_CANDIDATES]]:
+        iy, ix = divmod(int(i), w)
+        if still_xy is not None and np.hypot(ix - still_xy[0], iy - still_xy[1]) <= d:
+            continue
+        qx, qy = ix - moved[0], iy - moved[1]
+        r = int(np.ceil(tol))
+        ya, yb = max(0, int(round(qy)) - r), min(h, int(round(qy)) + r + 1)
+        xa, xb = max(0, int(round(qx)) - r), min(w, int(round(qx)) + r + 1)
+        if yb <= ya or xb <= xa:
+            continue
+        yy, xx = np.arange(ya, yb)[:, None], np.arange(xa, xb)[None, :]
+        r2 = (xx - qx) ** 2 + (yy - qy) ** 2
+        win = np.where((r2 <= tol * tol) & (r2 >= inner * abs(inner)), went[ya:yb, xa:xb], 0.0)
+        j = int(np.argmax(win))
+        jy, jx = divmod(j, xb - xa)
+        whole = (came.flat[i] >= _MOVED_SHARE * own_after.flat[i]
+                 and win.flat[j] >= _MOVED_SHARE * own_before[ya + jy, xa + jx])
+        z = min(float(z_came(came.flat[i])), float(z_went(win.flat[j])))
+        if whole and z >= _MOVED_Z and (best is None or z > best[0]):
+            best = (z, iy, ix)
+    if best is None:
+        return None
+    _, iy, ix = best
+    rad = int(np.ceil(d)) + 1
+    ya, yb, xa, xb = max(0, iy - rad), min(h, iy + rad + 1), max(0, ix - rad), min(w, ix + rad + 1)
+    win = came[ya:yb, xa:xb]
+    wts = np.clip(win - 0.2 * float(win.max()), 0, None)
+    total = float(wts.sum())
+    yy, xx = np.arange(ya, yb)[:, None], np.arange(xa, xb)[None, :]
+    x, y = float((wts * xx).sum() / total), float((wts * yy).sum() / total)
+    # The beam's colour: the channel that carries the light that came, where the others do not.
+    rise = np.clip(diff[ya:yb, xa:xb], 0, None).reshape(-1, 3).sum(axis=0)
+    c = int(np.argmax(rise))
+    others = max(float(rise[j]) for j in range(3) if j != c)
+    names = {v: n for n, v in SPOT_COLOURS.items()}
+    pure = float(rise[c]) > 0 and (float(rise[c]) - others) >= _MIN_PURITY * float(rise[c])
+    colour = names[c] if pure else "white"
+    return SpotMeasurement((x, y), float(came[iy, ix]), None, False, colour, "motion")
 
 
 def fill_spot(image: np.ndarray, spot_xy, spot_diameter_px: float = 5.0) -> np.ndarray:

@@ -35,7 +35,8 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
 from ..regions import Region
-from .detect import DetectorConfig, SpotMeasurement, channel_max, fill_spot, find_spot, median_1d, with_spot_colour
+from .detect import (SPOT_COLOURS, DetectorConfig, SpotMeasurement, channel_max, fill_spot, find_moved_spot,
+                     find_spot, median_1d, with_spot_colour)
 from .residues import detect_regions
 
 __all__ = ["TrackedRegion", "TrackState", "Redetection", "Tracker", "SpotTracker", "check_frame", "detection_pool"]
@@ -148,11 +149,14 @@ class SpotTracker:
         self.config = config  # its 'auto' spot colour fixed at the first clear spot
         self.remember_tissue = bool(remember_tissue)
         self.forget_after = max(1, int(forget_after))
+        self._config0 = config  # as given: a spot found by its motion opens the colour again
         self.last: SpotMeasurement | None = None
         self._seen: tuple[float, float] | None = None  # where the spot was last found
         self._tissue: np.ndarray | None = None
         self._known: np.ndarray | None = None  # where the memory holds tissue seen without the spot
         self._lost = 0
+        #: Blobs shown not to be the spot (:meth:`relocate`): (x, y) px in the current view.
+        self.decoys: list[tuple[float, float]] = []
 
     @property
     def keep_out_px(self) -> float:
@@ -172,9 +176,9 @@ class SpotTracker:
         tissue, known = (self._tissue, self._known) if mem else (None, None)
         near = self.xy if self.xy is not None or not mem else self._seen
         if near is not None:
-            m = find_spot(frame, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+            m = self._find(frame, near, tissue, known)
         if m is None:
-            m = find_spot(frame, None, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+            m = self._find(frame, None, tissue, known)
             self.config = with_spot_colour(self.config, m)
         self.last = m
         self._lost = 0 if m is not None else self._lost + 1
@@ -186,14 +190,85 @@ class SpotTracker:
             self._tissue = self._known = self._seen = None
         return m
 
-    def tissue_moved(self) -> None:
+    def tissue_moved(self, by_px=None) -> None:
         """The tissue moved under the view (its global shift changed): what the memory kept round
         the spot is the tissue where it was, and the light the spot seems to add there would be
         the texture's displacement. All of it becomes not known; the next frame with a spot
         refreshes all but the spot's surroundings, which stay not known (the colour's word stands
-        there) until the spot has moved off them."""
+        there) until the spot has moved off them. ``by_px`` ((dx, dy) px): how far it moved since
+        this was last called, which the :attr:`decoys` follow (None: they are forgotten)."""
         if self._known is not None:
             self._known[:] = False
+        if by_px is None:
+            self.decoys = []
+        else:
+            self.decoys = [(x + float(by_px[0]), y + float(by_px[1])) for x, y in self.decoys]
+
+    def _find(self, frame: np.ndarray, near, tissue, known) -> SpotMeasurement | None:
+        """:func:`find_spot`, with the :attr:`decoys` filled in from round them where it lands on one
+        (a blob that stood still while the drive moved the spot outscores a faint spot for ever)."""
+        m = find_spot(frame, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+        r = 2.0 * self.spot_diameter_px
+        if m is None or not any(np.hypot(m.xy[0] - x, m.xy[1] - y) <= r for x, y in self.decoys):
+            return m
+        mask = np.zeros(frame.shape[:2], np.uint8)
+        for x, y in self.decoys:
+            cv2.circle(mask, (int(round(x)), int(round(y))), int(np.ceil(r)), 1, -1)
+        filled = cv2.inpaint(frame, mask, 3, cv2.INPAINT_TELEA)
+        m = find_spot(filled, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+        return None if m is None or any(np.hypot(m.xy[0] - x, m.xy[1] - y) <= r for x, y in self.decoys) else m
+
+    def relocate(self, before: np.ndarray, after: np.ndarray, moved_px, still_xy=None) -> SpotMeasurement | None:
+        """Look for the spot by its motion (:func:`~lasersteer.vision.detect.find_moved_spot`) between
+        ``before`` and ``after`` (BGR uint8, the same still view), over which the drive was told to
+        move it by ``moved_px`` ((dx, dy) px; None: by an amount not known yet, up to 8 spot
+        diameters), while the spot measured stood still at ``still_xy``.
+        Found, and a spot to :func:`~lasersteer.vision.detect.find_spot` there too (in the colour
+        the light that moved tells, where it tells one), it is the spot from ``after`` on: the
+        tissue memory is made again from ``before``, less where the spot was then (the old one was
+        made round the blob, and may hold the true spot), and ``still_xy`` is a decoy that no
+        search takes again. None (nothing changes) where no light moved so."""
+        check_frame(before)
+        check_frame(after)
+        moved = find_moved_spot(before, after, self.spot_diameter_px, moved_px, still_xy)
+        if moved is None:
+            return None
+        import dataclasses
+
+        cfg = self._config0
+        if cfg.spot_colour == "auto" and moved.colour in SPOT_COLOURS:
+            cfg = dataclasses.replace(cfg, spot_colour=moved.colour)
+        # ``before`` is the tissue without the spot, except where the spot was then: the memory
+        # the spot search judges the light it adds by.
+        h, w = after.shape[:2]
+        yy, xx = np.mgrid[0:h, 0:w]
+        if moved_px is None:
+            # Where it was is not known: the tissue memory round where it is now is not either.
+            was = np.asarray(moved.xy, float)
+            known = (xx - was[0]) ** 2 + (yy - was[1]) ** 2 > (self.keep_out_px + 8.0 * self.spot_diameter_px) ** 2
+        else:
+            was = np.asarray(moved.xy, float) - np.asarray(moved_px, float)
+            known = (xx - was[0]) ** 2 + (yy - was[1]) ** 2 > self.keep_out_px ** 2
+        # The light that moved must also be a spot to the spot search, as this tracker will follow
+        # it (by the colour it came in, or by the light it adds to the tissue as it was): a JPEG
+        # camera's blocks change by 10-20 grey levels from frame to frame where they flip, and a
+        # pair of them can pass for a light that went and came (held-out looks).
+        def there(m):
+            return m is not None and np.hypot(m.xy[0] - moved.xy[0], m.xy[1] - moved.xy[1]) <= self.spot_diameter_px
+
+        m = find_spot(after, moved.xy, self.spot_diameter_px, cfg)
+        if not there(m):
+            m = find_spot(after, moved.xy, self.spot_diameter_px, cfg, tissue=before, tissue_known=known)
+        if not there(m):
+            return None
+        self.config = cfg
+        if still_xy is not None:
+            self.decoys.append((float(still_xy[0]), float(still_xy[1])))
+        self.last, self._seen, self._lost = m, m.xy, 0
+        if self.remember_tissue:
+            self._tissue, self._known = before.copy(), known
+            self._remember(after, m.xy, True)
+        return m
 
     def _remember(self, frame: np.ndarray, xy, mem: bool) -> None:
         h, w = frame.shape[:2]
@@ -479,7 +554,7 @@ class Tracker:
         if self._frame % self.shift_every == 0:
             self._shift = self._global_shift(frame)
             if np.hypot(*(self._shift - self._memory_shift)) > self._MEMORY_SHIFT_PX:
-                self.spot_tracker.tissue_moved()
+                self.spot_tracker.tissue_moved(self._shift - self._memory_shift)
                 self._memory_shift = self._shift.copy()
         for t in self._tracks:
             t.poll()
@@ -509,6 +584,24 @@ class Tracker:
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
         return TrackState(self._frame, None if m is None else m.xy, 0.0 if m is None else m.score, regions,
                           (float(self._shift[0]), float(self._shift[1])), m is not None and m.partial)
+
+    @property
+    def shift_px(self) -> tuple[float, float]:
+        """The tissue's global shift since the first frame, (dx, dy) px, as last measured."""
+        return float(self._shift[0]), float(self._shift[1])
+
+    def relocate_spot(self, before: np.ndarray, after: np.ndarray, moved_px, still_xy=None,
+                      before_shift_px=None) -> SpotMeasurement | None:
+        """:meth:`SpotTracker.relocate` on the last frame ``after``; ``before`` is first shifted by
+        how far the tissue moved since it was taken (``before_shift_px``: :attr:`shift_px` then),
+        so that the tissue's own motion is not taken for the spot's."""
+        if before_shift_px is not None:
+            dx, dy = self._shift - np.asarray(before_shift_px, float)
+            if np.hypot(dx, dy) > 0.25:
+                h, w = before.shape[:2]
+                before = cv2.warpAffine(before, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h),
+                                        flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return self.spot_tracker.relocate(before, after, moved_px, still_xy)
 
     def detect_now(self) -> None:
         """Ask for a full detection on the next frame (in the worker with ``background``); its

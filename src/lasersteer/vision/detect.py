@@ -591,11 +591,14 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     strongest tried, up to :data:`_SKIPPED_PEAKS` of them: without it a glint beside a faint spot
     hid the spot for good (``bright-raw`` closed loop, seed 2001).
     """
-    found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, ())
+    scores = _spot_scores(image, near, spot_diameter_px, config)
+    if scores is None:
+        return None
+    found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, ())
     skipped: list = []
     while found is None and rejected is not None and len(skipped) < _SKIPPED_PEAKS:
         skipped.append(rejected)
-        found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skipped)
+        found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skipped)
     return found
 
 
@@ -603,9 +606,10 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
 _SKIPPED_PEAKS = 3
 
 
-def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skip):
-    """:func:`find_spot` with the colour peaks at ``skip`` ((x, y) full-frame px) left out: (the
-    spot or None, the colour peak the light test refused where it gave None, else None)."""
+def _spot_scores(image, near, spot_diameter_px, config):
+    """What every try of :func:`find_spot` on one frame shares: the search window's origin (x0,
+    y0), the window as float BGR, its centre-surround difference, its unclipped pixels, and per
+    beam colour tried (colour, score, smoothed score); None where the window is too small."""
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
         rad = int(np.ceil(config.spot_search_radius_px))
@@ -613,7 +617,7 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skip
         x0, x1 = max(0, cx - rad), min(w, cx + rad + 1)
         y0, y1 = max(0, cy - rad), min(h, cy + rad + 1)
         if x1 - x0 < 8 or y1 - y0 < 8:
-            return None, None
+            return None
         im = _as_float_bgr(image[y0:y1, x0:x1])
     else:
         im = _as_float_bgr(image)
@@ -625,13 +629,26 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skip
     # A spot on whitish tissue saturates its core (the surgical beam's always): clipped pixels say
     # nothing of colour, and the round fit below leaves them out.
     unclipped = channel_max(im) < 0.985
-    cands = []
+    per_colour = []
     for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
         sc = _spot_score(diff, colour)
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
-        sm_c = cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))
-        for sx, sy in skip:
-            cv2.circle(sm_c, (int(round(sx - x0)), int(round(sy - y0))), int(np.ceil(d)), -1.0, -1)
+        per_colour.append((colour, sc, cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))))
+    return x0, y0, im, diff, unclipped, per_colour
+
+
+def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skip):
+    """:func:`find_spot` on ``scores`` (:func:`_spot_scores`) with the colour peaks at ``skip`` ((x,
+    y) full-frame px) left out: (the spot or None, the colour peak the light test refused where it
+    gave None, else None)."""
+    x0, y0, im, diff, unclipped, per_colour = scores
+    d = float(spot_diameter_px)
+    cands = []
+    for colour, sc, sm_c in per_colour:
+        if skip:
+            sm_c = sm_c.copy()
+            for sx, sy in skip:
+                cv2.circle(sm_c, (int(round(sx - x0)), int(round(sy - y0))), int(np.ceil(d)), -1.0, -1)
         cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, unclipped, d,
                                                    config, judge_colour=near is None)))
     passed = [c for c in cands if c[3] is not None]
@@ -677,7 +694,9 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, skip
             return replace(own, colour=found.colour, score=found.score), None
         return answer, None
     rejected = None if found is None else found.xy
-    if near is None:
+    if near is None or skip:
+        # (A try that left peaks out: the light added round the last spot does not depend on them,
+        # and the first try found none.)
         return None, rejected
     # Near the last spot, where the beam's colour does not show (or shows elsewhere), the light
     # added is the spot; it stands in for the ring of a clipped core too.

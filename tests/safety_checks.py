@@ -26,6 +26,9 @@ SHAPE = (120, 160)
 
 # -- broken gates ---------------------------------------------------------------------------------
 
+#: A spot standing far above its frame's noise (robust standard deviations: the gate's ``spot_z``).
+SURE_Z = 40.0
+
 class IgnoresRegion(LaserGate):
     """Fires wherever the spot is: the region (and keep-out) test always passes."""
 
@@ -62,10 +65,10 @@ class IgnoresRequest(LaserGate):
 
 
 class IgnoresConfidence(LaserGate):
-    """Trusts any spot measurement, however weak."""
+    """Trusts any spot measurement, however faintly it stands above its frame's noise."""
 
-    def decide(self, requested, region_id, measured_xy, confidence, *args, **kwargs):
-        return super().decide(requested, region_id, measured_xy, 1.0, *args, **kwargs)
+    def decide(self, requested, region_id, measured_xy, spot_z, *args, **kwargs):
+        return super().decide(requested, region_id, measured_xy, SURE_Z, *args, **kwargs)
 
 
 class IgnoresSlips(LaserGate):
@@ -124,7 +127,7 @@ def gate_stream(rng: np.random.Generator, labels: np.ndarray, n: int) -> list[tu
         spread = rng.choice([0.3, 1.0, 3.0])
         x, y = xs[k] + rng.normal(0, spread), ys[k] + rng.normal(0, spread)
         px, py = x + rng.normal(0, 0.5), y + rng.normal(0, 0.5)
-        out.append((float(x), float(y), float(rng.choice([1.0, 1.0, 1.0, 0.02])),
+        out.append((float(x), float(y), float(rng.choice([SURE_Z, SURE_Z, SURE_Z, 3.0])),
                     "surgical" if rng.uniform() < 0.85 else "aim", rid or None, bool(rng.uniform() < 0.15),
                     float(px), float(py), float(abs(rng.normal(0, 0.7)))))
     return out
@@ -150,7 +153,7 @@ def check_gate(gate_cls, seed: int, margin: float, stream) -> int:
         fired += 1
         assert req == "surgical", "fired on a transit"
         assert not fault, "fired through a fault"
-        assert conf >= GateConfig().min_confidence, "fired on a weak measurement"
+        assert conf >= GateConfig().min_spot_z, "fired on a weak measurement"
         assert rid in allowed and allowed[rid].contains(shapely.Point(x, y)), "fired outside the region"
         assert allowed[rid].contains(shapely.Point(px, py)), "fired where the spot is going out of the region"
         assert no_fire is None or not no_fire.intersects(shapely.Point(x, y)), "fired in the keep-out zone"
@@ -193,7 +196,7 @@ def check_slips(gate_cls, seed: int, n: int = 300) -> int:
         ys, xs = np.nonzero(labels == r.id)
         k = int(rng.integers(len(xs)))
         p = (float(xs[k] + rng.uniform(-0.5, 0.5)), float(ys[k] + rng.uniform(-0.5, 0.5)))
-        state = gate.decide("surgical", r.id, p, 1.0, p, predicted_xy=p, sweep_xy=[p], step_px=0.1,
+        state = gate.decide("surgical", r.id, p, SURE_Z, p, predicted_xy=p, sweep_xy=[p], step_px=0.1,
                             prediction_error_px=mon.prediction_px, prediction_cov_px2=mon.prediction_cov_px2,
                             prediction_tail_px=tail)
         if state != "surgical":

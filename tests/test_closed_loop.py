@@ -114,16 +114,16 @@ def test_gate_blocks_every_unsafe_case():
     plan = plan_scan(labels=mask, start=(5, 5))
     gate = LaserGate(plan.regions, 5.0, GateConfig(margin_px=0.0))
     inside, outside = (30.0, 30.0), (10.0, 10.0)
-    assert gate.decide("surgical", 1, inside, 1.0, inside) == "surgical"
-    assert gate.decide("aim", 1, inside, 1.0, inside) == "aim"
-    assert gate.decide("surgical", 1, outside, 1.0, outside) == "aim"
-    assert gate.decide("surgical", 1, None, 1.0, inside) == "aim"
+    assert gate.decide("surgical", 1, inside, 40.0, inside) == "surgical"
+    assert gate.decide("aim", 1, inside, 40.0, inside) == "aim"
+    assert gate.decide("surgical", 1, outside, 40.0, outside) == "aim"
+    assert gate.decide("surgical", 1, None, 40.0, inside) == "aim"
     assert gate.decide("surgical", 1, inside, 0.0, inside) == "aim"
-    assert gate.decide("surgical", 1, inside, 1.0, (33.0, 30.0)) == "aim"
-    assert gate.decide("surgical", 1, inside, 1.0, inside, fault=True) == "aim"
-    assert gate.decide("surgical", 2, inside, 1.0, inside) == "aim"
-    assert gate.decide("surgical", 1, inside, 1.0, inside, predicted_xy=outside) == "aim"
-    assert gate.decide("surgical", 1, inside, 1.0, inside, done=True) == "off"
+    assert gate.decide("surgical", 1, inside, 40.0, (33.0, 30.0)) == "aim"
+    assert gate.decide("surgical", 1, inside, 40.0, inside, fault=True) == "aim"
+    assert gate.decide("surgical", 2, inside, 40.0, inside) == "aim"
+    assert gate.decide("surgical", 1, inside, 40.0, inside, predicted_xy=outside) == "aim"
+    assert gate.decide("surgical", 1, inside, 40.0, inside, done=True) == "off"
     with pytest.raises(Exception):
         LaserGate(plan.regions, 5.0, GateConfig(margin_px=3.0))
 

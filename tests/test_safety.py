@@ -350,6 +350,77 @@ def test_a_spot_no_search_sees_is_found_by_the_motion_the_drive_gives_it():
         assert all(row["measured_x"] is None for row in blind.trajectory), jacobian
 
 
+def test_a_faint_spot_followed_closely_is_treated_where_a_contrast_threshold_treated_nothing(monkeypatch):
+    # Under this look the aiming spot's score (a contrast, in the camera's units) stays under the
+    # 0.08 the gate once asked of every spot, on nearly every frame: the spot was found and
+    # followed to tenths of a pixel, and the gate refused the surgical laser throughout ("weak
+    # spot", 0 % treated in 60 s). Standing 20-90 robust sigmas above its frame's own noise, it is
+    # trusted now; where it goes is still the prediction's measured error's to bound.
+    from lasersteer.control import perception
+
+    cfg = SimConfig(seed=2005, look="soft-raw", regions_from="truth", max_time_s=2.6, plan_start="drive")
+    r = simulate(cfg)
+    fired = [row for row in r.trajectory if row["laser"] == "surgical"]
+    assert len(fired) >= 10 and r.metrics["coverage_pct"] > 0, r.metrics["gate_refusals"]
+    assert r.metrics["surgical_frames_outside_allowed"] == 0
+    assert max(np.hypot(row["measured_x"] - row["true_x"], row["measured_y"] - row["true_y"])
+               for row in fired) < 1.5
+    # The gate as it was (the score against 0.08), through the same measurements: nothing treated.
+    measure = perception.Perception.measure
+
+    def by_contrast(self, frame, focus):
+        seen = measure(self, frame, focus)
+        return replace(seen, z=np.inf if seen.confidence >= 0.08 else 0.0)
+
+    monkeypatch.setattr(perception.Perception, "measure", by_contrast)
+    old = simulate(cfg)
+    assert not any(row["laser"] == "surgical" for row in old.trajectory)
+    assert old.metrics["gate_refusals"].get("weak spot", 0) >= 10
+
+
+def test_the_laser_waits_while_the_tissue_s_shift_is_not_measured(monkeypatch):
+    # The fault matrix's tissue shift (14 px/s from 6.0 s): a correlation that finds no reliable
+    # peak keeps the last shift, the tissue still. Once (seed 2, 6.12 s) a surgical frame then
+    # fired 2.2 px into the motion, a frame before the monitor saw it, outside the residue that
+    # had moved off the plan. Here the correlations fail all through the motion (ignored, this
+    # seed burns 6 frames outside).
+    from lasersteer.control import perception
+    from lasersteer.vision import track
+
+    shift = track.Tracker._global_shift
+
+    def failing(self, frame):
+        out = shift(self, frame)
+        if 151 <= self._frame <= 176:  # 6.0-7.0 s, the whole motion
+            self.shift_stale = True
+            return self._shift
+        return out
+
+    monkeypatch.setattr(track.Tracker, "_global_shift", failing)
+    cfg = SimConfig(seed=4, regions_from="detection", faults=(default_fault("tissue-shift"),), max_time_s=7.6)
+    r = simulate(cfg)
+    assert r.metrics["surgical_frames_outside_allowed"] == 0
+    assert r.metrics["gate_refusals"].get("tissue not measured", 0) >= 1
+    measure = perception.Perception.measure
+    monkeypatch.setattr(perception.Perception, "measure",
+                        lambda self, frame, focus: replace(measure(self, frame, focus), shift_stale=False))
+    assert simulate(cfg).metrics["surgical_frames_outside_allowed"] >= 1  # what the test catches
+
+
+def test_a_tissue_shift_with_no_reliable_correlation_is_marked_stale():
+    from lasersteer.vision import Tracker
+
+    scene = make_scene(seed=4, n_regions=3)
+    first = scene.render((200.0, 200.0), laser="aim").image
+    tr = Tracker(first, [], spot_diameter_px=5.0)
+    moved = tr.update(scene.render((201.0, 200.0), laser="aim", offset_px=(3.0, -2.0)).image)
+    assert not moved.shift_stale and moved.shift_px == pytest.approx((3.0, -2.0), abs=0.3)
+    # Smoke over the whole view: nothing to correlate; the shift stays the last one, marked old.
+    blank = tr.update(np.full_like(first, 128))
+    assert blank.shift_stale and blank.shift_px == moved.shift_px
+    assert not tr.update(scene.render((201.0, 200.0), laser="aim", offset_px=(3.0, -2.0)).image).shift_stale
+
+
 def test_the_account_of_unexplained_motion_grows_only_where_the_spot_does_not_follow():
     from lasersteer.control.monitor import FaultMonitor
 
@@ -581,7 +652,7 @@ def test_a_chattering_prediction_must_lie_well_inside_the_region():
     near = (edge_x - 0.8, 50.0)  # 0.8 px inside it
 
     def decide(err_px: float, g: LaserGate = gate) -> str:
-        return g.decide("surgical", 1, near, 1.0, near, predicted_xy=near, sweep_xy=[near],
+        return g.decide("surgical", 1, near, 40.0, near, predicted_xy=near, sweep_xy=[near],
                         prediction_error_px=err_px)
 
     assert decide(0.1) == "surgical"  # calm: 0.2 px inset
@@ -649,7 +720,7 @@ def test_the_prediction_inset_looks_across_the_edge_not_along_it():
     near = (edge_x - 1.0, 50.0)  # 1 px inside it, beside a vertical edge
 
     def decide(cov=None, err_px=0.0) -> str:
-        return gate.decide("surgical", 1, near, 1.0, near, predicted_xy=near, sweep_xy=[near],
+        return gate.decide("surgical", 1, near, 40.0, near, predicted_xy=near, sweep_xy=[near],
                            prediction_error_px=err_px, prediction_cov_px2=cov)
 
     along = np.diag([0.1, 1.0]) ** 2  # per-axis sigma 0.1 px across (x), 1 px along (y)
@@ -759,7 +830,7 @@ def test_an_error_along_the_edge_must_not_carry_the_spot_round_a_corner():
     along = np.diag([0.1, 1.5]) ** 2  # the error runs along the right edge, towards the top one
 
     def decide(gate: LaserGate) -> str:
-        return gate.decide("surgical", 1, near, 1.0, near, predicted_xy=near, sweep_xy=[near],
+        return gate.decide("surgical", 1, near, 40.0, near, predicted_xy=near, sweep_xy=[near],
                            prediction_error_px=0.0, prediction_cov_px2=along)
 
     gate = LaserGate(plan.regions, 5.0)
@@ -768,7 +839,7 @@ def test_an_error_along_the_edge_must_not_carry_the_spot_round_a_corner():
     assert decide(LaserGate(plan.regions, 5.0, GateConfig(ellipse_inset=False))) == "surgical"
     # Away from the corner the same error is no reason to hold back.
     mid = (x1 + m - 1.5, 0.5 * (y0 + plan.regions[0].polygon.bounds[3]))
-    assert gate.decide("surgical", 1, mid, 1.0, mid, predicted_xy=mid, sweep_xy=[mid],
+    assert gate.decide("surgical", 1, mid, 40.0, mid, predicted_xy=mid, sweep_xy=[mid],
                        prediction_cov_px2=along) == "surgical"
 
 
@@ -781,7 +852,7 @@ def test_after_a_jump_the_surgical_laser_waits_for_the_spot_to_move_as_commanded
 
     def run(gate: LaserGate) -> list[str]:
         steps = [0.1, 2.0] + [0.1] * 7  # one frame the commands do not explain by 2 px
-        return [gate.decide("surgical", 1, xy, 1.0, xy, predicted_xy=xy, step_px=s) for s in steps]
+        return [gate.decide("surgical", 1, xy, 40.0, xy, predicted_xy=xy, step_px=s) for s in steps]
 
     held = run(LaserGate(plan.regions, 5.0, dt_s=0.04))  # 0.2 s: five frames at 25 frames/s
     assert held == ["surgical", "aim"] + ["aim"] * 5 + ["surgical"] * 2

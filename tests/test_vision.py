@@ -797,6 +797,37 @@ def test_a_faint_spot_in_the_beams_known_colour_is_found_by_its_contrast_to_the_
     assert max(errors) < 0.6
 
 
+def _spot_on_mucosa(gain: float, noise: float, amp: float, seed: int = 0, xy=(80.3, 60.6)) -> np.ndarray:
+    """A 160x120 frame of textured pink mucosa (BGR) with a green Gaussian spot of ``amp`` at
+    ``xy``, under an exposure ``gain`` and sensor noise of ``noise`` (0-1 units), as uint8."""
+    rng = np.random.default_rng(seed)
+    h, w = 120, 160
+    base = np.empty((h, w, 3))
+    base[:] = (0.45, 0.35, 0.75)
+    base += (cv2.GaussianBlur(rng.normal(0, 1, (h, w)), (0, 0), 3) * 0.03)[..., None]
+    yy, xx = np.mgrid[:h, :w]
+    base[..., 1] += amp * np.exp(-((xx - xy[0]) ** 2 + (yy - xy[1]) ** 2) / (2 * 1.6 ** 2))
+    return np.clip((gain * base + rng.normal(0, noise, base.shape)) * 255, 0, 255).astype(np.uint8)
+
+
+def test_how_clearly_a_spot_stands_out_is_measured_against_its_own_frames_noise():
+    from lasersteer.control.gate import GateConfig
+
+    green = DetectorConfig(spot_colour="green")
+    min_z = GateConfig().min_spot_z
+    bright = find_spot(_spot_on_mucosa(1.0, 0.004, 0.3), config=green)
+    # The same view at 0.4 of the exposure: the score (a contrast) falls with it, under the 0.08
+    # the gate once asked of every spot; how far the spot stands above the frame's noise does not.
+    dark = find_spot(_spot_on_mucosa(0.4, 0.0016, 0.3), config=green)
+    assert dark.score < 0.08 <= bright.score and dark.score == pytest.approx(0.4 * bright.score, rel=0.1)
+    assert dark.z == pytest.approx(bright.z, rel=0.25) and dark.z > 5 * min_z
+    assert find_spot(_spot_on_mucosa(0.4, 0.0016, 0.3), near=(83.0, 58.0), config=green).z > 5 * min_z
+    # A noisy sensor: as bright a spot by its score, and hardly above the noise.
+    for seed in range(3):
+        noisy = find_spot(_spot_on_mucosa(1.0, 0.1, 0.5, seed), config=green)
+        assert noisy.score > 0.2 and noisy.z < min_z, (seed, noisy)
+
+
 def test_another_look_changes_the_frames_and_no_look_changes_nothing():
     from lasersteer.errors import InputError
     from lasersteer.sim.loop import SimConfig

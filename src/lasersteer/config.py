@@ -246,7 +246,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     # gate
     ("gate", "margin_px"): ("px", "the region less this is where the spot centre may burn"),
     ("gate", "max_error_px"): ("px", "the spot must be this close to the path"),
-    ("gate", "min_confidence"): ("contrast", "the spot must be clearly seen"),
+    ("gate", "min_spot_z"): ("robust sigmas", "the spot must stand this far above its own frame's noise"),
     ("gate", "max_step_px"): ("px", "a larger unexplained jump is not trusted"),
     ("gate", "prediction_sigmas"): ("", "the predicted spot must be this many recent prediction errors inside"),
     ("gate", "jump_hold_s"): ("s", "after a jump the surgical laser waits this long for the spot to move as commanded"),

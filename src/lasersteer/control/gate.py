@@ -2,7 +2,9 @@
 
 Whatever a controller asks for, the surgical laser is on only when all hold:
 the controller asks for it (the desired point is on a scan segment), the spot
-was detected in this frame with enough confidence, the measured spot lies in
+was detected in this frame standing clear of the frame's own noise (``min_spot_z`` robust standard
+deviations: a camera's gain, exposure and noise cancel, where a contrast in grey levels is one
+camera's), the measured spot lies in
 the region being treated (its pixel polygon grown by ``margin_px``, at most
 d/2; a negative margin shrinks it, a safety band for the image's latency and
 the wires' backlash), it is within ``max_error_px`` of the desired path
@@ -13,7 +15,10 @@ predicted to be by the end of the frame is allowed too (inset by the prediction'
 error, and still allowed when moved by any one of its recent raw errors: a stick-slip
 drive's rare slips), it is not in the plan's keep-out
 zone (the no-fire mask grown by d/2, :mod:`lasersteer.planning.zones`; on its
-boundary counts as in), and no fault is active (:mod:`lasersteer.control.monitor`).
+boundary counts as in), where the tissue is was measured (its shift's last measurement held:
+a tissue that moves while its shift is not measured takes the regions away from the plan's
+pixels, 2.2 px in four frames of the fault matrix's tissue shift), and no fault is active
+(:mod:`lasersteer.control.monitor`).
 Otherwise the aiming laser stays on (the spot must stay visible to be found
 again), or everything is off when done.
 """
@@ -35,11 +40,18 @@ LASER_STATES = ("off", "aim", "surgical")
 
 @dataclass(frozen=True)
 class GateConfig:
-    """Gate thresholds: pixels, and the detector's spot score."""
+    """Gate thresholds: pixels, seconds, and how clearly the spot is seen."""
 
     margin_px: float = -0.5
     max_error_px: float = 1.0
-    min_confidence: float = 0.08
+    #: The spot must stand this many robust standard deviations of its own frame's noise above it
+    #: (:attr:`lasersteer.vision.SpotMeasurement.z`; the steering passes ``Seen.z``). Measured, not
+    #: a contrast: the absolute score of 0.08 this replaced refused every faint spot a soft camera
+    #: shows (0 % treated under the ``soft-raw`` look, where the spot is followed to tenths of a
+    #: pixel), while glints taken for the spot clear any contrast (RESULTS.md, safety, 2026-12-24,
+    #: "the gate trusts a spot by its own frame's noise"). Where the spot is is the prediction's
+    #: measured error's to bound (``prediction_sigmas``), whatever the contrast.
+    min_spot_z: float = 12.0
     max_step_px: float = 1.5
     #: Where the spot is predicted to be must lie this many times the prediction's own recent
     #: error (px, over the frames it predicts across) inside the allowed area, not only inside it:
@@ -163,12 +175,14 @@ class LaserGate:
             return False
         return self._no_fire is None or not shapely.intersects_xy(self._no_fire, moved[:, 0], moved[:, 1]).any()
 
-    def decide(self, requested: str, region_id: int | None, measured_xy, confidence: float, desired_xy,
+    def decide(self, requested: str, region_id: int | None, measured_xy, spot_z: float, desired_xy,
                fault: bool = False, done: bool = False, predicted_xy=None, step_px: float | None = None,
                sweep_xy=None, prediction_error_px: float = 0.0, prediction_cov_px2=None,
-               prediction_tail_px=None) -> str:
+               prediction_tail_px=None, tissue_unknown: bool = False) -> str:
         """The laser state for this frame.
 
+        ``spot_z``: how far the measured spot stands above its frame's noise (robust standard
+        deviations, :attr:`lasersteer.vision.SpotMeasurement.z`); under ``min_spot_z`` it is not trusted.
         ``predicted_xy``, when given, is where the spot is expected to be (the image is a frame
         or more old): it must lie in the region too; ``sweep_xy`` (N, 2), when given, are points
         of the segment the spot is predicted to sweep while this decision holds: every one must.
@@ -180,27 +194,31 @@ class LaserGate:
         towards an edge is the error's along that edge's normal (see :meth:`allowed`).
         ``prediction_tail_px`` (N, 2): the same errors' recent raw values; each predicted point
         moved by any one of them must still be allowed (see :meth:`allowed`).
+        ``tissue_unknown``: the tissue's position is an older frame's (its shift's last measurement
+        failed): the regions may have moved off the plan's pixels.
         """
         jumped = step_px is not None and step_px > self.config.max_step_px
         self._since_jump = 0 if jumped else self._since_jump + 1
         inset = self.config.prediction_sigmas * max(0.0, float(prediction_error_px))
         cov = None if prediction_cov_px2 is None else np.asarray(prediction_cov_px2, float)
         tail = None if prediction_tail_px is None else np.asarray(prediction_tail_px, float).reshape(-1, 2)
-        state, self.reason = self._decide(requested, region_id, measured_xy, confidence, desired_xy, fault, done,
-                                          predicted_xy, step_px, sweep_xy, inset, cov, tail)
+        state, self.reason = self._decide(requested, region_id, measured_xy, spot_z, desired_xy, fault, done,
+                                          predicted_xy, step_px, sweep_xy, inset, cov, tail, tissue_unknown)
         return state
 
-    def _decide(self, requested, region_id, measured_xy, confidence, desired_xy, fault, done, predicted_xy,
-                step_px, sweep_xy, inset=0.0, cov=None, tail=None) -> tuple[str, str]:
+    def _decide(self, requested, region_id, measured_xy, spot_z, desired_xy, fault, done, predicted_xy,
+                step_px, sweep_xy, inset=0.0, cov=None, tail=None, tissue_unknown=False) -> tuple[str, str]:
         if done:
             return "off", "done"
         if requested != "surgical":
             return "aim", "not asked"
         if fault:
             return "aim", "fault"
+        if tissue_unknown:
+            return "aim", "tissue not measured"
         if measured_xy is None:
             return "aim", "no spot"
-        if confidence < self.config.min_confidence:
+        if not spot_z >= self.config.min_spot_z:  # (a NaN is not trusted either)
             return "aim", "weak spot"
         if self._since_jump == 0:  # this frame's step (``decide`` counts it)
             return "aim", "jump"

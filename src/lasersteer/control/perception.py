@@ -19,13 +19,19 @@ __all__ = ["Seen", "Perception"]
 @dataclass(frozen=True, eq=False)
 class Seen:
     """One frame's measurement: spot (x, y) px or None, its score, the tissue shift (px) or None,
-    the ids of regions whose tracker is lost, and whether the spot is partly behind a glint."""
+    the ids of regions whose tracker is lost, whether the spot is partly behind a glint, and how
+    far it stands above its frame's noise (robust standard deviations, :attr:`lasersteer.vision.
+    SpotMeasurement.z`; 0 without a spot): what the laser gate trusts a spot by; and whether the
+    tissue's shift is an older frame's (its last measurement found no reliable peak:
+    :attr:`lasersteer.vision.Tracker.shift_stale`), so that where the regions are now is not known."""
 
     spot: np.ndarray | None
     confidence: float
     shift: np.ndarray | None
     lost_regions: frozenset
     partial: bool = False
+    z: float = 0.0
+    shift_stale: bool = False
 
 
 class Perception:
@@ -63,10 +69,10 @@ class Perception:
             st = self.tracker.update(frame, focus=focus)
             spot = None if st.spot is None else np.array(st.spot)
             return Seen(spot, st.spot_confidence, np.asarray(st.shift_px, float),
-                        frozenset(r.id for r in st.regions if r.lost), st.spot_partial)
+                        frozenset(r.id for r in st.regions if r.lost), st.spot_partial, st.spot_z, st.shift_stale)
         m = self._spot.update(frame)
         return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset(),
-                    m is not None and m.partial)
+                    m is not None and m.partial, 0.0 if m is None or m.z is None else float(m.z))
 
     @property
     def shift_px(self) -> tuple[float, float] | None:

@@ -745,7 +745,8 @@ class LaserSteering:
             self.sup.event("reidentify", f"spot {off:.0f} px from the path")
             return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
         u = self._drive(v)
-        laser = self._decide(meas, pred, u, idx, faults, lost_regions, seen.confidence, moved, inc, irregular)
+        laser = self._decide(meas, pred, u, idx, faults, lost_regions, seen.z, moved, inc, irregular,
+                             seen.shift_stale)
         self._account(idx, laser)
         phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
@@ -852,7 +853,7 @@ class LaserSteering:
     #: Gate refusals the follower answers by holding the reference: the spot is not where it should
     #: be yet, so the scan must wait for it rather than go on unlased.
     _TRACKING_REFUSALS = frozenset({"off the path", "leaving the region", "a recent slip would take it out", "jump",
-                                    "settling after a jump", "weak spot"})
+                                    "settling after a jump", "weak spot", "tissue not measured"})
 
     def _account(self, idx: int, laser: str) -> None:
         """Scan the reference passed over without lasing is reported untreated (never skipped silently)."""
@@ -872,7 +873,8 @@ class LaserSteering:
             self._dry_from = None
         self._sigma_seen = p.sigma
 
-    def _decide(self, meas, pred, v, idx, faults, lost_regions, confidence, moved, inc, irregular=False) -> str:
+    def _decide(self, meas, pred, v, idx, faults, lost_regions, spot_z, moved, inc, irregular=False,
+                tissue_unknown=False) -> str:
         """The gate's decision for this frame."""
         cfg = self.config
         on_scan = bool(self.path.scan[idx])
@@ -916,12 +918,12 @@ class LaserSteering:
         self._predictions.append((self._frames + horizon, end.copy()))
         self._predicted_on = self._frames
         tail = mon.prediction_tail_px if follow and cfg.prediction_tail else None
-        return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), confidence, on_path,
+        return self.gate.decide("surgical" if on_scan else "aim", region, tuple(meas), spot_z, on_path,
                                 fault=fault, done=self.done, predicted_xy=tuple(end),
                                 step_px=None if moved is None or inc is None else float(np.hypot(*(moved - inc))),
                                 sweep_xy=sweep, prediction_error_px=pred_err,
                                 prediction_cov_px2=pred_cov if cfg.directional_inset and follow else None,
-                                prediction_tail_px=tail)
+                                prediction_tail_px=tail, tissue_unknown=tissue_unknown)
 
     def _check_predictions(self, meas, irregular: bool) -> None:
         """Score the gate's earlier predictions of where the spot would be now against the image."""

@@ -440,6 +440,11 @@ class SpotMeasurement:
     #: (a clipped core's halo near the last spot) or 'motion' (the light that moved as the drive
     #: was told to move the spot: :func:`find_moved_spot`). Only a 'colour' spot tells the beam's colour.
     method: str = "colour"
+    #: How far the spot stands above its own frame's noise: robust standard deviations (1.4826
+    #: MAD over the lit view) of the score it was found by ('colour', 'ring': the colour's score;
+    #: 'added light', 'motion': the frame's difference from the tissue or the frame before).
+    #: Scale-free (a camera's gain, exposure and noise cancel), unlike ``score``; None where not measured.
+    z: float | None = None
 
 
 def with_spot_colour(config: DetectorConfig, spot: SpotMeasurement | None) -> DetectorConfig:
@@ -522,7 +527,7 @@ def _robust_z(x: np.ndarray, valid: np.ndarray, floor: float = 0.0):
 def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, unclipped: np.ndarray,
                d: float, config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int] | None:
     """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
-    (its score, its flat index), or None.
+    (its score, its flat index, its z over ``sm``'s own noise: :attr:`SpotMeasurement.z`), or None.
 
     A spot clears ``config.spot_min_score`` with the beam's colour its own (purity at least
     _MIN_PURITY; judged in whole-frame searches only, ``judge_colour``: near the last spot the
@@ -543,29 +548,32 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: 
     if not len(idx):
         return None
     idx = idx[np.argsort(-sm.flat[idx])[:_SPOT_CANDIDATES]]
-    noise = None
+    lit = None
+    z_sm = z_rise = rise = None
     for i in idx:
         v = float(sm.flat[i])
+        if lit is None:
+            lit = channel_max(im[::3, ::3]) > 0.04
+            z_sm = _robust_z(sm, lit)
         if v >= config.spot_min_score and not judge_colour:
-            return v, int(i)
+            return v, int(i), float(z_sm(v))
         purity = _purity(score, channel_diff, unclipped, i, max(0.8, d / 4))
         # Too clipped to tell its colour: a strong peak counts as it always did, a faint one never.
         if v >= config.spot_min_score and (purity is None or purity >= _MIN_PURITY):
-            return v, int(i)
+            return v, int(i), float(z_sm(v))
         if purity is None:
             continue
         # A beam adds light: it never darkens the other channels (purity above 1: a JPEG block's
         # chroma, a vessel's rim), and a faint one must be all its own colour.
         if faint_ok and _FAINT_PURITY <= purity <= _MAX_PURITY and v >= _FAINT_SCORE:
-            if noise is None:
-                lit = channel_max(im[::3, ::3]) > 0.04
+            if z_rise is None:
                 rise = cv2.GaussianBlur(np.ascontiguousarray(channel_diff), (0, 0), max(0.8, d / 4))
-                noise = [_robust_z(x, lit) for x in (sm, rise)]
+                z_rise = _robust_z(rise, lit)
             # The beam adds light in its colour: its own channel rises far above that channel's
             # noise too (a JPEG frame's chroma shifts a channel without the light: 10-16 times its
             # noise on held-out views, faint spots 21-53 on soft ones).
-            if noise[0](v) >= _FAINT_Z and noise[1](float(rise.flat[i])) >= _FAINT_RISE_Z:
-                return v, int(i)
+            if z_sm(v) >= _FAINT_Z and z_rise(float(rise.flat[i])) >= _FAINT_RISE_Z:
+                return v, int(i), float(z_sm(v))
     return None
 
 
@@ -654,11 +662,12 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
     passed = [c for c in cands if c[3] is not None]
     found = None
     if passed:
-        colour, score, sm, (peak, i) = max(passed, key=lambda c: c[3][0])
+        colour, score, sm, (peak, i, z) = max(passed, key=lambda c: c[3][0])
         iy, ix = np.unravel_index(i, sm.shape)
         # With the tissue remembered the centre comes from the light added (below): the colour's
         # own round fit only where that fit fails.
         found = _locate(score, unclipped, iy, ix, d, peak, colour, "colour", fit=tissue is None)
+        found = None if found is None else replace(found, z=z)
     elif near is not None and tissue is None:
         # A surgical spot on bright tissue clips to white in its core; its unclipped green halo is a
         # ring. Near where the spot was, a ring at the spot's scale counts (not over the whole frame,
@@ -668,6 +677,8 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
         iy, ix = np.unravel_index(int(np.argmax(ring)), ring.shape)
         if float(ring[iy, ix]) >= 0.5 * config.spot_min_score:
             found = _locate(score, unclipped, iy, ix, d, config.spot_min_score, colour, "ring")
+            if found is not None:
+                found = replace(found, z=float(_robust_z(ring, channel_max(im[::3, ::3]) > 0.04)(ring[iy, ix])))
     if found is not None:
         found = replace(found, xy=(found.xy[0] + x0, found.xy[1] + y0))
     if tissue is None:
@@ -681,9 +692,15 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
         refit = _refit_added(image, tissue, tissue_known, found, d) if config.spot_centre == "added light" else None
         if refit is None:
             refit = _locate(score, unclipped, iy, ix, d, found.score, found.colour, "colour")
-            refit = None if refit is None else replace(refit, xy=(refit.xy[0] + x0, refit.xy[1] + y0))
+            refit = None if refit is None else replace(refit, xy=(refit.xy[0] + x0, refit.xy[1] + y0), z=found.z)
         answer = refit or found
         own = judged[1]
+        if judged[2] is not None:
+            # The light it adds stands out too: a surgical spot's clipped core on a white residue
+            # leaves its colour 9-12 sigmas clear of the window's noise, its added light 140-300
+            # (the Panda bench's scenarios 102 and 106, where the gate refused ~200 frames of a
+            # spot followed to 11 um). Either clears it: a glint adds nothing.
+            answer = replace(answer, z=max(answer.z or 0.0, judged[2]))
         if own is not None and np.hypot(own.xy[0] - answer.xy[0], own.xy[1] - answer.xy[1]) > _DISAGREE * d:
             # Light is added, but its own spot lies elsewhere than the colour's: the colour's peak
             # is something else's beside the spot (a clipped white residue's rim against pink
@@ -691,7 +708,7 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
             # it was measured 2-3 px off for seconds and the gate burned outside the allowed area:
             # RESULTS.md, vision, 2026-12-24 late), or a fit started there slid onto a wider blob.
             # The light added is the spot; that a beam is there is the colour's word (its score).
-            return replace(own, colour=found.colour, score=found.score), None
+            return replace(own, colour=found.colour, score=found.score, z=own.z), None
         return answer, None
     rejected = None if found is None else found.xy
     if near is None or skip:
@@ -705,9 +722,9 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
                               unclipped, d)
     if added is None:
         return None, rejected
-    (x, y, sigma), peak, partial = added
+    (x, y, sigma), peak, partial, z = added
     colour = config.spot_colour if config.spot_colour != "auto" else _AUTO_ORDER[0]
-    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour, "added light"), None
+    return SpotMeasurement((x + x0, y + y0), peak, sigma, partial, colour, "added light", z), None
 
 
 def _locate(score: np.ndarray, unclipped: np.ndarray, iy: int, ix: int, d: float, peak: float, colour: str,
@@ -759,8 +776,9 @@ def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d
     """The light added to ``tissue`` (the same window without the spot, BGR uint8; ``known``:
     where it holds tissue, None: everywhere) in ``im`` (float BGR 0-1) at the spot's scale: (the
     most-risen channel's rise per pixel, 0 where not known; its centre-surround at the spot's
-    scale, 0 within the spot's radius of anything not known; and a test of a value of that:
-    whether it stands clear of the difference's own noise), or None where the shapes differ.
+    scale, 0 within the spot's radius of anything not known; a test of a value of that: whether it
+    stands clear of the difference's own noise; and that value's z over the same noise), or None
+    where the shapes differ.
 
     Colour-blind on purpose: whatever the beam's colour and whatever clipping and white balance
     made of it, a laser adds light where it falls, and nothing else in a frame or two does so at
@@ -782,20 +800,21 @@ def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d
         dog[~usable] = 0.0
         full = usable[::3, ::3]
     z = _robust_z(dog, full)
-    return added, dog, ref, (lambda v: v >= _ADDED_MIN and z(v) >= _ADDED_Z)
+    return added, dog, ref, (lambda v: v >= _ADDED_MIN and z(v) >= _ADDED_Z), z
 
 
 def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, unclipped: np.ndarray,
-                      d: float, got=None) -> tuple[tuple[float, float, float | None], float, bool] | None:
+                      d: float, got=None) -> tuple[tuple[float, float, float | None], float, bool, float] | None:
     """The spot as the strongest light the laser adds to ``tissue`` (see :func:`_added_light`):
-    ((x, y, fitted width or None), peak added light 0-1, partly behind clipped pixels) in window
+    ((x, y, fitted width or None), peak added light 0-1, partly behind clipped pixels, the peak's z
+    over the difference's noise) in window
     pixels, or None. Pixels clipped in either frame say nothing of how much was added and are left
     out of the fit; where they cover part of the spot off its centre (a glint), it is ``partial``
     (:class:`SpotMeasurement`). ``got``: :func:`_added_light` of the same window, where already made."""
     got = _added_light(im, tissue, known, d) if got is None else got
     if got is None:
         return None
-    added, dog, ref, clear = got
+    added, dog, ref, clear, z = got
     iy, ix = np.unravel_index(int(np.argmax(dog)), dog.shape)
     peak = float(dog[iy, ix])
     if not clear(peak) or not _compact(added, iy, ix, d):
@@ -803,13 +822,13 @@ def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | No
     valid = unclipped & (channel_max(ref) < 0.985)
     fit = _fit_round_spot(added, valid if known is None else valid & known, float(ix), float(iy), d)
     if fit is not None:
-        return fit, peak, _partly_clipped(valid, fit[0], fit[1], d)
+        return fit, peak, _partly_clipped(valid, fit[0], fit[1], d), float(z(peak))
     # Where the round fit fails, the added light's weighted centroid (the colour's rule).
     c = _locate(added, valid, iy, ix, d, peak, "", "added light", fit=False)
     if c is None:
         return None
     x, y = c.xy
-    return (x, y, None), peak, _partly_clipped(valid, x, y, d)
+    return (x, y, None), peak, _partly_clipped(valid, x, y, d), float(z(peak))
 
 
 def _refit_added(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, found: SpotMeasurement,
@@ -855,32 +874,34 @@ def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None,
     """Whether light is added to ``tissue`` within the spot's radius of ``xy`` (full-frame pixels),
     judged in a window of ``radius_px`` round it (see :func:`_added_light`): None where not (a
     falsy value), else (True, the spot the light added in that window makes by itself, full-frame
-    pixels, or None where it makes none: :func:`_added_light_spot`). (True, None) where the tissue
-    there is not known (nothing to judge by: the colour's word stands)."""
+    pixels, or None where it makes none: :func:`_added_light_spot`, the added light's z there over
+    the difference's noise). (True, None, None) where the tissue there is not known (nothing to
+    judge by: the colour's word stands)."""
     h, w = image.shape[:2]
     r = int(np.ceil(radius_px))
     cx, cy = int(round(xy[0])), int(round(xy[1]))
     x0, x1, y0, y1 = max(0, cx - r), min(w, cx + r + 1), max(0, cy - r), min(h, cy + r + 1)
     if x1 - x0 < 8 or y1 - y0 < 8:
-        return True, None  # too little to judge by: the colour's word stands
+        return True, None, None  # too little to judge by: the colour's word stands
     kn = None if known is None else known[y0:y1, x0:x1]
     lx, ly = cx - x0, cy - y0
     rd = int(np.ceil(d))
     if kn is not None and kn[max(0, ly - rd):ly + rd + 1, max(0, lx - rd):lx + rd + 1].mean() < 0.99:
-        return True, None
+        return True, None, None
     im = _as_float_bgr(image[y0:y1, x0:x1])
     got = _added_light(im, tissue[y0:y1, x0:x1], kn, d)
     if got is None:
-        return True, None
-    _, dog, _, clear = got
+        return True, None, None
+    _, dog, _, clear, z_added = got
     k = int(np.ceil(d / 2))
-    if not clear(float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max())):
+    here = float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max())
+    if not clear(here):
         return None
     own = _added_light_spot(im, tissue[y0:y1, x0:x1], kn, channel_max(im) < 0.985, d, got)
     if own is None:
-        return True, None
-    (x, y, sigma), peak, partial = own
-    return True, SpotMeasurement((x + x0, y + y0), peak, sigma, partial, "", "added light")
+        return True, None, float(z_added(here))
+    (x, y, sigma), peak, partial, z = own
+    return True, SpotMeasurement((x + x0, y + y0), peak, sigma, partial, "", "added light", z), float(z_added(here))
 
 
 def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool:
@@ -1062,7 +1083,7 @@ def find_moved_spot(before: np.ndarray, after: np.ndarray, spot_diameter_px: flo
     names = {v: n for n, v in SPOT_COLOURS.items()}
     pure = float(rise[c]) > 0 and (float(rise[c]) - others) >= _MIN_PURITY * float(rise[c])
     colour = names[c] if pure else "white"
-    return SpotMeasurement((x, y), float(came[iy, ix]), None, False, colour, "motion")
+    return SpotMeasurement((x, y), float(came[iy, ix]), None, False, colour, "motion", float(best[0]))
 
 
 def fill_spot(image: np.ndarray, spot_xy, spot_diameter_px: float = 5.0) -> np.ndarray:

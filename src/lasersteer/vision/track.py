@@ -99,7 +99,10 @@ class TrackState:
     spot: (x, y) pixels or None; spot_confidence: detection score (0 when None); spot_partial: the
     spot is partly behind a glint and its centre less sure (:attr:`SpotMeasurement.partial`);
     regions: every tracked region, ids as at initialisation; frame: frame index;
-    shift_px: the tissue's global shift since the first frame, (dx, dy) pixels.
+    shift_px: the tissue's global shift since the first frame, (dx, dy) pixels; spot_z: how far the
+    spot stands above its frame's noise (:attr:`SpotMeasurement.z`; 0 when None); shift_stale: the
+    last try to measure the shift found no reliable peak, so ``shift_px`` is an older frame's
+    (:attr:`Tracker.shift_stale`).
     """
 
     frame: int
@@ -108,6 +111,8 @@ class TrackState:
     regions: tuple[TrackedRegion, ...]
     shift_px: tuple[float, float] = (0.0, 0.0)
     spot_partial: bool = False
+    spot_z: float = 0.0
+    shift_stale: bool = False
 
 
 class SpotTracker:
@@ -483,6 +488,9 @@ class Tracker:
         self._window_half = cv2.createHanningWindow(self._ref_half.shape[::-1], cv2.CV_32F)
         self._window = cv2.createHanningWindow(self._ref.shape[::-1], cv2.CV_32F)
         self._shift = np.zeros(2)
+        #: The last try to measure the tissue's shift found no reliable correlation peak: the
+        #: shift is an older frame's, and where the tissue is now is not known (see :meth:`update`).
+        self.shift_stale = False
         self._memory_shift = np.zeros(2)  # the shift when the spot's tissue memory was last valid
         self._tracks = [_RegionTrack(r.id, r.contour, frame, pad_px, self._shift, self._pool) for r in regions]
         self._next = 0
@@ -531,7 +539,11 @@ class Tracker:
 
     def _global_shift(self, frame: np.ndarray) -> np.ndarray:
         (dx, dy), response = cv2.phaseCorrelate(self._ref, self._normalised(frame, self._scale), self._window)
-        if response < 0.05:  # no reliable peak (smoke, glare): keep the last estimate
+        # No reliable peak (smoke, glare; and, while the tissue moves, one frame in 15 of the
+        # renderer's, whose correlation then peaks tens of pixels off: RESULTS.md, safety,
+        # 2026-12-24, "a tissue shift measured late"): keep the last estimate, and say it is old.
+        self.shift_stale = response < 0.05
+        if self.shift_stale:
             return self._shift
         return np.array([dx, dy]) * self._scale
 
@@ -583,7 +595,8 @@ class Tracker:
             self._detect(frame)
         regions = tuple(TrackedRegion(t.id, t.contour(self._shift), t.bbox(self._shift), t.lost) for t in self._tracks)
         return TrackState(self._frame, None if m is None else m.xy, 0.0 if m is None else m.score, regions,
-                          (float(self._shift[0]), float(self._shift[1])), m is not None and m.partial)
+                          (float(self._shift[0]), float(self._shift[1])), m is not None and m.partial,
+                          0.0 if m is None or m.z is None else float(m.z), self.shift_stale)
 
     @property
     def shift_px(self) -> tuple[float, float]:

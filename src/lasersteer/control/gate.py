@@ -15,9 +15,9 @@ predicted to be by the end of the frame is allowed too (inset by the prediction'
 error, and still allowed when moved by any one of its recent raw errors: a stick-slip
 drive's rare slips), it is not in the plan's keep-out
 zone (the no-fire mask grown by d/2, :mod:`lasersteer.planning.zones`; on its
-boundary counts as in), where the tissue is was measured (its shift's last measurement held:
-a tissue that moves while its shift is not measured takes the regions away from the plan's
-pixels, 2.2 px in four frames of the fault matrix's tissue shift), and no fault is active
+boundary counts as in), the tissue's shift was measured in its last try (a tissue that moves
+while its shift is not measured takes the regions away from the plan's pixels: 2.2 px in four
+frames of the fault matrix's tissue shift), and no fault is active
 (:mod:`lasersteer.control.monitor`).
 Otherwise the aiming laser stays on (the spot must stay visible to be found
 again), or everything is off when done.

@@ -525,7 +525,7 @@ def _robust_z(x: np.ndarray, valid: np.ndarray, floor: float = 0.0):
 
 
 def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, unclipped: np.ndarray,
-               d: float, config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int] | None:
+               d: float, config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int, float] | None:
     """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
     (its score, its flat index, its z over ``sm``'s own noise: :attr:`SpotMeasurement.z`), or None.
 

@@ -524,7 +524,7 @@ def _robust_z(x: np.ndarray, valid: np.ndarray, floor: float = 0.0):
     return lambda value: (value - med) / sig
 
 
-def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: np.ndarray, unclipped: np.ndarray,
+def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, lit: np.ndarray, unclipped: np.ndarray,
                d: float, config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int, float] | None:
     """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
     (its score, its flat index, its z over ``sm``'s own noise: :attr:`SpotMeasurement.z`), or None.
@@ -548,12 +548,10 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, im: 
     if not len(idx):
         return None
     idx = idx[np.argsort(-sm.flat[idx])[:_SPOT_CANDIDATES]]
-    lit = None
     z_sm = z_rise = rise = None
     for i in idx:
         v = float(sm.flat[i])
-        if lit is None:
-            lit = channel_max(im[::3, ::3]) > 0.04
+        if z_sm is None:
             z_sm = _robust_z(sm, lit)
         if v >= config.spot_min_score and not judge_colour:
             return v, int(i), float(z_sm(v))
@@ -617,7 +615,8 @@ _SKIPPED_PEAKS = 3
 def _spot_scores(image, near, spot_diameter_px, config):
     """What every try of :func:`find_spot` on one frame shares: the search window's origin (x0,
     y0), the window as float BGR, its centre-surround difference, its unclipped pixels, and per
-    beam colour tried (colour, score, smoothed score); None where the window is too small."""
+    beam colour tried (colour, score, smoothed score), and its lit pixels subsampled by 3 (what the
+    scores' noise is measured over); None where the window is too small."""
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
         rad = int(np.ceil(config.spot_search_radius_px))
@@ -642,14 +641,14 @@ def _spot_scores(image, near, spot_diameter_px, config):
         sc = _spot_score(diff, colour)
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         per_colour.append((colour, sc, cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))))
-    return x0, y0, im, diff, unclipped, per_colour
+    return x0, y0, im, diff, unclipped, per_colour, channel_max(im[::3, ::3]) > 0.04
 
 
 def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skip):
     """:func:`find_spot` on ``scores`` (:func:`_spot_scores`) with the colour peaks at ``skip`` ((x,
     y) full-frame px) left out: (the spot or None, the colour peak the light test refused where it
     gave None, else None)."""
-    x0, y0, im, diff, unclipped, per_colour = scores
+    x0, y0, im, diff, unclipped, per_colour, lit = scores
     d = float(spot_diameter_px)
     cands = []
     for colour, sc, sm_c in per_colour:
@@ -657,7 +656,7 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
             sm_c = sm_c.copy()
             for sx, sy in skip:
                 cv2.circle(sm_c, (int(round(sx - x0)), int(round(sy - y0))), int(np.ceil(d)), -1.0, -1)
-        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], im, unclipped, d,
+        cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], lit, unclipped, d,
                                                    config, judge_colour=near is None)))
     passed = [c for c in cands if c[3] is not None]
     found = None
@@ -678,7 +677,7 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
         if float(ring[iy, ix]) >= 0.5 * config.spot_min_score:
             found = _locate(score, unclipped, iy, ix, d, config.spot_min_score, colour, "ring")
             if found is not None:
-                found = replace(found, z=float(_robust_z(ring, channel_max(im[::3, ::3]) > 0.04)(ring[iy, ix])))
+                found = replace(found, z=float(_robust_z(ring, lit)(ring[iy, ix])))
     if found is not None:
         found = replace(found, xy=(found.xy[0] + x0, found.xy[1] + y0))
     if tissue is None:

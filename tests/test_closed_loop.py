@@ -505,12 +505,20 @@ def test_a_recheck_reports_a_residue_the_plan_left_out_and_never_treats_it(backg
 
 def test_a_red_aiming_beam_is_steered_without_being_named():
     """The spot search tries green, red and blue and keeps the first clear spot's colour: a drive
-    whose laser aims red completes; the green-only search the project had stops at the start."""
+    whose laser aims red completes; the green-only search the project had stops at the start.
+    Named wrongly (green), the beam is still found by the motion the start-up search gives it,
+    once that search moves it far enough for the light it adds to be judged (17 px; at 8 px it
+    never was, and the run stopped at the start as the colour search alone does)."""
     from lasersteer.vision.detect import DetectorConfig
 
     red = SimConfig(seed=3, n_regions=1, jacobian="model", regions_from="truth", aim_colour="red", max_time_s=120)
     m = simulate(red).metrics
     assert m["completed"] and m["surgical_frames_outside_allowed"] == 0
     assert m["coverage_planned_pct"] >= 90.0
-    blind = simulate(dataclasses.replace(red, detector=DetectorConfig(spot_colour="green"))).metrics
+    named_green = dataclasses.replace(red, detector=DetectorConfig(spot_colour="green"))
+    blind = simulate(dataclasses.replace(named_green, control=ControlConfig(relocate_by_motion=False))).metrics
     assert not blind["completed"] and blind["coverage_planned_pct"] == 0.0
+    moved = simulate(named_green).metrics
+    assert any(e["event"] == "relocated" for e in moved["events"])
+    assert moved["completed"] and moved["surgical_frames_outside_allowed"] == 0
+    assert moved["coverage_planned_pct"] >= 90.0

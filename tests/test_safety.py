@@ -350,6 +350,29 @@ def test_a_spot_no_search_sees_is_found_by_the_motion_the_drive_gives_it():
         assert all(row["measured_x"] is None for row in blind.trajectory), jacobian
 
 
+def test_a_search_by_motion_moves_the_spot_far_enough_to_judge_the_light_it_adds(monkeypatch):
+    # Here the beam is fainter still, on a vessel's edge: its colour stands 35 sigmas clear but its
+    # channel's rise only 14 (the faint search asks 20, where a JPEG frame's chroma reaches 16), so
+    # the colour cannot confirm the light that moved; the light it adds to the tissue seen without
+    # it can (90-110 sigmas), once it has moved beyond the tracker's memory keep-out round where it
+    # was. A search that moved it 8 px (as a reach probe does) never found it: stopped after 5 s.
+    # Now its first two tries go 8 px (out along x and back) and the next ones that far.
+    from lasersteer.control import perception
+
+    cfg = SimConfig(seed=2011, look="soft-raw", regions_from="truth", max_time_s=3.0, plan_start="drive")
+    r = simulate(cfg)
+    moved = [e for e in r.metrics["events"] if e["event"] == "relocated"]
+    assert moved and moved[0]["t_s"] < 2.5, r.metrics["events"]
+    T = r.trajectory
+    off = [min(np.hypot(row["measured_x"] - T[j]["true_x"], row["measured_y"] - T[j]["true_y"])
+               for j in range(max(0, i - 2), i + 1))
+           for i, row in enumerate(T) if row["t_s"] >= moved[0]["t_s"] and row["measured_x"] is not None]
+    assert len(off) >= 10 and max(off) < 1.5, off
+    monkeypatch.setattr(perception.Perception, "relocate_motion_px", property(lambda self: 8.0))
+    short = simulate(cfg)
+    assert all(row["measured_x"] is None for row in short.trajectory)  # what the test catches
+
+
 def test_a_faint_spot_followed_closely_is_treated_where_a_contrast_threshold_treated_nothing(monkeypatch):
     # Under this look the aiming spot's score (a contrast, in the camera's units) stays under the
     # 0.08 the gate once asked of every spot, on nearly every frame: the spot was found and
@@ -889,3 +912,71 @@ def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outsid
     assert unbounded["surgical_frames_outside_allowed"] >= 1  # and one the late answer's bound is needed in
     assert sum(m["surgical_frames"] for m in now) > 0  # and the gate still lased in it
     assert all(m["surgical_frames_outside_allowed"] == 0 for m in now), [m["outside_allowed_t_s"] for m in now]
+
+
+def test_a_glint_taken_for_a_spot_just_hidden_under_it_is_no_knock(monkeypatch):
+    # A spot that slides under a glint streak is measured partly hidden for a few frames (its
+    # centroid pixels off, not trusted as evidence of motion), then the glint's edge beside it is
+    # taken for it, 12 px off. The monitor's jump test used to restart unchecked after untrusted
+    # frames: the glint became the reference the next frame was judged by, and the true spot's
+    # return read as a knock (an actuation fault in a fault-free run: bench scenario 105). Now the
+    # first measurement after them is checked against where the commands sent the spot: the glint
+    # is the suspect, and the true spot's return a glitch forgotten.
+    from lasersteer.control import perception
+    from lasersteer.control.monitor import FaultMonitor
+
+    k0 = 100  # 4.0 s, on a scan of seed 3's first region
+    measure = perception.Perception.measure
+
+    def glint(self, frame, focus):
+        seen = measure(self, frame, focus)
+        self._k = getattr(self, "_k", 0) + 1
+        if seen.spot is not None and k0 <= self._k < k0 + 4:
+            return replace(seen, partial=True, spot=seen.spot + (0.0, -1.0))
+        if seen.spot is not None and self._k == k0 + 4:
+            return replace(seen, spot=seen.spot + (9.0, 8.0))
+        return seen
+
+    monkeypatch.setattr(perception.Perception, "measure", glint)
+
+    def run():
+        r = simulate(SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=k0 * 0.04 + 1.0))
+        rows = r.trajectory[k0: k0 + 10]
+        assert all(row["phase"] in ("scan", "paused") for row in rows)  # the case is still a scan's
+        refused = r.metrics["gate_refusals"]
+        return r.metrics["fault_events"], r.metrics["surgical_frames_outside_allowed"], refused
+
+    faults, outside, refused = run()
+    assert faults == 0 and outside == 0 and refused.get("jump", 0) >= 1
+    monkeypatch.setattr(FaultMonitor, "_bridge_gap", lambda self, step: setattr(self, "_bridge", None))
+    assert run()[0] >= 1  # as it was: the true spot's return taken for a knock
+
+
+def test_the_first_spot_after_untrusted_frames_is_checked_for_a_jump():
+    from lasersteer.control.monitor import FaultMonitor
+
+    step = np.array([0.8, 0.3])
+    rng = np.random.default_rng(1)
+
+    def feed(after_gap):
+        mon, spot = FaultMonitor(dt_s=0.04), np.array([100.0, 100.0])
+        for k in range(30):
+            mon.tick()
+            spot = spot + step
+            mon.motion(spot + rng.normal(0, 0.1, 2) if k < 26 else None, step)  # the last 4 unseen
+        mon.tick()
+        spot = spot + step
+        mon.motion(spot + after_gap, step)
+        return mon, spot
+
+    mon, spot = feed(np.zeros(2))
+    assert not mon.jumped  # a spot that went where it was sent
+    mon, spot = feed(np.array([9.0, 8.0]))
+    assert mon.jumped
+    mon.tick()
+    mon.motion(spot + step, step)  # back on its way: a glitch, forgotten
+    assert "actuation" not in mon.active()
+    mon, spot = feed(np.array([9.0, 8.0]))
+    mon.tick()
+    mon.motion(spot + step + (9.0, 8.0), step)  # it stays where it jumped to: knocked
+    assert "actuation" in mon.active()

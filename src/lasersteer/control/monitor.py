@@ -161,6 +161,12 @@ class FaultMonitor:
         self._shifts: list[np.ndarray] = []
         self.jumped = False  # this frame's spot motion is a jump, or measured from one (learn nothing)
         self._suspect: tuple | None = None
+        # (last trusted spot, commanded image motion since, frames since) across frames the spot
+        # was not measured or not trusted (lost, partly behind a glint): the first measurement after
+        # them is checked for a jump against it. Without it the window restarted unchecked there,
+        # and a glint beside a hidden spot, taken for it, was steered to and the true spot's return
+        # read as a knock (bench scenario 105: an actuation fault in a fault-free run).
+        self._bridge: tuple[np.ndarray, np.ndarray, int] | None = None
         self._still = 0
         #: running RMS (px) of the tissue shift's change over a motion window while the tissue is still
         self.shift_noise_px = 0.0
@@ -227,6 +233,7 @@ class FaultMonitor:
         cfg = self.config
         self.jumped = False
         if measured_px is None or expected_step_px is None:
+            self._bridge_gap(expected_step_px if measured_px is None else None)
             self._motion.clear()
             self._suspect = None
             return
@@ -234,6 +241,20 @@ class FaultMonitor:
         expected = np.asarray(expected_step_px, float)
         innovation = None
         innovation_vec = None
+        bridge, self._bridge = self._bridge, None
+        if self._suspect is None and not self._motion and bridge is not None:
+            # The first measurement after frames without a trusted one: where the commands have
+            # sent the spot since the last, within the jump limit grown with the frames' count.
+            last, moved, n = bridge
+            expected = moved + expected
+            size = float(np.hypot(*expected))
+            limit = (max(cfg.jump_px, cfg.jump_sigmas * self.innovation_px * np.sqrt(n + 1))
+                     + cfg.jump_share * size)
+            if float(np.hypot(*(measured - (last + expected)))) > limit:
+                self._suspect = (last, measured, expected, None, limit)
+                self.jumped = True
+                return
+            expected = np.asarray(expected_step_px, float)
         if self._suspect is not None:
             prev, jumped_to, e_jump, before, limit = self._suspect
             self._suspect = None
@@ -280,6 +301,28 @@ class FaultMonitor:
             cap = 2 * self.innovation_px
             e = innovation_vec * (min(1.0, cap / innovation) if innovation > 0 else 1.0)
             self.innovation_cov_px2 = 0.98 * self.innovation_cov_px2 + 0.02 * np.outer(e, e)
+
+    def _bridge_gap(self, expected_step_px) -> None:
+        """A frame without a trusted measurement: carry the last trusted spot across it, with the
+        commanded motion (None: not known, or a pause: the bridge breaks). At most an actuation
+        window's frames: over longer the model's error is no jump's yardstick."""
+        if expected_step_px is None:
+            self._bridge = None
+            return
+        step = np.asarray(expected_step_px, float)
+        if self._bridge is None:
+            if self._suspect is not None:
+                # A suspected jump the next frame could not judge: it proved nothing, so the
+                # bridge starts where the spot was before it (bench scenario 105, the paper's law:
+                # the same glint, taken again two frames later, was otherwise accepted unchecked).
+                prev, _, e_jump, _, _ = self._suspect
+                self._bridge = (np.asarray(prev, float).copy(), np.asarray(e_jump, float).copy(), 1)
+            elif self._motion:
+                self._bridge = (self._motion[-1][0].copy(), np.zeros(2), 0)
+            else:
+                return
+        last, moved, n = self._bridge
+        self._bridge = (last, moved + step, n + 1) if n < self.frames(self.config.actuation_window_s) else None
 
     def commanded(self, step_px, measured_px=None, travel: bool = True) -> None:
         """The image motion the commands made this frame (px, from the model: None when it is not

@@ -75,6 +75,12 @@ class Perception:
                     m is not None and m.partial, 0.0 if m is None or m.z is None else float(m.z))
 
     @property
+    def relocate_motion_px(self) -> float:
+        """How far (px) a search by motion should move the spot for :meth:`relocate_spot` to judge
+        the light that moved (:attr:`lasersteer.vision.SpotTracker.relocate_motion_px`)."""
+        return self._spot.relocate_motion_px
+
+    @property
     def shift_px(self) -> tuple[float, float] | None:
         """The tissue's last measured global shift (px), None without tracking."""
         return None if self.tracker is None else self.tracker.shift_px

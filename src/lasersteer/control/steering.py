@@ -641,7 +641,7 @@ class LaserSteering:
         doubtful = partial or self._last_partial
         self._last_partial = partial
         self._account_motion(inc, None if partial else meas, irregular)
-        mon.motion(None if partial else meas, inc if meas is not None and not irregular and not partial else None)
+        mon.motion(None if partial else meas, inc if not irregular else None)
         self._check_predictions(None if partial else meas, irregular)
         if self._delay_watch is not None:
             # Jumps count: a wrong delay makes the spot jump every frame (a knock's is capped).
@@ -1294,19 +1294,23 @@ class LaserSteering:
         at 20 px/s (within the rate limits), and the image motion the model expects of it ((dx, dy) px)."""
         from .task import saturate
 
-        v = saturate(self.task.rates_for(direction * 20.0), self.max_rate)
+        v = saturate(self.task.rates_for(direction * self._PROBE_SPEED_PX_S), self.max_rate)
         u = self._drive(v)
         return u, J @ self.model.preview(u)
 
+    #: How fast a reach probe and a search by motion move the spot (px/s).
+    _PROBE_SPEED_PX_S = 20.0
     #: The start-up search's image directions (known Jacobian): out and back along x, then y.
     _SEARCH_DIRS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
     def _search_unseen(self, J: np.ndarray | None, frame: np.ndarray) -> Command | None:
         """A spot never seen yet, searched by its motion: each try keeps the frame it begins on,
-        moves the drive, aiming laser only (with ``J``: 8 px out along x, back, then along y, as a
-        probe moves it; without: one pulse of one actuator at a share of its declared rate, both
-        ways, each actuator in turn, the share growing from the identification's first, 0.05, by
-        3x), waits for the image to show it, and asks the perception for a light that moved so
+        moves the drive, aiming laser only (with ``J``: 8 px out along x and back at a probe's
+        speed, then along y and on as far as the tracker needs to judge the light that moved by
+        the light it adds, :attr:`Perception.relocate_motion_px`, 17 px for a 5 px spot; without:
+        one pulse of one actuator at a share of its declared rate, both ways, each actuator in
+        turn, the share growing from the identification's first, 0.05, by 3x), waits for the
+        image to show it, and asks the perception for a light that moved so
         (:meth:`Perception.relocate_spot`). Found, the tracker follows it and this frame holds
         still; the command of this frame otherwise (None: the search is off). The lost spot's
         stop (model) or the identification's give-up (estimated) bounds it as before."""
@@ -1327,7 +1331,15 @@ class LaserSteering:
                     return self._emit(np.zeros(self.n), "identify" if J is None else "lost", at, None, None, "aim")
             k = 0 if sr is None else sr["k"] + 1
             if J is not None:
-                P = max(1, int(round(0.4 / self.dt)))
+                # The first two tries 8 px out and back, as a reach probe moves; the next ones far
+                # enough for the tissue where the spot arrives to have been seen without it in the
+                # frame the try began on: a faint beam (soft-raw 2011: its colour 35 sigmas clear,
+                # its channel's rise 14, under the faint search's 20) is then told by the light it
+                # adds. 8 px left that tissue under the spot's memory keep-out, and the spot was
+                # never found; every try that far cost the spots found at 8 px path error (soft-raw
+                # 2019: 20.6 -> 38.2 µm mean).
+                reach = 8.0 if k < 2 else max(8.0, self.perception.relocate_motion_px)
+                P = max(1, int(np.ceil(reach / self._PROBE_SPEED_PX_S / self.dt - 1e-9)))
                 settle = self.model.delay + 2
             else:
                 P = self._id.pulse_frames

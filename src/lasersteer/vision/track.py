@@ -170,6 +170,13 @@ class SpotTracker:
         return 2.0 * self.spot_diameter_px + 2.0
 
     @property
+    def relocate_motion_px(self) -> float:
+        """The least motion (px) a search by motion should give the spot for :meth:`relocate` to
+        judge it by the light it adds: where it is now must lie outside the memory's keep-out round
+        where it was, by its own diameter (a faint beam's colour alone does not clear the search)."""
+        return self.keep_out_px + self.spot_diameter_px
+
+    @property
     def xy(self) -> tuple[float, float] | None:
         """The last spot's centre (x, y) px, or None when the last frame had none."""
         return None if self.last is None else self.last.xy

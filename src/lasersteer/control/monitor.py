@@ -230,7 +230,6 @@ class FaultMonitor:
         where it jumped to, something moved it (a knock, a slipping wire): an actuation fault. If
         it is back on its way, the measurement glitched (a spot half over a glint): forgotten.
         """
-        cfg = self.config
         self.jumped = False
         if measured_px is None or expected_step_px is None:
             self._bridge_gap(expected_step_px if measured_px is None else None)
@@ -246,15 +245,12 @@ class FaultMonitor:
             # The first measurement after frames without a trusted one: where the commands have
             # sent the spot since the last, within the jump limit grown with the frames' count.
             last, moved, n = bridge
-            expected = moved + expected
-            size = float(np.hypot(*expected))
-            limit = (max(cfg.jump_px, cfg.jump_sigmas * self.innovation_px * np.sqrt(n + 1))
-                     + cfg.jump_share * size)
-            if float(np.hypot(*(measured - (last + expected)))) > limit:
-                self._suspect = (last, measured, expected, None, limit)
+            bridged = moved + expected
+            limit = self._jump_limit(bridged, n + 1)
+            if float(np.hypot(*(measured - (last + bridged)))) > limit:
+                self._suspect = (last, measured, bridged, None, limit)
                 self.jumped = True
                 return
-            expected = np.asarray(expected_step_px, float)
         if self._suspect is not None:
             prev, jumped_to, e_jump, before, limit = self._suspect
             self._suspect = None
@@ -280,8 +276,7 @@ class FaultMonitor:
         elif self._motion:
             step = measured - self._motion[-1][0]
             innov = float(np.hypot(*(step - expected)))
-            size = float(np.hypot(*expected))
-            limit = max(cfg.jump_px, cfg.jump_sigmas * self.innovation_px) + cfg.jump_share * size
+            limit = self._jump_limit(expected)
             if innov > limit:
                 before = (self._motion[-2][0], self._motion[-1][1]) if len(self._motion) >= 2 else None
                 self._suspect = (self._motion[-1][0], measured, expected, before, limit)
@@ -301,6 +296,14 @@ class FaultMonitor:
             cap = 2 * self.innovation_px
             e = innovation_vec * (min(1.0, cap / innovation) if innovation > 0 else 1.0)
             self.innovation_cov_px2 = 0.98 * self.innovation_cov_px2 + 0.02 * np.outer(e, e)
+
+    def _jump_limit(self, expected: np.ndarray, frames: int = 1) -> float:
+        """How far (px) a measurement may lie from where ``expected`` (the commanded image motion
+        over ``frames`` frames) puts the spot before it is a jump: ``jump_px`` or ``jump_sigmas``
+        innovation scales (grown as the square root of the frames), plus ``jump_share`` of the motion."""
+        cfg = self.config
+        return (max(cfg.jump_px, cfg.jump_sigmas * self.innovation_px * np.sqrt(frames))
+                + cfg.jump_share * float(np.hypot(*expected)))
 
     def _bridge_gap(self, expected_step_px) -> None:
         """A frame without a trusted measurement: carry the last trusted spot across it, with the

@@ -522,3 +522,42 @@ def test_a_red_aiming_beam_is_steered_without_being_named():
     assert any(e["event"] == "relocated" for e in moved["events"])
     assert moved["completed"] and moved["surgical_frames_outside_allowed"] == 0
     assert moved["coverage_planned_pct"] >= 90.0
+
+
+def test_a_residue_the_camera_clips_is_skipped_and_reported_and_the_rest_treated(monkeypatch):
+    # A residue whose pixels clip the aiming beam's channel (a white residue in strong light) shows
+    # no spot on it: every pass over it is coasted blind, the surgical laser off. The steering checks
+    # each region when it sets off for it, leaves it out of the path (one transit routed past it),
+    # reports why and treats the rest; unchecked (``max_blind_share`` 1) the loop spent twice as long
+    # coasting blind over it and reported nothing of it (`bright-raw` seed 2012, every residue clipped:
+    # the spot vanished on the first, a glint was taken for it and the run stopped as a stall).
+    from lasersteer.control import steering
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import sim_scene
+
+    def run(share):
+        cfg = SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=120.0,
+                        control=ControlConfig(max_blind_share=share))
+        scene, _ = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+        white = scene.labels == 2
+        step = steering.LaserSteering.step
+
+        def clipped(self, frame, *args, **kwargs):
+            if frame is not None:
+                frame = frame.copy()
+                frame[white] = 255
+            return step(self, frame, *args, **kwargs)
+
+        monkeypatch.setattr(steering.LaserSteering, "step", clipped)
+        m = simulate(cfg).metrics
+        monkeypatch.setattr(steering.LaserSteering, "step", step)
+        return m
+
+    m = run(0.5)
+    assert m["completed"] and m["surgical_frames_outside_allowed"] == 0 and m["fault_events"] == 0
+    assert list(m["skipped_regions"]) == ["2"] and "camera clips it" in m["skipped_regions"]["2"]
+    assert any(e["event"] == "replan" and "routed past" in e["detail"] for e in m["events"])
+    assert m["coverage_pct"] >= 65.0  # regions 1 and 3 (region 2 is 31 % of the residue)
+    blind = run(1.0)
+    assert not blind["skipped_regions"] and blind["surgical_frames_outside_allowed"] == 0
+    assert blind["procedure_time_s"] > 1.5 * m["procedure_time_s"], (blind["procedure_time_s"], m["procedure_time_s"])

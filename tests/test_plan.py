@@ -141,6 +141,44 @@ def test_a_plan_restarted_from_elsewhere_reroutes_only_its_opening_transit():
         plan.started_from((np.nan, 1.0))
 
 
+def test_a_region_left_out_is_passed_by_one_transit_round_the_keep_out_zone():
+    shape = (200, 300)
+    labels = np.zeros(shape, np.uint8)
+    labels[30:60, 30:70] = 1
+    labels[80:120, 130:170] = 2
+    labels[140:180, 230:270] = 3
+    nf = np.zeros(shape, np.uint8)
+    nf[40:150, 100:110] = 1  # a keep-out band the straight line from 1 to 3 would cross
+    plan = plan_scan(labels=labels, start=(10.0, 10.0), no_fire=nf, order="exact")
+    ids = [g.region for g in plan.segments if g.kind == "scan"]
+    middle = ids[len(ids) // 2]
+    first, last = ids[0], ids[-1]
+    assert len(set(ids)) == 3 and middle not in (first, last)
+    out = plan.without_region(middle)
+    assert middle not in {g.region for g in out.segments}
+    assert [r.id for r in out.regions] == [r.id for r in plan.regions] and out.order == plan.order
+    # what comes before and after the region is kept as it was, joined by one routed transit
+    i0 = next(i for i, g in enumerate(plan.segments) if g.region == middle)
+    i1 = max(i for i, g in enumerate(plan.segments) if g.region == middle)
+    assert out.segments[:i0 - 1] == plan.segments[:i0 - 1]
+    joined = out.segments[i0 - 1]
+    assert joined.kind == "transit" and joined.region is None
+    assert np.allclose(joined.points[0], plan.segments[i0 - 1].points[0])
+    assert np.allclose(joined.points[-1], plan.segments[i1 + 1].points[-1])
+    assert shapely.LineString(joined.points[[0, -1]]).intersects(plan.no_fire)  # straight, it would cross
+    assert not shapely.LineString(joined.points).intersects(plan.no_fire)
+    assert out.segments[i0:] == plan.segments[i1 + 2:]
+    assert Plan.from_json(out.to_json()).segments[i0 - 1].points.shape == joined.points.shape
+    # the last region left out: the path ends where the one before it ended
+    end = plan.without_region(last)
+    assert last not in {g.region for g in end.segments} and end.segments[-1].kind == "scan"
+    with pytest.raises(PlanningError):
+        plan.without_region(99)
+    only = plan_scan(labels=(labels == 1).astype(np.uint8), start=(10.0, 10.0))
+    with pytest.raises(PlanningError):
+        only.without_region(1)
+
+
 def test_a_residue_under_the_aiming_spot_is_still_planned():
     # The surgeon plans with the aiming beam on: parked on a residue, the spot hid it from the
     # detector ("no residual region detected"). The pipeline fills the spot in before detecting, and

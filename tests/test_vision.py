@@ -908,12 +908,48 @@ def test_a_lost_spot_is_not_claimed_where_nothing_adds_light():
     # that nothing there adds light.
     from lasersteer.vision import SpotTracker
 
-    for seed in (0, 2):
+    for seed in (0, 2, 3):
         errors, claims = _followed(seed, "train-raw", SpotTracker(5.0))
         assert not claims, (seed, claims)
         assert sum(e is not None and e <= 1.5 for e in errors) >= 11, errors
-        _, blind = _followed(seed, "train-raw", SpotTracker(5.0, remember_tissue=False))
-        assert len(blind) >= 3, seed  # what the colour alone makes of it
+        if seed != 0:
+            _, blind = _followed(seed, "train-raw", SpotTracker(5.0, remember_tissue=False))
+            assert len(blind) >= 3, seed  # what the colour alone makes of it
+
+
+def test_a_clipped_white_blob_is_not_the_beam_to_a_search_without_a_memory():
+    # Over the whole frame, with no memory of the tissue to judge the light it adds by, a blob
+    # that clips every channel but the beam's own cannot show the beam's colour: a glint or a
+    # residue the camera clips. In seed 0 the colour alone took one for the spot in all 4 frames
+    # the laser was off; under `bright-raw` (the mucosa's red clipped everywhere, so that no pixel
+    # told a colour when every channel was asked to be below clipping) a glint 160 px off was taken
+    # for a green beam hidden on a clipped residue, and the procedure stopped as a stall (closed
+    # loop seed 2012). The beam itself is still found where it clips its own channel only.
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+    from lasersteer.vision import SpotTracker
+
+    _, blind = _followed(0, "train-raw", SpotTracker(5.0, remember_tissue=False))
+    assert not blind, blind
+    cfg = SimConfig(seed=2012, look="bright-raw")
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    rng = np.random.default_rng(0)
+    glints = np.argwhere(scene.glints & scene.fov)
+    assert len(glints), "the view needs a glint for this test"
+
+    def shot(xy, laser):
+        frame = scene.render(xy, laser=laser, rng=rng)
+        return camera(frame.image, frame.fov)
+
+    assert find_spot(shot(None, "off"), None, 5.0, DetectorConfig(spot_colour="green")) is None
+    tissue = np.argwhere(scene.fov & (scene.labels == 0) & ~cv2.dilate(scene.glints.astype(np.uint8),
+                                                                        np.ones((15, 15), np.uint8)).astype(bool))
+    found = 0
+    for j in rng.choice(len(tissue), 6, replace=False):
+        xy = tissue[j][::-1].astype(float)
+        m = find_spot(shot(xy, "aim"), None, 5.0, DetectorConfig(spot_colour="green"))
+        found += m is not None and np.hypot(*(np.asarray(m.xy) - xy)) <= 1.5
+    assert found >= 5, found
 
 
 def test_a_colour_peak_beside_the_light_the_spot_adds_is_not_taken_for_the_spot():

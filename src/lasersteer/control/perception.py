@@ -75,6 +75,13 @@ class Perception:
                     m is not None and m.partial, 0.0 if m is None or m.z is None else float(m.z))
 
     @property
+    def spot_colour(self) -> str:
+        """The aiming beam's colour as the spot's tracker has it: one of
+        :data:`lasersteer.vision.detect.SPOT_COLOURS`, or ``'auto'`` while it is not fixed yet."""
+        spot = self.tracker.spot_tracker if self.tracker is not None else self._spot
+        return spot.config.spot_colour
+
+    @property
     def relocate_motion_px(self) -> float:
         """How far (px) a search by motion should move the spot for :meth:`relocate_spot` to judge
         the light that moved (:attr:`lasersteer.vision.SpotTracker.relocate_motion_px`)."""

@@ -31,11 +31,13 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from ..errors import PlanningError
 from ..planning.plan import Plan
-from ..vision.detect import DetectorConfig, glint_mask
+from ..regions import rasterise_region
+from ..vision.detect import DetectorConfig, beam_blind, glint_mask
 from ..vision.track import check_frame
 from .gate import GateConfig, LaserGate
 from .jacobian import Broyden, Identification, IdentificationResult
@@ -182,6 +184,12 @@ class ControlConfig:
         monitor's last ``prediction_tail_s`` that its robust scale left out (slips), must stay allowed
         (family member 4221: a stick-slip drive slipped 1.8 px past a 2-scale inset); False: the
         scale alone.
+    max_blind_share: a region on more than this share of which every pixel the spot would cover
+        clips the aiming beam's channel, in the frame the reference sets off for it (the camera
+        saturates there: the spot cannot be seen on it, and every pass over it would be coasted
+        blind, the surgical laser off), is left out of the path and reported, the camera's exposure
+        named as the cause, and the rest treated. 1: never (the spot is then lost on it, searched
+        for and, where it stays unseen, the procedure stops).
     late_answer_bound: (the follower) the spot must stay allowed also where it ends if this frame's
         command reaches the drive after its period began and the drive runs the one before once
         more (a transport that does not say so: the steering learns of a late answer only when it
@@ -242,6 +250,7 @@ class ControlConfig:
     prediction_min_samples: int = 25
     prediction_tail: bool = True
     late_answer_bound: bool = True
+    max_blind_share: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -378,6 +387,7 @@ class LaserSteering:
         self._lost_from: float | None = None
         self._dead_reckoned: np.ndarray | None = None
         self._revisited: list[tuple[float, float]] = []
+        self._sight_checked: set[int] = set()  # regions whose pixels were checked for the beam's sight
         self._probe: dict | None = None
         #: The frame the identification's last pulse began on, and the tissue's shift then.
         self._id_frame: tuple[np.ndarray, tuple | None] | None = None
@@ -725,6 +735,10 @@ class LaserSteering:
             self._integral[:] = 0
             self._freeze = True
             return self._emit(np.zeros(self.n), "paused", meas, None, None, "aim")
+        self._skip_blind(frame)
+        if self.done:
+            return self._emit(np.zeros(self.n), "stopped" if self.sup.stop_reason else "done", meas, None,
+                              None, "off")
         # While any fault is active the reference waits: nothing is skipped, only delayed.
         self._freeze = bool(faults) or irregular
         pred = meas + J @ self.model.unseen()
@@ -1403,6 +1417,81 @@ class LaserSteering:
         self._here = at
         self._integral[:] = 0
         return self._emit(np.zeros(self.n), "probe", at, None, None, "aim")
+
+    def _skip_blind(self, frame: np.ndarray | None) -> None:
+        """Skip the next region to treat where the camera cannot show the aiming beam on it (on more
+        than ``max_blind_share`` of it the spot's whole disc clips the beam's channel in ``frame``:
+        a white residue in strong light, `bright-raw`), and the one after, until one can be seen
+        on. Checked once per region, when the reference sets off for it (the light and the view as
+        they are then).
+        Unchecked, the spot vanished on such a residue, the search after it took a glint 160 px off
+        for it and the procedure stopped as a stall with nothing treated (closed loop `bright-raw`
+        seed 2012)."""
+        if frame is None or self.config.max_blind_share >= 1.0:
+            return
+        while not self.done:
+            rid = self.next_region()
+            if rid is None or rid in self._sight_checked:
+                return
+            self._sight_checked.add(rid)
+            region = next((r for r in self.plan.regions if r.id == rid), None)
+            if region is None:
+                return
+            h, w = frame.shape[:2]
+            pad = int(np.ceil(self.plan.spot_diameter_px))
+            pts = np.asarray(region.contour, float).reshape(-1, 2)
+            x0, y0 = (max(0, int(np.floor(v)) - pad) for v in pts.min(axis=0))
+            x1 = min(w, int(np.ceil(pts[:, 0].max())) + 1 + pad)
+            y1 = min(h, int(np.ceil(pts[:, 1].max())) + 1 + pad)
+            if x1 <= x0 or y1 <= y0:
+                return
+            inside = rasterise_region(region.contour, region.holes, (y1 - y0, x1 - x0), (x0, y0)) > 0
+            colour = self.perception.spot_colour
+            # A spot is lost only where every pixel it covers is clipped: scattered clipped texture
+            # leaves its rim to be seen by (`bright-raw` 2011: a residue 39 % clipped, treated 97 %).
+            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (pad | 1, pad | 1))
+            blind = cv2.erode(beam_blind(frame[y0:y1, x0:x1], colour).astype(np.uint8), disc) > 0
+            blind = blind[inside]
+            share = float(blind.mean()) if blind.size else 0.0
+            if share <= self.config.max_blind_share:
+                return
+            what = "every channel" if colour == "auto" else f"the {colour} aiming beam's channel"
+            reason = (f"the camera clips it (on {100 * share:.0f} % of it every pixel the spot would cover saturates "
+                      f"{what}): the spot cannot be seen on it; lower the exposure or the light and plan again")
+            if not self._route_past(rid):
+                self._skip_region(rid, reason)
+            else:
+                self.sup.skip(rid, reason)
+
+    def _route_past(self, rid: int) -> bool:
+        """Take region ``rid``, not begun, out of the path the follower runs: the transit into it,
+        its scans and the transit out become one transit routed round the keep-out zone
+        (:meth:`Plan.without_region`), and the reference goes back to that transit's start if it
+        had set off along the old one. Skipped so, the spot travels at transit speed on a path that
+        avoids instruments; :meth:`_skip_region`'s jump to the next scan pulled it there straight,
+        at the pace of a scan (470 px in 77 s). False where it cannot (the paper's law, a region
+        begun, nothing left to treat): the caller skips it as before."""
+        p = self.path
+        own = np.flatnonzero(p.region == rid)
+        if self.controller != "follow" or not len(own) or p.sigma >= p.s[own[0]]:
+            return False
+        try:
+            plan0 = self._plan0.without_region(rid)
+        except PlanningError:
+            return False
+        segs = self._plan0.segments
+        into = next(i for i, g in enumerate(segs) if g.region == rid) - 1
+        s_start = float(sum(g.length_px for g in segs[:into]))  # arc length where the transit into it began
+        self._plan0 = plan0
+        self.plan = plan0.translated(*self._plan_shift) if np.any(self._plan_shift) else plan0
+        sigma = p.sigma
+        self.path = PathReference(self.plan)
+        self.path.sigma = min(sigma, s_start)
+        self._set_profile()
+        self._integral[:] = 0
+        self._offs.clear()  # the reference may move back: its distance to the spot is not a runaway
+        self.sup.event("replan", f"region {rid} left out of the path: a transit routed past it")
+        return True
 
     def _skip_region(self, rid: int, reason: str) -> None:
         """Give up on region ``rid``: move the reference to the next region still to treat.

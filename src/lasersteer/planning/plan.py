@@ -121,6 +121,34 @@ class Plan:
         return dataclasses.replace(self, start=start,
                                    segments=(Segment("transit", first.region, route),) + self.segments[1:])
 
+    def without_region(self, region_id: int) -> "Plan":
+        """The same plan with region ``region_id``'s path left out: the transit into it, its
+        scans and the transit out of it become one transit, routed round the keep-out zone, from
+        where the first began to where the second ended (a region left last: the path ends before
+        it). For a region found untreatable before the spot set off for it (a residue the camera
+        clips). The region stays in :attr:`regions` and :attr:`order`: it is still the surgeon's, to be
+        reported untreated. Raises :class:`PlanningError` where nothing of the path would be left."""
+        from .zones import route_transit
+
+        segs = list(self.segments)
+        own = [i for i, g in enumerate(segs) if g.region == region_id]
+        if not own:
+            raise PlanningError(f"the plan has no path in region {region_id}")
+        i0, i1 = own[0], own[-1]
+        if i0 == 0 or segs[i0 - 1].kind != "transit" or segs[i0 - 1].region is not None:
+            raise PlanningError(f"region {region_id}'s path is not entered by a transit")
+        into = i0 - 1
+        rest = segs[i1 + 1:]
+        if rest and rest[0].kind == "transit" and rest[0].region is None and len(rest) > 1:
+            route = route_transit(segs[into].points[0], rest[0].points[-1], self.no_fire, clearance_px=0.5,
+                                  bounds=_transit_bounds(self.image_size))
+            segs = segs[:into] + [Segment("transit", None, route)] + rest[1:]
+        else:
+            segs = segs[:into]
+        if not any(g.kind == "scan" for g in segs):
+            raise PlanningError(f"without region {region_id} the plan treats nothing")
+        return dataclasses.replace(self, segments=tuple(segs))
+
     def region(self, region_id: int) -> Region:
         for r in self.regions:
             if r.id == region_id:

@@ -55,7 +55,7 @@ from ..errors import ImageError
 from ..regions import label_components
 
 __all__ = ["DetectorConfig", "SpotMeasurement", "region_mask", "glint_mask", "detect_spot", "find_spot",
-           "find_moved_spot", "SPOT_COLOURS", "with_spot_colour", "fill_spot"]
+           "find_moved_spot", "SPOT_COLOURS", "with_spot_colour", "fill_spot", "beam_blind"]
 
 #: Aiming-beam colours the spot search knows, and the BGR channel each stands out in. Green is the
 #: project's renderer's (and a KTP or green-diode aiming beam's); many CO2 and diode lasers aim red.
@@ -162,6 +162,11 @@ class DetectorConfig:
 
             raise InputError(f"spot_colour must be 'auto' or one of {', '.join(SPOT_COLOURS)}, "
                              f"got {self.spot_colour!r}")
+
+
+#: A channel at or above this share of full scale is taken as clipped (the sensor's or the 8-bit
+#: code's ceiling; a JPEG's ringing leaves clipped areas a few codes under 255).
+_CLIP = 0.985
 
 
 def _as_float_bgr(image: np.ndarray) -> np.ndarray:
@@ -495,19 +500,20 @@ _MAX_PURITY = 1.1
 _SPOT_CANDIDATES = 8
 
 
-def _purity(score: np.ndarray, channel_diff: np.ndarray, unclipped: np.ndarray, i: int, sigma: float) -> float | None:
+def _purity(score: np.ndarray, channel_diff: np.ndarray, tells: np.ndarray, i: int, sigma: float) -> float | None:
     """The share of the beam channel's rise at flat index ``i`` that the other channels do not
     share: ``score`` over ``channel_diff``, both Gaussian-weighted (``sigma`` px) round it. A clipped
     pixel tells nothing of colour (a glint over the spot, a surgical spot's white core, a glint's own
-    core), so only the unclipped pixels count: None where they are too few to tell (a surgical spot
-    on a white residue in strong light clips nearly whole), 0 where the channel does not rise."""
+    core), so only the pixels that tell it count (``tells``, bool, the score's shape: see
+    :func:`_spot_peak`): None where they are too few to tell (a surgical spot on a white residue in
+    strong light clips nearly whole), 0 where the channel does not rise."""
     h, w = score.shape
     iy, ix = divmod(int(i), w)
     r = int(np.ceil(3 * sigma))
     ya, yb, xa, xb = max(0, iy - r), min(h, iy + r + 1), max(0, ix - r), min(w, ix + r + 1)
     yy, xx = np.arange(ya, yb)[:, None] - iy, np.arange(xa, xb)[None, :] - ix
     g = np.exp(-(xx * xx + yy * yy) / (2 * sigma * sigma))
-    wts = g * unclipped[ya:yb, xa:xb]
+    wts = g * tells[ya:yb, xa:xb]
     if float(wts.sum()) < _MIN_UNCLIPPED * float(g.sum()):
         return None
     rise = float((wts * channel_diff[ya:yb, xa:xb]).sum())
@@ -525,7 +531,8 @@ def _robust_z(x: np.ndarray, valid: np.ndarray, floor: float = 0.0):
 
 
 def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, lit: np.ndarray, unclipped: np.ndarray,
-               d: float, config: DetectorConfig, judge_colour: bool = True) -> tuple[float, int, float] | None:
+               d: float, config: DetectorConfig, judge_colour: bool = True, tells: np.ndarray | None = None,
+               clipped_ok: bool = True) -> tuple[float, int, float] | None:
     """The strongest local maximum of the smoothed spot score ``sm`` that passes the spot's tests:
     (its score, its flat index, its z over ``sm``'s own noise: :attr:`SpotMeasurement.z`), or None.
 
@@ -537,7 +544,15 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, lit:
     given, or fixed by a tracker at a clear spot): with the colour open, a faint blob of some colour
     is what a JPEG frame's chroma makes of red mucosa (21 of 40 spotless held-out views). The noise
     is the frame's, measured here: a threshold fixed in grey levels is one camera's.
+
+    A strong spot's colour is judged where another channel than the beam's is below clipping
+    (``tells``; default ``unclipped``), and where too little is, it counts only if ``clipped_ok``
+    (its added light will be judged). A faint spot's is judged where no channel clips
+    (``unclipped``): a faint beam clips nothing, and beside a glint a channel clipped on one side
+    of the peak hides its rise there, making the glint's halo look purer than it is (the Panda
+    bench's scenario 104 took one 3 px off the spot so).
     """
+    tells = unclipped if tells is None else tells
     faint_ok = config.spot_colour != "auto"
     floor = min(config.spot_min_score, _FAINT_SCORE) if faint_ok else config.spot_min_score
     if float(sm.max()) < floor:
@@ -553,14 +568,21 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, lit:
         v = float(sm.flat[i])
         if z_sm is None:
             z_sm = _robust_z(sm, lit)
-        if v >= config.spot_min_score and not judge_colour:
-            return v, int(i), float(z_sm(v))
-        purity = _purity(score, channel_diff, unclipped, i, max(0.8, d / 4))
-        # Too clipped to tell its colour: a strong peak counts as it always did, a faint one never.
-        if v >= config.spot_min_score and (purity is None or purity >= _MIN_PURITY):
-            return v, int(i), float(z_sm(v))
-        if purity is None:
+        if v >= config.spot_min_score:
+            if not judge_colour:
+                return v, int(i), float(z_sm(v))
+            purity = _purity(score, channel_diff, tells, i, max(0.8, d / 4))
+            # Too clipped to tell its colour: a strong peak counts as it always did where the light
+            # it adds will be judged (``clipped_ok``: a tracker's memory of the tissue). Without a
+            # memory, over the whole frame, a clipped white blob is as likely a glint: after a spot
+            # lost on a residue the camera clips, the search took one 160 px off for the beam and
+            # the procedure stopped as a stall (`bright-raw` 2012).
+            if purity >= _MIN_PURITY if purity is not None else clipped_ok:
+                return v, int(i), float(z_sm(v))
             continue
+        purity = _purity(score, channel_diff, unclipped, i, max(0.8, d / 4))
+        if purity is None:
+            continue  # too clipped to tell: a faint peak never counts
         # A beam adds light: it never darkens the other channels (purity above 1: a JPEG block's
         # chroma, a vessel's rim), and a faint one must be all its own colour.
         if faint_ok and _FAINT_PURITY <= purity <= _MAX_PURITY and v >= _FAINT_SCORE:
@@ -573,6 +595,19 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, lit:
             if z_sm(v) >= _FAINT_Z and z_rise(float(rise.flat[i])) >= _FAINT_RISE_Z:
                 return v, int(i), float(z_sm(v))
     return None
+
+
+def beam_blind(image: np.ndarray, colour: str = "auto") -> np.ndarray:
+    """(H, W) bool: where the camera cannot show the aiming beam's light, because the beam's own
+    channel (one of :data:`SPOT_COLOURS`) is clipped there already; ``'auto'`` (the colour not
+    known yet): where every channel is clipped (white), which no beam's colour shows on. A spot on
+    such pixels adds nothing the image can hold: a residue that clips so cannot be steered on."""
+    im = _as_float_bgr(image)
+    if colour == "auto":
+        return channel_min(im) >= _CLIP
+    if colour not in SPOT_COLOURS:
+        raise ImageError(f"unknown beam colour {colour!r}; give 'auto' or one of {', '.join(SPOT_COLOURS)}")
+    return im[..., SPOT_COLOURS[colour]] >= _CLIP
 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
@@ -635,12 +670,20 @@ def _spot_scores(image, near, spot_diameter_px, config):
     diff = im - bg
     # A spot on whitish tissue saturates its core (the surgical beam's always): clipped pixels say
     # nothing of colour, and the round fit below leaves them out.
-    unclipped = channel_max(im) < 0.985
+    below = im < _CLIP
+    unclipped = below[..., 0] & below[..., 1] & below[..., 2]
     per_colour = []
     for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
         sc = _spot_score(diff, colour)
+        a, b = [c for c in range(3) if c != SPOT_COLOURS[colour]]
+        # Where another channel than the beam's is below clipping, the colour can be told: a beam
+        # that clips its own channel still leaves the others as they were, a white blob clips them
+        # all. (A channel the light clips everywhere, the red of mucosa in strong light, says
+        # nothing either way; judged by every channel, no pixel of such a frame told a colour and
+        # a white glint was taken for the green beam, `bright-raw` 2012.)
+        tells = below[..., a] | below[..., b]
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
-        per_colour.append((colour, sc, cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4))))
+        per_colour.append((colour, sc, cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4)), tells))
     return x0, y0, im, diff, unclipped, per_colour, channel_max(im[::3, ::3]) > 0.04
 
 
@@ -651,13 +694,14 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
     x0, y0, im, diff, unclipped, per_colour, lit = scores
     d = float(spot_diameter_px)
     cands = []
-    for colour, sc, sm_c in per_colour:
+    for colour, sc, sm_c, tells in per_colour:
         if skip:
             sm_c = sm_c.copy()
             for sx, sy in skip:
                 cv2.circle(sm_c, (int(round(sx - x0)), int(round(sy - y0))), int(np.ceil(d)), -1.0, -1)
         cands.append((colour, sc, sm_c, _spot_peak(sm_c, sc, diff[..., SPOT_COLOURS[colour]], lit, unclipped, d,
-                                                   config, judge_colour=near is None)))
+                                                   config, judge_colour=near is None, tells=tells,
+                                                   clipped_ok=tissue is not None)))
     passed = [c for c in cands if c[3] is not None]
     found = None
     if passed:

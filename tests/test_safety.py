@@ -286,33 +286,101 @@ def _excursion_px(run) -> float:
     return max(float(np.hypot(row["true_x"] - x0, row["true_y"] - y0)) for row in t)
 
 
-def test_a_false_spot_that_stands_still_does_not_drive_the_tool_away():
-    # Under the 'bright-raw' look the whole-frame search takes a bright blob 60 px from the beam
-    # for the spot in the first frame. The follower regulated that still blob at full gain; the
-    # actuation fault it raised lapsed whenever the commands paused, so nothing bounded them, and
-    # the true spot went ~900 px (about 100 mm at the tissue) before the stall's stop at 8 s. The
-    # motion the spot does not show is now accounted until it follows, and the drive held beyond
-    # four spot diameters of it.
+def _still_blob(monkeypatch, offset_px=(40.0, 0.0)):
+    """From the first frame on, the spot measured is a still blob ``offset_px`` from the true
+    spot's first position (a glint the whole-frame search took for a faint beam: `bright-raw` 2001
+    did so until the search stopped taking clipped white blobs without a memory of the tissue),
+    until the perception finds the spot by the motion the drive gave it."""
+    from lasersteer.control import perception
+
+    measure, relocate = perception.Perception.measure, perception.Perception.relocate_spot
+
+    def blob(self, frame, focus):
+        seen = measure(self, frame, focus)
+        if getattr(self, "_found_by_motion", False):
+            return seen
+        if getattr(self, "_blob", None) is None and seen.spot is not None:
+            self._blob = seen.spot + np.asarray(offset_px, float)
+        return seen if getattr(self, "_blob", None) is None else replace(seen, spot=self._blob.copy(), partial=False)
+
+    def found(self, *args, **kwargs):
+        m = relocate(self, *args, **kwargs)
+        self._found_by_motion = self._found_by_motion if m is None else True
+        return m
+
+    monkeypatch.setattr(perception.Perception, "measure", blob)
+    monkeypatch.setattr(perception.Perception, "_found_by_motion", False, raising=False)
+    monkeypatch.setattr(perception.Perception, "relocate_spot", found)
+
+
+def test_a_false_spot_that_stands_still_does_not_drive_the_tool_away(monkeypatch):
+    # A still blob taken for the spot (a glint 40 px from a faint beam). The follower regulated
+    # that blob at full gain; the actuation fault it raised lapsed whenever the commands paused,
+    # so nothing bounded them, and the true spot went ~900 px (about 100 mm at the tissue) before
+    # the stall's stop at 8 s (`bright-raw` 2001). The motion the spot does not show is now
+    # accounted until it follows, and the drive held beyond four spot diameters of it.
     # (The probe's search for the light that moved, which finds the true spot here, is off: this
     # test is of the bound, for a false spot the search cannot see past.)
-    cfg = dict(seed=2001, look="bright-raw", regions_from="truth", max_time_s=20.0)
+    _still_blob(monkeypatch)
+    cfg = dict(seed=2001, regions_from="truth", max_time_s=20.0)
     r = simulate(SimConfig(control=ControlConfig(relocate_by_motion=False), **cfg))
     assert "not followed the commands" in (r.metrics["stop_reason"] or "")
     assert _excursion_px(r) < 60.0, _excursion_px(r)
     assert r.metrics["surgical_frames_outside_allowed"] == 0
     unbounded = simulate(SimConfig(control=ControlConfig(unfollowed_spots=1e9, relocate_by_motion=False), **cfg))
-    assert _excursion_px(unbounded) > 300.0, "the case no longer shows the false spot: find another"
+    assert _excursion_px(unbounded) > 300.0, _excursion_px(unbounded)
 
 
-def test_a_probe_finds_the_true_spot_by_the_motion_it_gives_it():
-    # The same run: the false spot (a glint 60 px from the beam) stands still through the probe,
-    # while the true, faint spot moves as the probe tells it to. The light that moved is the
-    # spot: the tracker follows it, and the steering drives the true spot from there.
+def test_a_false_spot_found_after_a_long_loss_does_not_drive_the_tool_away(monkeypatch):
+    # The same bound after the spot was lost for seconds and searched for: the account of the
+    # motion it does not show ran on across the loss, and the search's to and fro (300 px of
+    # path) had widened its bound to 150 px, so a still blob taken for the spot just found drove
+    # the tool 280 px away before the hold (`bright-raw` 2001). The account starts again where
+    # the spot is found after a loss longer than the window test's.
+    from lasersteer.control import perception
+
+    k0, k1 = 60, 180  # lost from 2.4 s to 7.2 s (coasted, then searched for), then a still blob 12 px off
+    measure = perception.Perception.measure
+
+    def lost_then_blob(self, frame, focus):
+        seen = measure(self, frame, focus)
+        self._k = getattr(self, "_k", 0) + 1
+        if k0 <= self._k < k1:
+            return replace(seen, spot=None)
+        if self._k >= k1 and seen.spot is not None:
+            if getattr(self, "_blob", None) is None:
+                self._blob = seen.spot + np.array([12.0, 0.0])
+            return replace(seen, spot=self._blob.copy(), partial=False)
+        return seen
+
+    monkeypatch.setattr(perception.Perception, "measure", lost_then_blob)
+
+    def excursion(r):
+        t = [row for row in r.trajectory if row["t_s"] >= k1 * 0.04]
+        return max(float(np.hypot(row["true_x"] - t[0]["true_x"], row["true_y"] - t[0]["true_y"])) for row in t)
+
+    cfg = SimConfig(seed=2001, regions_from="truth", max_time_s=k1 * 0.04 + 10.0,
+                    control=ControlConfig(relocate_by_motion=False))
+    r = simulate(cfg)
+    assert r.metrics["surgical_frames_outside_allowed"] == 0
+    assert excursion(r) < 60.0, excursion(r)
+    from lasersteer.control.supervisor import Supervisor
+
+    # As it was: the account kept across the loss (no loss is long enough to start it again).
+    monkeypatch.setattr(Supervisor, "elapsed", lambda self, name: 0.0)
+    assert excursion(simulate(cfg)) > 100.0, "the case no longer shows the widened bound: find another"
+
+
+def test_a_probe_finds_the_true_spot_by_the_motion_it_gives_it(monkeypatch):
+    # A still blob 40 px from the true spot is taken for it in the first frame. It stands still
+    # through the probe, while the true spot moves as the probe tells it to. The light that moved
+    # is the spot: the tracker follows it, and the steering drives the true spot from there.
     # With the Jacobian estimated, the identification's pulses move the true spot and not the
-    # glint: the identification never ended (40 s) before a growing pulse that showed nothing
+    # blob: the identification never ended (40 s) before a growing pulse that showed nothing
     # made it look for the light that moved.
+    _still_blob(monkeypatch)
     for jacobian, why in (("model", "probe"), ("estimated", "identification pulse")):
-        r = simulate(SimConfig(seed=2001, look="bright-raw", regions_from="truth", jacobian=jacobian, max_time_s=3.0))
+        r = simulate(SimConfig(seed=2001, regions_from="truth", jacobian=jacobian, max_time_s=4.0))
         moved = [e for e in r.metrics["events"] if e["event"] == "relocated"]
         assert moved and (why in moved[0]["detail"] or why == "probe"), (jacobian, r.metrics["events"])
         t0 = moved[0]["t_s"]
@@ -325,7 +393,7 @@ def test_a_probe_finds_the_true_spot_by_the_motion_it_gives_it():
         assert len(off) >= 5 and max(off) < 1.5, (jacobian, off)
         before = [row for row in r.trajectory if row["t_s"] < t0 and row["measured_x"] is not None]
         assert min(np.hypot(row["measured_x"] - row["true_x"], row["measured_y"] - row["true_y"])
-                   for row in before) > 10, jacobian  # what was measured until then: the glint
+                   for row in before) > 10, jacobian  # what was measured until then: the blob
         assert r.metrics["surgical_frames_outside_allowed"] == 0
 
 

@@ -340,4 +340,6 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "prediction_min_samples"): ("frames", "checked predictions before the gate uses their measured error"),
     ("control", "prediction_tail"): ("", "the predicted points moved by any recent slip (an error the scale left out) must stay allowed"),
     ("control", "late_answer_bound"): ("", "and where the spot ends if this frame's command reaches the drive late (it runs the one before again)"),
+    ("control", "max_blind_share"): ("share of a region", "a region where the camera clips the aiming beam's channel under "
+                                     "the whole spot on more than this is left out and reported (1: never)"),
 }

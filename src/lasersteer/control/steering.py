@@ -100,9 +100,11 @@ class ControlConfig:
         (counts towards ``actuation_stop_s`` from its onset) until the spot has followed the commands
         for ``reach_probe_s`` + 1 s.
     unfollowed_spots: how far the commands may move the spot, by the model, beyond where it is
-        seen to go since it last followed them (spot diameters; at least twice what the monitor's
-        window test lets pass, and half the path commanded since, as that test allows): beyond, the drive holds still and is probed (aiming laser only),
-        the actuation fault stands until the spot is seen to follow, and the procedure stops after
+        seen to go since it last followed them or was found again after a loss longer than the
+        window test's (spot diameters; at least twice what the monitor's window test lets pass,
+        and half the path commanded since, as that test allows): beyond, the drive holds still
+        and is probed (aiming laser only), the actuation fault stands until the spot is seen to
+        follow, and the procedure stops after
         ``MonitorConfig.actuation_stop_s``. A fault alone does not bound it: it lapses within
         ``hold_s`` of the commands stopping, and a spot taken for the laser's that stays still
         (a glint, a highlight) would otherwise be regulated at full gain, driving the tool away
@@ -1164,6 +1166,13 @@ class LaserSteering:
     def _recovered(self) -> None:
         """The spot is seen again: go back over the stretch of scan the reference coasted over."""
         self._search_k = 0
+        if self.sup.elapsed("spot-lost") > self.monitor.config.actuation_window_s:
+            # Lost longer than the window test looks back, the spot was coasted and searched for:
+            # the account of unfollowed motion starts again where it is seen now. Run on, the
+            # path commanded meanwhile (to and fro, 300 px) widened its bound to 150 px, and a
+            # still blob taken for the spot just found drove the tool 280 px away before the
+            # hold (`bright-raw` 2001, the probe's search off).
+            self.monitor.followed()
         self.sup.timer("spot-lost", False, self.dt)
         self._knocked = False
         if self._lost_from is None:

@@ -50,6 +50,10 @@ class Supervisor:
         self._since[name] = self._since.get(name, 0.0) + dt_s
         return self._since[name]
 
+    def elapsed(self, name: str) -> float:
+        """Seconds condition ``name`` has held so far (:meth:`timer`'s count, unchanged; 0 when it does not hold)."""
+        return self._since.get(name, 0.0)
+
     def faults(self, active: frozenset[str]) -> None:
         """The monitor's active faults this frame: onsets and clearances become events."""
         for f in sorted(active - self._faults_before):

@@ -1139,3 +1139,19 @@ def test_a_glint_brighter_than_a_faint_spot_beside_it_is_passed_over_for_the_spo
         assert find_spot(image, p + 2, config=green, tissue=memory, tissue_known=known) is None
     finally:
         det._SKIPPED_PEAKS = old
+
+
+def test_beam_blind_is_where_the_beams_channel_is_clipped():
+    from lasersteer import LaserSteerError
+    from lasersteer.vision import beam_blind
+
+    im = np.full((4, 5, 3), 120, np.uint8)
+    im[0, 0] = 255  # clipped white: blind to every beam
+    im[1, 1, 1] = 255  # green clipped only
+    im[2, 2, 2] = 255  # red clipped only
+    assert beam_blind(im).sum() == 1 and beam_blind(im)[0, 0]
+    assert beam_blind(im, "green").sum() == 2 and beam_blind(im, "green")[1, 1]
+    assert beam_blind(im, "red").sum() == 2 and beam_blind(im, "red")[2, 2]
+    assert beam_blind(im.astype(np.float32) / 255.0, "blue").sum() == 1
+    with pytest.raises(LaserSteerError, match="beam colour"):
+        beam_blind(im, "violet")

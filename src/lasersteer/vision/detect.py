@@ -606,7 +606,9 @@ def beam_blind(image: np.ndarray, colour: str = "auto") -> np.ndarray:
     if colour == "auto":
         return channel_min(im) >= _CLIP
     if colour not in SPOT_COLOURS:
-        raise ImageError(f"unknown beam colour {colour!r}; give 'auto' or one of {', '.join(SPOT_COLOURS)}")
+        from ..errors import InputError
+
+        raise InputError(f"unknown beam colour {colour!r}; give 'auto' or one of {', '.join(SPOT_COLOURS)}")
     return im[..., SPOT_COLOURS[colour]] >= _CLIP
 
 
@@ -650,7 +652,8 @@ _SKIPPED_PEAKS = 3
 def _spot_scores(image, near, spot_diameter_px, config):
     """What every try of :func:`find_spot` on one frame shares: the search window's origin (x0,
     y0), the window as float BGR, its centre-surround difference, its unclipped pixels, and per
-    beam colour tried (colour, score, smoothed score), and its lit pixels subsampled by 3 (what the
+    beam colour tried (colour, score, smoothed score, the pixels that tell its colour: see
+    :func:`_spot_peak`), and its lit pixels subsampled by 3 (what the
     scores' noise is measured over); None where the window is too small."""
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:

@@ -51,7 +51,8 @@ class Supervisor:
         return self._since[name]
 
     def elapsed(self, name: str) -> float:
-        """Seconds condition ``name`` has held so far (:meth:`timer`'s count, unchanged; 0 when it does not hold)."""
+        """Seconds condition ``name`` has held so far: :meth:`timer`'s count, left as it is (0 when
+        it does not hold)."""
         return self._since.get(name, 0.0)
 
     def faults(self, active: frozenset[str]) -> None:

@@ -108,16 +108,13 @@ class Plan:
         of the regions is kept (it was solved from the old start; re-solving it would reverse
         patterns mid-plan for a gain of a few pixels of transit).
         """
-        from .zones import route_transit
-
         start = np.asarray(start_xy, float).reshape(2)
         if not np.all(np.isfinite(start)):
             raise PlanningError(f"start point must be finite (x, y) pixels, got {start_xy}")
         first = self.segments[0]
         if first.kind != "transit":
             raise PlanFormatError("a plan's first segment must be the opening transit")
-        route = route_transit(start, first.points[-1], self.no_fire, clearance_px=0.5,
-                              bounds=_transit_bounds(self.image_size))
+        route = self._route(start, first.points[-1])
         return dataclasses.replace(self, start=start,
                                    segments=(Segment("transit", first.region, route),) + self.segments[1:])
 
@@ -128,8 +125,6 @@ class Plan:
         it). For a region found untreatable before the spot set off for it (a residue the camera
         clips). The region stays in :attr:`regions` and :attr:`order`: it is still the surgeon's, to be
         reported untreated. Raises :class:`PlanningError` where nothing of the path would be left."""
-        from .zones import route_transit
-
         segs = list(self.segments)
         own = [i for i, g in enumerate(segs) if g.region == region_id]
         if not own:
@@ -140,14 +135,19 @@ class Plan:
         into = i0 - 1
         rest = segs[i1 + 1:]
         if rest and rest[0].kind == "transit" and rest[0].region is None and len(rest) > 1:
-            route = route_transit(segs[into].points[0], rest[0].points[-1], self.no_fire, clearance_px=0.5,
-                                  bounds=_transit_bounds(self.image_size))
-            segs = segs[:into] + [Segment("transit", None, route)] + rest[1:]
+            joined = Segment("transit", None, self._route(segs[into].points[0], rest[0].points[-1]))
+            segs = segs[:into] + [joined] + rest[1:]
         else:
             segs = segs[:into]
         if not any(g.kind == "scan" for g in segs):
             raise PlanningError(f"without region {region_id} the plan treats nothing")
         return dataclasses.replace(self, segments=tuple(segs))
+
+    def _route(self, a, b) -> np.ndarray:
+        """A transit from ``a`` to ``b`` (x, y px) round this plan's keep-out zone, inside its image."""
+        from .zones import route_transit
+
+        return route_transit(a, b, self.no_fire, clearance_px=0.5, bounds=_transit_bounds(self.image_size))
 
     def region(self, region_id: int) -> Region:
         for r in self.regions:

@@ -305,11 +305,10 @@ def _still_blob(monkeypatch, offset_px=(40.0, 0.0)):
 
     def found(self, *args, **kwargs):
         m = relocate(self, *args, **kwargs)
-        self._found_by_motion = self._found_by_motion if m is None else True
+        self._found_by_motion = getattr(self, "_found_by_motion", False) or m is not None
         return m
 
     monkeypatch.setattr(perception.Perception, "measure", blob)
-    monkeypatch.setattr(perception.Perception, "_found_by_motion", False, raising=False)
     monkeypatch.setattr(perception.Perception, "relocate_spot", found)
 
 

@@ -1006,13 +1006,19 @@ class LaserSteering:
         here = np.asarray(self._here, float) - self._plan_shift
         if np.hypot(*(here - self._plan0.start)) <= 1.0:
             return
-        self._plan0 = self._plan0.started_from(here)
-        self.plan = self._plan0.translated(*self._plan_shift) if np.any(self._plan_shift) else self._plan0
+        self._use_plan0(self._plan0.started_from(here))
+        self.sup.event("replan", f"opening transit re-routed from the spot at ({here[0]:.1f}, {here[1]:.1f}) px")
+
+    def _use_plan0(self, plan0: Plan) -> None:
+        """Follow ``plan0`` (in the first frame's coordinates) from now on, moved by the tissue's
+        shift so far: a new path from its start (the caller places the reference), its speed
+        profile set on the next step, the paper's waypoints made again."""
+        self._plan0 = plan0
+        self.plan = plan0.translated(*self._plan_shift) if np.any(self._plan_shift) else plan0
         self.path = PathReference(self.plan)
         self._profiled = False
         if self._waypoints is not None:
             self._waypoints = self._make_waypoints()
-        self.sup.event("replan", f"opening transit re-routed from the spot at ({here[0]:.1f}, {here[1]:.1f}) px")
 
     def _schedule_gains(self) -> None:
         """Slower feedback for a much slower loop: kp and ki were tuned for a loop whose delay and
@@ -1443,9 +1449,7 @@ class LaserSteering:
             if rid is None or rid in self._sight_checked:
                 return
             self._sight_checked.add(rid)
-            region = next((r for r in self.plan.regions if r.id == rid), None)
-            if region is None:
-                return
+            region = self.plan.region(rid)
             h, w = frame.shape[:2]
             pad = int(np.ceil(self.plan.spot_diameter_px))
             pts = np.asarray(region.contour, float).reshape(-1, 2)
@@ -1491,11 +1495,8 @@ class LaserSteering:
         segs = self._plan0.segments
         into = next(i for i, g in enumerate(segs) if g.region == rid) - 1
         s_start = float(sum(g.length_px for g in segs[:into]))  # arc length where the transit into it began
-        self._plan0 = plan0
-        self.plan = plan0.translated(*self._plan_shift) if np.any(self._plan_shift) else plan0
-        sigma = p.sigma
-        self.path = PathReference(self.plan)
-        self.path.sigma = min(sigma, s_start)
+        self._use_plan0(plan0)
+        self.path.sigma = min(p.sigma, s_start)
         self._set_profile()
         self._integral[:] = 0
         self._offs.clear()  # the reference may move back: its distance to the spot is not a runaway

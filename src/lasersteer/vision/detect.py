@@ -652,8 +652,8 @@ _SKIPPED_PEAKS = 3
 def _spot_scores(image, near, spot_diameter_px, config):
     """What every try of :func:`find_spot` on one frame shares: the search window's origin (x0,
     y0), the window as float BGR, its centre-surround difference, its unclipped pixels, and per
-    beam colour tried (colour, score, smoothed score, the pixels that tell its colour: see
-    :func:`_spot_peak`), and its lit pixels subsampled by 3 (what the
+    beam colour tried (colour, score, smoothed score, the pixels that tell its colour, see
+    :func:`_spot_peak`, None near ``near``), and its lit pixels subsampled by 3 (what the
     scores' noise is measured over); None where the window is too small."""
     h, w = image.shape[:2] if isinstance(image, np.ndarray) and image.ndim >= 2 else (0, 0)
     if near is not None and h and w:
@@ -678,13 +678,16 @@ def _spot_scores(image, near, spot_diameter_px, config):
     per_colour = []
     for colour in (_AUTO_ORDER if config.spot_colour == "auto" else (config.spot_colour,)):
         sc = _spot_score(diff, colour)
-        a, b = [c for c in range(3) if c != SPOT_COLOURS[colour]]
         # Where another channel than the beam's is below clipping, the colour can be told: a beam
         # that clips its own channel still leaves the others as they were, a white blob clips them
         # all. (A channel the light clips everywhere, the red of mucosa in strong light, says
         # nothing either way; judged by every channel, no pixel of such a frame told a colour and
-        # a white glint was taken for the green beam, `bright-raw` 2012.)
-        tells = below[..., a] | below[..., b]
+        # a white glint was taken for the green beam, `bright-raw` 2012.) Only a whole-frame search
+        # judges a strong spot's colour: near the last spot (every frame of a tracker) it is not made.
+        tells = None
+        if near is None:
+            a, b = [c for c in range(3) if c != SPOT_COLOURS[colour]]
+            tells = below[..., a] | below[..., b]
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         per_colour.append((colour, sc, cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4)), tells))
     return x0, y0, im, diff, unclipped, per_colour, channel_max(im[::3, ::3]) > 0.04
@@ -865,7 +868,7 @@ def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | No
     peak = float(dog[iy, ix])
     if not clear(peak) or not _compact(added, iy, ix, d):
         return None
-    valid = unclipped & (channel_max(ref) < 0.985)
+    valid = unclipped & (channel_max(ref) < _CLIP)
     fit = _fit_round_spot(added, valid if known is None else valid & known, float(ix), float(iy), d)
     if fit is not None:
         return fit, peak, _partly_clipped(valid, fit[0], fit[1], d), float(z(peak))
@@ -888,7 +891,7 @@ def _refit_added(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None
     im = _as_float_bgr(image[y0:y1, x0:x1])
     ref = _as_float_bgr(tissue[y0:y1, x0:x1])
     added = channel_max(im - ref)
-    unclipped = (channel_max(im) < 0.985) & (channel_max(ref) < 0.985)
+    unclipped = (channel_max(im) < _CLIP) & (channel_max(ref) < _CLIP)
     # Partly behind a glint, the visible part's fit leans away from it (1-3 px in the paper
     # mode's sweeps over glints): the colour's centre and its ``partial`` flag stand.
     if _partly_clipped(unclipped, found.xy[0] - x0, found.xy[1] - y0, d):
@@ -943,7 +946,7 @@ def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None,
     here = float(dog[max(0, ly - k):ly + k + 1, max(0, lx - k):lx + k + 1].max())
     if not clear(here):
         return None
-    own = _added_light_spot(im, tissue[y0:y1, x0:x1], kn, channel_max(im) < 0.985, d, got)
+    own = _added_light_spot(im, tissue[y0:y1, x0:x1], kn, channel_max(im) < _CLIP, d, got)
     if own is None:
         return True, None, float(z_added(here))
     (x, y, sigma), peak, partial, z = own

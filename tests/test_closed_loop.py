@@ -524,40 +524,131 @@ def test_a_red_aiming_beam_is_steered_without_being_named():
     assert moved["coverage_planned_pct"] >= 90.0
 
 
+def _seen_edited(monkeypatch, cfg, edit):
+    """Run ``cfg`` with every frame the steering sees changed by ``edit(frame)`` (in place, on a
+    copy: a camera that shows the scene otherwise): (its result, the pixels its surgical spot's
+    disc swept)."""
+    from lasersteer import geometry
+    from lasersteer.control import steering
+    from lasersteer.metrics import surgical_segments
+
+    step = steering.LaserSteering.step
+
+    def seen(self, frame, *args, **kwargs):
+        if frame is not None:
+            frame = frame.copy()
+            edit(frame)
+        return step(self, frame, *args, **kwargs)
+
+    monkeypatch.setattr(steering.LaserSteering, "step", seen)
+    try:
+        r = simulate(cfg)
+    finally:
+        monkeypatch.setattr(steering.LaserSteering, "step", step)
+    xy = np.array([[q["true_x"], q["true_y"]] for q in r.trajectory])
+    swept = geometry.swept_mask(r.labels.shape, surgical_segments(xy, [q["laser"] for q in r.trajectory]),
+                                cfg.spot_diameter_px / 2)
+    return r, swept
+
+
+def _scene_labels(cfg):
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import sim_scene
+
+    return sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))[0].labels
+
+
 def test_a_residue_the_camera_clips_is_skipped_and_reported_and_the_rest_treated(monkeypatch):
     # A residue whose pixels clip the aiming beam's channel (a white residue in strong light) shows
     # no spot on it: every pass over it is coasted blind, the surgical laser off. The steering checks
     # each region when it sets off for it, leaves it out of the path (one transit routed past it),
-    # reports why and treats the rest; unchecked (``max_blind_share`` 1) the loop spent twice as long
-    # coasting blind over it and reported nothing of it (`bright-raw` seed 2012, every residue clipped:
-    # the spot vanished on the first, a glint was taken for it and the run stopped as a stall).
-    from lasersteer.control import steering
-    from lasersteer.sim.family import make_drive
-    from lasersteer.sim.loop import sim_scene
+    # reports why and treats the rest; unchecked (``max_blind_share`` 1, ``region_lost_s`` 0) the loop
+    # spent twice as long coasting blind over it and reported nothing of it (`bright-raw` seed 2012,
+    # every residue clipped: the spot vanished on the first, a glint was taken for it and the run
+    # stopped as a stall).
+    cfg = SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=120.0)
+    white = _scene_labels(cfg) == 2
 
-    def run(share):
-        cfg = SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=120.0,
-                        control=ControlConfig(max_blind_share=share))
-        scene, _ = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
-        white = scene.labels == 2
-        step = steering.LaserSteering.step
+    def run(share, lost_s=8.0):
+        def clip(frame):
+            frame[white] = 255
 
-        def clipped(self, frame, *args, **kwargs):
-            if frame is not None:
-                frame = frame.copy()
-                frame[white] = 255
-            return step(self, frame, *args, **kwargs)
-
-        monkeypatch.setattr(steering.LaserSteering, "step", clipped)
-        m = simulate(cfg).metrics
-        monkeypatch.setattr(steering.LaserSteering, "step", step)
-        return m
+        c = dataclasses.replace(cfg, control=ControlConfig(max_blind_share=share, region_lost_s=lost_s))
+        return _seen_edited(monkeypatch, c, clip)[0].metrics
 
     m = run(0.5)
     assert m["completed"] and m["surgical_frames_outside_allowed"] == 0 and m["fault_events"] == 0
     assert list(m["skipped_regions"]) == ["2"] and "camera clips it" in m["skipped_regions"]["2"]
     assert any(e["event"] == "replan" and "routed past" in e["detail"] for e in m["events"])
     assert m["coverage_pct"] >= 65.0  # regions 1 and 3 (region 2 is 31 % of the residue)
-    blind = run(1.0)
+    blind = run(1.0, lost_s=0.0)
     assert not blind["skipped_regions"] and blind["surgical_frames_outside_allowed"] == 0
     assert blind["procedure_time_s"] > 1.5 * m["procedure_time_s"], (blind["procedure_time_s"], m["procedure_time_s"])
+    # Unchecked, the spot lost on it again and again makes the rest of it left after 8 s of that.
+    late = run(1.0)
+    assert "lost on it" in late["partly_treated_regions"]["2"] and late["surgical_frames_outside_allowed"] == 0
+    assert m["procedure_time_s"] < late["procedure_time_s"] < blind["procedure_time_s"]
+
+
+def test_a_residue_the_camera_mostly_clips_is_treated_on_the_part_it_shows_the_spot_on(monkeypatch):
+    # Most of a residue clipped white (a white residue in strong light): there the spot cannot be
+    # seen, and the region, on more than half of which the spot's whole disc would be clipped,
+    # used to be left out whole (`bright-raw` 2028: a residue 85 % clipped whose rim the loop had
+    # treated 61 %, not treated at all). The steering plans it on the part the spot can be seen
+    # on, treats that, and reports the rest untreated, its cause named; the other regions are
+    # treated as before. Left out whole (the parts not planned), that part goes untreated too.
+    from lasersteer.control import steering
+
+    cfg = SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=120.0)
+    labels = _scene_labels(cfg)
+    region = labels == 2
+    xs = np.nonzero(region)[1]
+    near = cv2.dilate(region.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+    white = near & (np.arange(region.shape[1])[None, :] < np.percentile(xs, 70))
+    shown = region & ~(cv2.dilate(white.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+
+    def clip(frame):
+        frame[white] = 255
+
+    r, swept = _seen_edited(monkeypatch, cfg, clip)
+    m = r.metrics
+    assert m["completed"] and m["surgical_frames_outside_allowed"] == 0 and m["fault_events"] == 0
+    assert not m["skipped_regions"] and list(m["partly_treated_regions"]) == ["2"]
+    assert "camera clips it" in m["partly_treated_regions"]["2"]
+    assert any(e["event"] == "replan" and "made again" in e["detail"] for e in m["events"])
+    assert swept[shown].mean() >= 0.9, swept[shown].mean()  # the part it shows the spot on, treated
+    others = (labels > 0) & ~region
+    assert swept[others].mean() >= 0.97
+    monkeypatch.setattr(steering.LaserSteering, "_route_parts", lambda *a: False)
+    whole, swept_whole = _seen_edited(monkeypatch, cfg, clip)
+    assert list(whole.metrics["skipped_regions"]) == ["2"] and swept_whole[shown].mean() <= 0.1
+
+
+def test_a_residue_the_spot_is_lost_on_again_and_again_is_left_and_the_rest_treated(monkeypatch):
+    # A residue the camera shows nothing of the spot on, though it does not clip (near saturation
+    # under noise, `train-raw` 2014: the sight check lets it through): the spot is lost on every
+    # pass, coasted, searched for and found again. After ``region_lost_s`` of it in all, the rest of
+    # the region is left (one transit on to the next), reported, and the other regions treated.
+    # Never left (0), the run spent half as long again on it (68.8 s against 44.1 s); on
+    # `train-raw` 2014 a stall ended it with the regions after it untreated.
+    cfg = SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=150.0)
+    labels = _scene_labels(cfg)
+    region = labels == 2
+
+    def flat(frame):
+        frame[region] = 249  # below the clip level: the sight check passes it
+
+    def run(after_s):
+        r, swept = _seen_edited(monkeypatch, dataclasses.replace(cfg, control=ControlConfig(region_lost_s=after_s)),
+                                flat)
+        return r.metrics, swept
+
+    m, swept = run(8.0)
+    assert m["completed"] and m["surgical_frames_outside_allowed"] == 0
+    assert list(m["partly_treated_regions"]) == ["2"] and "lost on it" in m["partly_treated_regions"]["2"]
+    assert any(e["event"] == "replan" and "rest of its path left" in e["detail"] for e in m["events"])
+    others = (labels > 0) & ~region
+    assert swept[others].mean() >= 0.97
+    never, _ = run(0.0)
+    assert not never["partly_treated_regions"] and never["surgical_frames_outside_allowed"] == 0
+    assert not never["completed"] or never["procedure_time_s"] > 1.3 * m["procedure_time_s"]

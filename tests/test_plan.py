@@ -141,12 +141,19 @@ def test_a_plan_restarted_from_elsewhere_reroutes_only_its_opening_transit():
         plan.started_from((np.nan, 1.0))
 
 
-def test_a_region_left_out_is_passed_by_one_transit_round_the_keep_out_zone():
-    shape = (200, 300)
-    labels = np.zeros(shape, np.uint8)
+def _three_regions(middle=(80, 130, 120, 180)) -> np.ndarray:
+    """A 300x200 label image: three rectangles, the second at rows, columns ``middle`` (y0, y1, x0, x1)."""
+    labels = np.zeros((200, 300), np.uint8)
     labels[30:60, 30:70] = 1
-    labels[80:120, 130:170] = 2
+    y0, y1, x0, x1 = middle
+    labels[y0:y1, x0:x1] = 2
     labels[140:180, 230:270] = 3
+    return labels
+
+
+def test_a_region_left_out_is_passed_by_one_transit_round_the_keep_out_zone():
+    labels = _three_regions((80, 120, 130, 170))
+    shape = labels.shape
     nf = np.zeros(shape, np.uint8)
     nf[40:150, 100:110] = 1  # a keep-out band the straight line from 1 to 3 would cross
     plan = plan_scan(labels=labels, start=(10.0, 10.0), no_fire=nf, order="exact")
@@ -177,6 +184,87 @@ def test_a_region_left_out_is_passed_by_one_transit_round_the_keep_out_zone():
     only = plan_scan(labels=(labels == 1).astype(np.uint8), start=(10.0, 10.0))
     with pytest.raises(PlanningError):
         only.without_region(1)
+
+
+def test_a_region_made_again_over_its_parts_keeps_the_rest_of_the_plan():
+    from lasersteer import regions_from_labels
+
+    labels = _three_regions()
+    shape = labels.shape
+    plan = plan_scan(labels=labels, start=(10.0, 10.0), order="exact")
+    assert plan.spot_profile == "top-hat" and plan.overlap == 0.25 and plan.edge_offset_px == 0.25
+    ids = [g.region for g in plan.segments if g.kind == "scan"]
+    middle = ids[len(ids) // 2]
+    assert middle not in (ids[0], ids[-1])
+    part = np.zeros(shape, np.uint8)
+    cols = np.arange(shape[1])[None, :]
+    xs = np.nonzero(labels == middle)[1]
+    part[(labels == middle) & ((cols < np.percentile(xs, 35)) | (cols > np.percentile(xs, 65)))] = 1
+    pieces = regions_from_labels(part)
+    assert len(pieces) == 2
+    own = plan.region(middle).polygon
+    out = plan.with_region_parts(middle, pieces)
+    assert [r.id for r in out.regions] == [r.id for r in plan.regions] and out.order == plan.order
+    kinds = [g.kind for g in out.segments]
+    assert kinds[0] == "transit" and all(a != b for a, b in zip(kinds, kinds[1:]))
+    for a, b in zip(out.segments, out.segments[1:]):
+        assert np.allclose(a.points[-1], b.points[0])
+    region_part = shapely.union_all([r.polygon for r in pieces]).buffer(0.51)
+    scans = [g for g in out.segments if g.kind == "scan" and g.region == middle]
+    assert scans and all(region_part.contains(shapely.MultiPoint(g.points)) for g in scans)
+    assert all(own.buffer(0.51).contains(shapely.LineString(g.points)) for g in out.segments
+               if g.region == middle and len(g.points) > 1)
+    assert all(g.power is not None for g in scans)  # planned for an even dose, as the plan's others
+    between = [g for g in out.segments if g.kind == "transit" and g.region == middle]
+    assert any(not region_part.contains(shapely.LineString(g.points).interpolate(0.5, normalized=True))
+               for g in between if len(g.points) > 1)  # from part to part
+    # The other regions' paths are the plan's own.
+    assert [(g.region, g.points.tolist()) for g in out.segments if g.kind == "scan" and g.region != middle] == \
+        [(g.region, g.points.tolist()) for g in plan.segments if g.kind == "scan" and g.region != middle]
+    back = Plan.from_json(out.to_json())
+    assert (back.overlap, back.edge_offset_px, back.spot_profile) == (0.25, 0.25, "top-hat")
+    old = json.loads(plan.to_json())
+    for key in ("overlap", "edge_offset_px", "spot_profile"):
+        del old[key]
+    assert Plan.from_dict(old).spot_profile == "top-hat" and Plan.from_dict(old).overlap == 0.05
+    with pytest.raises(PlanningError):
+        plan.with_region_parts(middle, [])
+    with pytest.raises(PlanningError):
+        plan.with_region_parts(99, pieces)
+
+
+def test_a_region_left_midway_goes_on_by_one_transit_from_where_the_reference_is():
+    labels = _three_regions()
+    shape = labels.shape
+    nf = np.zeros(shape, np.uint8)
+    nf[135:138, 150:260] = 1  # a keep-out band between region 2 and region 3
+    plan = plan_scan(labels=labels, start=(10.0, 10.0), no_fire=nf, order="exact")
+    ids = [g.region for g in plan.segments if g.kind == "scan"]
+    middle, last = ids[len(ids) // 2], ids[-1]
+    own = [i for i, g in enumerate(plan.segments) if g.region == middle]
+    k = own[len(own) // 2] if plan.segments[own[len(own) // 2]].kind == "scan" else own[len(own) // 2] + 1
+    seg = plan.segments[k]
+    at = 0.5 * (seg.points[len(seg.points) // 2] + seg.points[len(seg.points) // 2 + 1]) + (0.3, -0.2)
+    out = plan.leaving_region(middle, at)
+    assert out.segments[:k] == plan.segments[:k]
+    cut = out.segments[k]
+    assert cut.kind == "scan" and cut.region == middle and abs(len(cut.points) - len(seg.points) // 2) <= 4
+    assert np.hypot(*(cut.points[-1] - at)) < 0.5 and np.allclose(cut.points[:-1], seg.points[:len(cut.points) - 1])
+    assert cut.power is not None and len(cut.power) == len(cut.points)
+    on = out.segments[k + 1]
+    out_of = plan.segments[own[-1] + 1]
+    assert on.kind == "transit" and on.region is None and np.allclose(on.points[0], cut.points[-1])
+    assert np.allclose(on.points[-1], out_of.points[-1])
+    assert not shapely.LineString(on.points).intersects(plan.no_fire)
+    assert out.segments[k + 2:] == plan.segments[own[-1] + 2:]
+    assert [r.id for r in out.regions] == [r.id for r in plan.regions]
+    assert Plan.from_json(out.to_json()).segments[k].points.shape == cut.points.shape
+    tail = plan.segments[-1].points
+    end = plan.leaving_region(last, tail[len(tail) // 2])
+    assert end.segments[-1].region == last and end.segments[-1].kind == "scan"  # the path ends there
+    assert np.allclose(end.segments[-1].points[-1], tail[len(tail) // 2])
+    with pytest.raises(PlanningError):
+        plan.leaving_region(99, at)
 
 
 def test_a_residue_under_the_aiming_spot_is_still_planned():

@@ -1155,3 +1155,8 @@ def test_beam_blind_is_where_the_beams_channel_is_clipped():
     assert beam_blind(im.astype(np.float32) / 255.0, "blue").sum() == 1
     with pytest.raises(LaserSteerError, match="beam colour"):
         beam_blind(im, "violet")
+    im[3, 3, 1] = 246  # 9 grey levels below clipping: blind to a beam that needs 4 % of the scale
+    assert not beam_blind(im, "green")[3, 3] and beam_blind(im, "green", headroom=0.04)[3, 3]
+    assert beam_blind(im, "green", headroom=0.04).sum() == 3
+    with pytest.raises(LaserSteerError, match="headroom"):
+        beam_blind(im, "green", headroom=1.5)

@@ -355,6 +355,8 @@ def _finish_run(result, out: Path, video: bool, title: str) -> None:
     con.print(f"  surgical frames outside the allowed area: {m['surgical_frames_outside_allowed']}")
     for rid, why in (m.get("skipped_regions") or {}).items():
         con.print(f"  [yellow]region {rid} left untreated: {why}[/yellow]")
+    for rid, why in (m.get("partly_treated_regions") or {}).items():
+        con.print(f"  [yellow]region {rid} treated in part: {why}[/yellow]")
     con.print(f"  simulated {m['total_time_s']:.1f} s in {m['sim_wall_s']:.1f} s ({m['realtime_factor']:.0f}x real time)")
     for p in paths.values():
         con.print(f"  wrote {p}")

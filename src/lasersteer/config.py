@@ -340,6 +340,11 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "prediction_min_samples"): ("frames", "checked predictions before the gate uses their measured error"),
     ("control", "prediction_tail"): ("", "the predicted points moved by any recent slip (an error the scale left out) must stay allowed"),
     ("control", "late_answer_bound"): ("", "and where the spot ends if this frame's command reaches the drive late (it runs the one before again)"),
-    ("control", "max_blind_share"): ("share of a region", "a region where the camera clips the aiming beam's channel under "
-                                     "the whole spot on more than this is left out and reported (1: never)"),
+    ("control", "max_blind_share"): ("share of a region", "a region the camera hides the aiming beam on (its channel near "
+                                     "clipping) on more than this is treated on its seeable part only, the rest reported "
+                                     "(none seeable: left out; 1: never)"),
+    ("control", "region_lost_s"): ("s", "the spot lost this long in all within one region: the rest of it is left "
+                                   "and reported (0: never)"),
+    ("control", "min_headroom"): ("share of full scale", "the beam's channel this far below clipping at least, or the aiming "
+                                  "spot cannot be seen there"),
 }

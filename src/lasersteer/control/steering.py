@@ -34,9 +34,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from ..errors import PlanningError
+from ..errors import MaskError, PlanningError
 from ..planning.plan import Plan
-from ..regions import rasterise_region
+from ..regions import rasterise_region, regions_from_labels
 from ..vision.detect import DetectorConfig, beam_blind, glint_mask
 from ..vision.track import check_frame
 from .gate import GateConfig, LaserGate
@@ -186,12 +186,25 @@ class ControlConfig:
         monitor's last ``prediction_tail_s`` that its robust scale left out (slips), must stay allowed
         (family member 4221: a stick-slip drive slipped 1.8 px past a 2-scale inset); False: the
         scale alone.
-    max_blind_share: a region on more than this share of which every pixel the spot would cover
-        clips the aiming beam's channel, in the frame the reference sets off for it (the camera
-        saturates there: the spot cannot be seen on it, and every pass over it would be coasted
-        blind, the surgical laser off), is left out of the path and reported, the camera's exposure
-        named as the cause, and the rest treated. 1: never (the spot is then lost on it, searched
-        for and, where it stays unseen, the procedure stops).
+    max_blind_share: a region on more than this share of which every pixel the spot would cover has
+        the aiming beam's channel within ``min_headroom`` of clipping, in the frame the reference
+        sets off for it (the camera saturates there: the spot cannot be seen on it, and every pass
+        over it would be coasted blind, the surgical laser off), is treated on the part of it the
+        spot can be seen on whole, and the rest reported untreated, the camera's exposure named as
+        the cause; where no part is left, it is left out of the path. 1: never (the spot is then
+        lost on it, searched for and, where it stays unseen, the procedure stops).
+    min_headroom: how far below clipping (a share of the full scale) the beam's channel must lie
+        for the aiming spot to count as seen there (default: clipping itself). A spot needs more
+        to be found: on the looks' development seeds (`train-raw`, `bright-raw` 0-19, ad-hoc
+        `out/s43/vis.py`) an aiming spot where 10 grey levels (of 255) or more were left was found
+        in 99 % of 853 tries with the tissue remembered, where fewer were in 20 % of 347; but the
+        loop treats much of such a residue from the seeable pixels round each pass (0.04 left
+        `bright-raw` 2011's first residue 17 % treated, against 97 % with clipping).
+    region_lost_s: (the follower) where the spot has been lost for this long in all while the
+        reference was in one region, the rest of that region is left out of the path (one transit on
+        to the next) and reported: a residue the camera cannot show the spot on (near saturation)
+        that the sight check let through. On the renderer's own Panda bench the spot is lost 1.6 s
+        at most in a whole run, and the fault matrix's blood hides it for 3 s; 0: never.
     late_answer_bound: (the follower) the spot must stay allowed also where it ends if this frame's
         command reaches the drive after its period began and the drive runs the one before once
         more (a transport that does not say so: the steering learns of a late answer only when it
@@ -253,6 +266,8 @@ class ControlConfig:
     prediction_tail: bool = True
     late_answer_bound: bool = True
     max_blind_share: float = 0.5
+    min_headroom: float = 0.015
+    region_lost_s: float = 8.0
 
 
 @dataclass(frozen=True)
@@ -390,6 +405,8 @@ class LaserSteering:
         self._dead_reckoned: np.ndarray | None = None
         self._revisited: list[tuple[float, float]] = []
         self._sight_checked: set[int] = set()  # regions whose pixels were checked for the beam's sight
+        self._lost_in: dict[int, float] = {}  # seconds the spot was lost with the reference in each region
+        self._left: set[int] = set()  # regions whose rest was left for it
         self._probe: dict | None = None
         #: The frame the identification's last pulse began on, and the tissue's shift then.
         self._id_frame: tuple[np.ndarray, tuple | None] | None = None
@@ -491,6 +508,7 @@ class LaserSteering:
         return {"completed": bool(self.done and self.sup.stop_reason is None), "stop_reason": self.sup.stop_reason,
                 "progress": self.progress, "untreated_regions": sorted(untreated),
                 "skipped_regions": {str(k): v for k, v in sorted(self.sup.skipped.items())},
+                "partly_treated_regions": {str(k): v for k, v in sorted(self.sup.parts.items())},
                 "untreated_stretches": list(self.sup.untreated_stretches), "events": list(self.sup.events),
                 "unplanned_residues": [dict(u) for u in self.unplanned],
                 "identified_backlash": None if ident is None else [float(b) for b in ident.backlash],
@@ -1117,6 +1135,7 @@ class LaserSteering:
             return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
         if self._lost_from is None:
             self._lost_from = self.path.sigma
+        self._count_lost()
         if self._here is None and not self._knocked and frame is not None and self.controller == "follow":
             # Never seen yet (a beam too faint for its colour to be told, hidden under a glint):
             # move the drive a little, aiming laser only, and look for the light that moves.
@@ -1156,6 +1175,43 @@ class LaserSteering:
         else:
             v, desired, _ = self._follow(self._dead_reckoned, None, secondary)
         return self._emit(self._drive(v), "lost", None, desired, None, "aim")
+
+    def _count_lost(self) -> None:
+        """Count this frame against the region the reference is in; where the spot has been lost
+        there for ``region_lost_s`` in all, the rest of that region is left (:meth:`_leave_rest`)."""
+        rid = self.current_region()
+        if rid is None or self.config.region_lost_s <= 0 or rid in self._left or rid in self.sup.skipped:
+            return
+        self._lost_in[rid] = self._lost_in.get(rid, 0.0) + self.dt
+        if self._lost_in[rid] >= self.config.region_lost_s:
+            self._leave_rest(rid, f"the spot was lost on it for {self._lost_in[rid]:.1f} s in all (the camera cannot "
+                                  "show it there: a residue near saturation, or under glare)")
+
+    def _leave_rest(self, rid: int, reason: str) -> None:
+        """Leave the rest of region ``rid``, begun, from where the reference is: the path runs on
+        from there by one transit to the next region (:meth:`Plan.leaving_region`), and what was
+        left is reported. Lost on such a region again and again, the spot was coasted, searched
+        for, found wrong and probed for two minutes, and a stall stopped the procedure with the
+        regions after it untreated (`train-raw` 2014: 13 % of the residue treated)."""
+        if self.controller != "follow":
+            return
+        self._left.add(rid)
+        at = self.path.pts[self._ref_index()]
+        try:
+            plan0 = self._plan0.leaving_region(rid, at - self._plan_shift)
+        except PlanningError:
+            self._skip_region(rid, reason)
+            return
+        sigma = self.path.sigma
+        self._use_plan0(plan0)
+        near = np.hypot(*(self.path.pts - at).T) + 1e-3 * np.abs(self.path.s - sigma)
+        self.path.sigma = float(self.path.s[int(np.argmin(near))])
+        self._set_profile()
+        self._integral[:] = 0
+        self._offs.clear()  # the reference moves on another path: its distance to the spot is not a runaway
+        self._lost_from = None  # what the coast passed over is in the part left, reported as such
+        self.sup.part(rid, f"{reason}: the rest of it is left out of the path")
+        self.sup.event("replan", f"region {rid}: the rest of its path left, one transit on to the next")
 
     #: Search offsets round the last seen point, in spot diameters: the point itself, then six
     #: round it one diameter out, then six two out (staggered).
@@ -1434,14 +1490,17 @@ class LaserSteering:
         return self._emit(np.zeros(self.n), "probe", at, None, None, "aim")
 
     def _skip_blind(self, frame: np.ndarray | None) -> None:
-        """Skip the next region to treat where the camera cannot show the aiming beam on it (on more
-        than ``max_blind_share`` of it the spot's whole disc clips the beam's channel in ``frame``:
-        a white residue in strong light, `bright-raw`), and the one after, until one can be seen
-        on. Checked once per region, when the reference sets off for it (the light and the view as
-        they are then).
+        """Plan the next region to treat on the part of it the camera can show the aiming beam on,
+        where it cannot on more than ``max_blind_share`` of it: there every pixel the spot would
+        cover has the beam's channel within ``min_headroom`` of clipping in ``frame`` (a white
+        residue in strong light, `bright-raw`). Its path is made again over the seeable part (where
+        the spot fits), and the rest of it is reported untreated; with no such part it is left out
+        of the path whole. And the one after, until one can be seen on. Checked once per region,
+        when the reference sets off for it (the light and the view as they are then).
         Unchecked, the spot vanished on such a residue, the search after it took a glint 160 px off
         for it and the procedure stopped as a stall with nothing treated (closed loop `bright-raw`
-        seed 2012)."""
+        seed 2012); left out whole, a residue 85 % clipped whose rim had been 61 % treated was not
+        treated at all (`bright-raw` 2028)."""
         if frame is None or self.config.max_blind_share >= 1.0:
             return
         while not self.done:
@@ -1449,47 +1508,92 @@ class LaserSteering:
             if rid is None or rid in self._sight_checked:
                 return
             self._sight_checked.add(rid)
-            region = self.plan.region(rid)
-            h, w = frame.shape[:2]
-            pad = int(np.ceil(self.plan.spot_diameter_px))
-            pts = np.asarray(region.contour, float).reshape(-1, 2)
-            x0, y0 = (max(0, int(np.floor(v)) - pad) for v in pts.min(axis=0))
-            x1 = min(w, int(np.ceil(pts[:, 0].max())) + 1 + pad)
-            y1 = min(h, int(np.ceil(pts[:, 1].max())) + 1 + pad)
-            if x1 <= x0 or y1 <= y0:
+            seen = self._seeable(rid, frame)
+            if seen is None:
                 return
-            inside = rasterise_region(region.contour, region.holes, (y1 - y0, x1 - x0), (x0, y0)) > 0
+            share, parts, origin = seen
             colour = self.perception.spot_colour
-            # A spot is lost only where every pixel it covers is clipped: scattered clipped texture
-            # leaves its rim to be seen by (`bright-raw` 2011: a residue 39 % clipped, treated 97 %).
-            disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (pad | 1, pad | 1))
-            blind = cv2.erode(beam_blind(frame[y0:y1, x0:x1], colour).astype(np.uint8), disc) > 0
-            blind = blind[inside]
-            share = float(blind.mean()) if blind.size else 0.0
-            if share <= self.config.max_blind_share:
-                return
             what = "every channel" if colour == "auto" else f"the {colour} aiming beam's channel"
-            reason = (f"the camera clips it (on {100 * share:.0f} % of it every pixel the spot would cover saturates "
-                      f"{what}): the spot cannot be seen on it; lower the exposure or the light and plan again")
+            cause = (f"the camera clips it (on {100 * share:.0f} % of it every pixel the spot would cover saturates "
+                     f"{what}: the spot cannot be seen there)")
+            todo = "lower the exposure or the light and plan again"
+            if parts and self._route_parts(rid, parts, origin, share):
+                self.sup.part(rid, f"{cause}: that part is left out of the path; {todo} to treat it")
+                return
+            reason = f"{cause}: {todo}"
             if not self._route_past(rid):
                 self._skip_region(rid, reason)
             else:
                 self.sup.skip(rid, reason)
 
+    def _seeable(self, rid: int, frame: np.ndarray):
+        """Region ``rid`` as the camera shows the beam on it in ``frame``: None where it hides the
+        beam on at most ``max_blind_share`` of it, else (that share, the parts of it a spot can be
+        seen on whole, as regions in the current frame's pixels, the window's origin)."""
+        region = self.plan.region(rid)
+        h, w = frame.shape[:2]
+        d = float(self.plan.spot_diameter_px)
+        pad = int(np.ceil(d))
+        pts = np.asarray(region.contour, float).reshape(-1, 2)
+        x0, y0 = (max(0, int(np.floor(v)) - pad) for v in pts.min(axis=0))
+        x1 = min(w, int(np.ceil(pts[:, 0].max())) + 1 + pad)
+        y1 = min(h, int(np.ceil(pts[:, 1].max())) + 1 + pad)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        inside = rasterise_region(region.contour, region.holes, (y1 - y0, x1 - x0), (x0, y0)) > 0
+        if not inside.any():
+            return None
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (pad | 1, pad | 1))
+        blind = beam_blind(frame[y0:y1, x0:x1], self.perception.spot_colour, self.config.min_headroom)
+        # A spot is lost only where every pixel it covers is blind: scattered clipped texture leaves
+        # its rim to be seen by (`bright-raw` 2011: a residue 39 % clipped, treated 97 %).
+        blind = cv2.erode(blind.astype(np.uint8), disc) > 0
+        share = float(blind[inside].mean())
+        if share <= self.config.max_blind_share:
+            return None
+        seeable = cv2.morphologyEx((inside & ~blind).astype(np.uint8), cv2.MORPH_OPEN, disc)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(seeable, connectivity=8)
+        parts = []
+        for k in range(1, n):
+            if stats[k, cv2.CC_STAT_AREA] < np.pi * d * d / 4:
+                continue  # smaller than the spot: one shot there would burn what it cannot see
+            try:  # a pixel of margin: a part that fills the window is no "all foreground" mask
+                parts += [r.translated(-1.0, -1.0) for r in regions_from_labels(np.pad(lab == k, 1))]
+            except MaskError:
+                continue
+        return share, parts, (x0, y0)
+
+    def _route_parts(self, rid: int, parts, origin, share: float) -> bool:
+        """Make region ``rid``'s path, not begun, again over ``parts`` (regions in window pixels
+        from ``origin`` in the current frame) (:meth:`_replan_before`). False where it cannot (the
+        paper's law, a region begun, a planning error): the caller leaves the region out instead."""
+        # The window's pixels, in the first frame's coordinates the plan is kept in.
+        dx, dy = origin[0] - self._plan_shift[0], origin[1] - self._plan_shift[1]
+        return self._replan_before(rid, lambda plan0: plan0.with_region_parts(rid, [r.translated(dx, dy) for r in parts]),
+                                   f"region {rid}: its path made again over the {len(parts)} part(s) the spot can be "
+                                   f"seen on ({100 * (1 - share):.0f} % of it)")
+
     def _route_past(self, rid: int) -> bool:
         """Take region ``rid``, not begun, out of the path the follower runs: the transit into it,
         its scans and the transit out become one transit routed round the keep-out zone
-        (:meth:`Plan.without_region`), and the reference goes back to that transit's start if it
-        had set off along the old one. Skipped so, the spot travels at transit speed on a path that
-        avoids instruments; :meth:`_skip_region`'s jump to the next scan pulled it there straight,
-        at the pace of a scan (470 px in 77 s). False where it cannot (the paper's law, a region
-        begun, nothing left to treat): the caller skips it as before."""
+        (:meth:`Plan.without_region`, :meth:`_replan_before`). Skipped so, the spot travels at
+        transit speed on a path that avoids instruments; :meth:`_skip_region`'s jump to the next
+        scan pulled it there straight, at the pace of a scan (470 px in 77 s). False where it
+        cannot (the paper's law, a region begun, nothing left to treat): the caller skips it as before."""
+        return self._replan_before(rid, lambda plan0: plan0.without_region(rid),
+                                   f"region {rid} left out of the path: a transit routed past it")
+
+    def _replan_before(self, rid: int, make: Callable[[Plan], Plan], event: str) -> bool:
+        """Follow ``make(plan)`` (the plan in the first frame's coordinates, with region ``rid``'s
+        path made anew) from now on, the reference sent back to the start of the transit into
+        ``rid`` if it had set off along the old one. False where region ``rid`` has begun, the law
+        is the paper's (it has no way round), or ``make`` raises :class:`PlanningError`."""
         p = self.path
         own = np.flatnonzero(p.region == rid)
         if self.controller != "follow" or not len(own) or p.sigma >= p.s[own[0]]:
             return False
         try:
-            plan0 = self._plan0.without_region(rid)
+            plan0 = make(self._plan0)
         except PlanningError:
             return False
         segs = self._plan0.segments
@@ -1500,7 +1604,7 @@ class LaserSteering:
         self._set_profile()
         self._integral[:] = 0
         self._offs.clear()  # the reference may move back: its distance to the spot is not a runaway
-        self.sup.event("replan", f"region {rid} left out of the path: a transit routed past it")
+        self.sup.event("replan", event)
         return True
 
     def _skip_region(self, rid: int, reason: str) -> None:

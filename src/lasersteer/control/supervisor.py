@@ -28,6 +28,8 @@ class Supervisor:
     events: list[dict] = field(default_factory=list)
     stop_reason: str | None = None
     skipped: dict[int, str] = field(default_factory=dict)
+    #: Regions planned on a part of them only: what was left out, and why.
+    parts: dict[int, str] = field(default_factory=dict)
     untreated_stretches: list[dict] = field(default_factory=list)
     _since: dict[str, float] = field(default_factory=dict)
     _faults_before: frozenset = frozenset()
@@ -68,6 +70,11 @@ class Supervisor:
         if region not in self.skipped:
             self.skipped[region] = reason
             self.event("skip-region", f"region {region}: {reason}; left untreated")
+
+    def part(self, region: int, reason: str) -> None:
+        """Only part of region ``region`` is to be treated; the rest is left untreated, for ``reason``."""
+        self.parts[region] = f"{self.parts[region]}; {reason}" if region in self.parts else reason
+        self.event("part-region", f"region {region}: {reason}")
 
     def untreated(self, region: int | None, from_px: float, to_px: float, reason: str) -> None:
         """A stretch of a scan (arc length from/to along the path) was not treated."""

@@ -68,6 +68,12 @@ class Plan:
     order_method: str = "exact"
     #: keep-out zone (shapely geometry, pixels): the no-fire mask grown by d/2, or None.
     no_fire: Any = None
+    #: How the scans were made (:func:`lasersteer.planning.patterns.scan_region`'s ``overlap`` and
+    #: ``edge_offset_px``), and the spot profile their power was planned for (None: full power), so
+    #: that a region's path made again mid-procedure (:meth:`with_region_parts`) is made alike.
+    overlap: float = DEFAULT_OVERLAP
+    edge_offset_px: float = 0.0
+    spot_profile: str | None = None
 
     @property
     def transit_length_px(self) -> float:
@@ -126,13 +132,7 @@ class Plan:
         clips). The region stays in :attr:`regions` and :attr:`order`: it is still the surgeon's, to be
         reported untreated. Raises :class:`PlanningError` where nothing of the path would be left."""
         segs = list(self.segments)
-        own = [i for i, g in enumerate(segs) if g.region == region_id]
-        if not own:
-            raise PlanningError(f"the plan has no path in region {region_id}")
-        i0, i1 = own[0], own[-1]
-        if i0 == 0 or segs[i0 - 1].kind != "transit" or segs[i0 - 1].region is not None:
-            raise PlanningError(f"region {region_id}'s path is not entered by a transit")
-        into = i0 - 1
+        into, i1 = self._entered(region_id)
         rest = segs[i1 + 1:]
         if rest and rest[0].kind == "transit" and rest[0].region is None and len(rest) > 1:
             joined = Segment("transit", None, self._route(segs[into].points[0], rest[0].points[-1]))
@@ -142,6 +142,132 @@ class Plan:
         if not any(g.kind == "scan" for g in segs):
             raise PlanningError(f"without region {region_id} the plan treats nothing")
         return dataclasses.replace(self, segments=tuple(segs))
+
+    def leaving_region(self, region_id: int, at_xy) -> "Plan":
+        """The same plan with the rest of region ``region_id``'s path, from the point of it nearest
+        ``at_xy`` (x, y px: where the reference is), left out: the path runs to that point and on
+        by one transit, routed round the keep-out zone, to where the transit out of the region
+        ended (a region left last: the path ends there). For a region begun whose rest cannot be
+        treated (the spot lost on it again and again). The region stays in :attr:`regions`.
+        Raises :class:`PlanningError` where the plan has no path in it."""
+        segs = list(self.segments)
+        own = self._own(region_id)
+        at = np.asarray(at_xy, float).reshape(2)
+        best = None
+        # The region's own segments first: on a tie (its first point), it has begun.
+        for i in list(range(own[0], own[-1] + 1)) + ([own[0] - 1] if own[0] > 0 else []):
+            pts = np.asarray(segs[i].points, float)
+            if len(pts) == 1:
+                cand = [(float(np.hypot(*(pts[0] - at))), i, 0, 0.0)]
+            else:
+                a, b = pts[:-1], pts[1:]
+                ab = b - a
+                t = np.clip(np.einsum("ij,ij->i", at - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+                dist = np.hypot(*(a + t[:, None] * ab - at).T)
+                j = int(np.argmin(dist))
+                cand = [(float(dist[j]), i, j, float(t[j]))]
+            if best is None or cand[0][0] < best[0] - 1e-9:
+                best = cand[0]
+        _, i, j, t = best
+        seg = segs[i]
+        pts = np.asarray(seg.points, float)
+        cut = pts[0] if len(pts) == 1 else pts[j] + t * (pts[j + 1] - pts[j])
+        head = np.vstack([pts[:j + 1], cut[None]]) if len(pts) > 1 else pts
+        power = None
+        if seg.power is not None and len(pts) > 1:
+            power = np.append(np.asarray(seg.power, float)[:j + 1], seg.power[j] + t * (seg.power[j + 1] - seg.power[j]))
+        rest = segs[own[-1] + 1:]
+        out = segs[:i]
+        if seg.kind == "scan" or len(pts) == 1:
+            out.append(Segment(seg.kind, seg.region, head, power))
+            lead = np.empty((0, 2))
+        else:
+            lead = head[:-1]  # a transit cut: it runs on into the transit out
+        if rest and rest[0].kind == "transit" and rest[0].region is None:
+            route = self._route(cut, rest[0].points[-1])
+            out.append(Segment("transit", None, np.vstack([lead, route]) if len(lead) else route))
+            out += rest[1:]
+        elif len(lead):
+            out.append(Segment("transit", seg.region, np.vstack([lead, cut[None]])))
+        if not any(g.kind == "scan" for g in out):
+            raise PlanningError(f"leaving region {region_id} there, the plan treats nothing")
+        return dataclasses.replace(self, segments=tuple(out))
+
+    def with_region_parts(self, region_id: int, parts: Sequence[Region]) -> "Plan":
+        """The same plan with region ``region_id``'s path made again over ``parts`` only (regions
+        inside it, in this plan's pixels; their ids are not used): each part swept with this plan's
+        pattern, overlap and edge offset (its power planned for an even dose where this plan's is),
+        the parts in nearest-first order from where the transit into the region begins, a transit
+        between them, and the transits into and out of the region routed to the new ends round
+        the keep-out zone. For a region of which only some can be treated (the part a camera can
+        show the aiming beam on). The region itself stays in :attr:`regions`: it is still the
+        surgeon's, and what lies outside ``parts`` is to be reported untreated. Raises
+        :class:`PlanningError` where ``parts`` is empty or the region's path is not entered by a transit."""
+        parts = list(parts)
+        if not parts:
+            raise PlanningError(f"no part of region {region_id} to plan; leave it out instead (without_region)")
+        segs = list(self.segments)
+        into, i1 = self._entered(region_id)
+        cur = segs[into].points[0]
+        todo = [(p, scan_region(p, self.pattern, self.spot_diameter_px, forward=True, overlap=self.overlap,
+                                edge_offset_px=self.edge_offset_px),
+                 scan_region(p, self.pattern, self.spot_diameter_px, forward=False, overlap=self.overlap,
+                             edge_offset_px=self.edge_offset_px)) for p in parts]
+        path: list[Segment] = []
+        scans: list[tuple[int, Region]] = []  # (index in path, part) of each scan, for the power
+        while todo:
+            # The nearest start next, in whichever direction starts nearer.
+            k, pieces = min(((k, pc) for k, t in enumerate(todo) for pc in t[1:]),
+                            key=lambda kp: float(np.hypot(*(kp[1][0].points[0] - cur))))
+            part = todo.pop(k)[0]
+            first = pieces[0].points[0]
+            if path:
+                path.append(Segment("transit", region_id, self._route(cur, first)))
+            for pc in pieces:
+                if pc.kind == "scan":
+                    scans.append((len(path), part))
+                path.append(Segment(pc.kind, region_id, pc.points))
+            cur = pieces[-1].points[-1]
+        head = Segment("transit", None, self._route(segs[into].points[0], path[0].points[0]))
+        rest = segs[i1 + 1:]
+        if rest and rest[0].kind == "transit" and rest[0].region is None:
+            rest = [Segment("transit", None, self._route(cur, rest[0].points[-1]))] + rest[1:]
+        if self.spot_profile is not None:
+            path = self._powered(path, scans)
+        return dataclasses.replace(self, segments=tuple(segs[:into]) + (head,) + tuple(path) + tuple(rest))
+
+    def _powered(self, path: list[Segment], scans: list[tuple[int, Region]]) -> list[Segment]:
+        """``path`` with its scans' power planned for an even dose over the part each sweeps."""
+        from .dose import plan_power
+
+        path = list(path)
+        parts = []
+        for _, part in scans:
+            if not any(p is part for p in parts):
+                parts.append(part)
+        for n, part in enumerate(parts, start=1):
+            idx = [i for i, p in scans if p is part]
+            mini = dataclasses.replace(self, regions=(part.with_id(n),),
+                                       segments=tuple(dataclasses.replace(path[i], region=n) for i in idx))
+            for i, seg in zip(idx, plan_power(mini, profile=self.spot_profile).segments):
+                path[i] = dataclasses.replace(path[i], power=seg.power)
+        return path
+
+    def _own(self, region_id: int) -> list[int]:
+        """The indices of region ``region_id``'s segments; PlanningError where it has none."""
+        own = [i for i, g in enumerate(self.segments) if g.region == region_id]
+        if not own:
+            raise PlanningError(f"the plan has no path in region {region_id}")
+        return own
+
+    def _entered(self, region_id: int) -> tuple[int, int]:
+        """(the index of the transit into region ``region_id``, the index of its last segment);
+        PlanningError where it has no path or its path is not entered by an inter-region transit."""
+        own = self._own(region_id)
+        i0 = own[0]
+        if i0 == 0 or self.segments[i0 - 1].kind != "transit" or self.segments[i0 - 1].region is not None:
+            raise PlanningError(f"region {region_id}'s path is not entered by a transit")
+        return i0 - 1, own[-1]
 
     def _route(self, a, b) -> np.ndarray:
         """A transit from ``a`` to ``b`` (x, y px) round this plan's keep-out zone, inside its image."""
@@ -206,6 +332,9 @@ class Plan:
             "regions": regions,
             "segments": [_segment_dict(s) for s in self.segments],
             "no_fire": _geometry_to_json(self.no_fire),
+            "overlap": self.overlap,
+            "edge_offset_px": self.edge_offset_px,
+            "spot_profile": self.spot_profile,
         }
 
     def to_json(self) -> str:
@@ -485,6 +614,7 @@ def _plan_from_dict(data: Any) -> Plan:
         regions=tuple(sorted(regions, key=lambda r: r.id)), order=tuple(order), segments=tuple(segments),
         order_method=str(data.get("order_method", "unknown")),
         no_fire=_geometry_from_json(data.get("no_fire"), bounds),
+        **_making(data, segments),
     )
     for r in plan.regions:
         a, b = plan.entry_exit()[r.id]
@@ -496,6 +626,26 @@ def _plan_from_dict(data: Any) -> Plan:
                 raise PlanFormatError(f"plan field regions[{r.id - 1}].{key} does not match the node the order "
                                       f"{'enters' if key == 'entry' else 'leaves'} region {r.id} by")
     return plan
+
+
+def _making(data: dict, segments: list[Segment]) -> dict[str, Any]:
+    """How the plan's scans were made (:attr:`Plan.overlap`, ``edge_offset_px``, ``spot_profile``),
+    from its file; a file written before they were recorded gets the defaults, and a powered
+    plan the default profile."""
+    from .dose import SPOT_PROFILES
+
+    overlap = _num(data.get("overlap", DEFAULT_OVERLAP), "overlap")
+    if not 0.0 <= overlap < 1.0:
+        raise PlanFormatError(f"plan field overlap must be in [0, 1), got {overlap:g}")
+    edge = _num(data.get("edge_offset_px", 0.0), "edge_offset_px")
+    if edge < 0:
+        raise PlanFormatError(f"plan field edge_offset_px must be >= 0, got {edge:g}")
+    powered = any(s.power is not None for s in segments)
+    profile = data.get("spot_profile", SPOT_PROFILES[0] if powered else None)
+    if profile is not None and profile not in SPOT_PROFILES:
+        raise PlanFormatError(f"plan field spot_profile must be one of {', '.join(SPOT_PROFILES)} or null, "
+                              f"got {profile!r}")
+    return {"overlap": overlap, "edge_offset_px": edge, "spot_profile": profile}
 
 
 def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int, int], *,
@@ -555,7 +705,8 @@ def plan_from_regions(regions: Sequence[Region], start_xy, image_size: tuple[int
             segments.append(Segment(p.kind, reg.id, p.points))
         cur = pieces[-1].points[-1]
     plan = Plan((int(image_size[0]), int(image_size[1])), float(mm_per_px), float(spot_diameter_px), pattern,
-                start, tuple(regions), result.sequence, tuple(segments), result.method, no_fire)
+                start, tuple(regions), result.sequence, tuple(segments), result.method, no_fire,
+                float(overlap), float(edge_offset_px), spot_profile if dose_plan else None)
     if dose_plan:
         from .dose import plan_power
 

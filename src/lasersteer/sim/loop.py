@@ -368,7 +368,7 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     metrics.update({k: report.get(k) for k in ("identified_backlash", "identified_stiction", "identified_delay_frames",
                                                 "identified_lag_s",
                                                 "identification_rejected_pulses", "irregular_periods", "late_answers", "gate_refusals",
-                                                "skipped_regions")})
+                                                "skipped_regions", "partly_treated_regions")})
     metrics.update({"sim_wall_s": wall, "realtime_factor": metrics["total_time_s"] / max(wall, 1e-9),
                     "config": config_dict(config), "command": None})
     if recorder is not None:

@@ -597,19 +597,26 @@ def _spot_peak(sm: np.ndarray, score: np.ndarray, channel_diff: np.ndarray, lit:
     return None
 
 
-def beam_blind(image: np.ndarray, colour: str = "auto") -> np.ndarray:
+def beam_blind(image: np.ndarray, colour: str = "auto", headroom: float = 1.0 - _CLIP) -> np.ndarray:
     """(H, W) bool: where the camera cannot show the aiming beam's light, because the beam's own
-    channel (one of :data:`SPOT_COLOURS`) is clipped there already; ``'auto'`` (the colour not
-    known yet): where every channel is clipped (white), which no beam's colour shows on. A spot on
-    such pixels adds nothing the image can hold: a residue that clips so cannot be steered on."""
+    channel (one of :data:`SPOT_COLOURS`) is within ``headroom`` (a share of the full scale) of
+    clipping already; ``'auto'`` (the colour not known yet): where every channel is, a white
+    that no beam's colour shows on. A spot on such pixels adds too little light for the image to
+    hold: a residue that bright cannot be steered on. The default headroom is clipping itself;
+    what a spot needs to be found is more (:attr:`lasersteer.control.ControlConfig.min_headroom`)."""
+    if not 0.0 <= headroom < 1.0:
+        from ..errors import InputError
+
+        raise InputError(f"headroom is a share of the full scale in [0, 1), got {headroom!r}")
     im = _as_float_bgr(image)
+    level = min(_CLIP, 1.0 - float(headroom))
     if colour == "auto":
-        return channel_min(im) >= _CLIP
+        return channel_min(im) >= level
     if colour not in SPOT_COLOURS:
         from ..errors import InputError
 
         raise InputError(f"unknown beam colour {colour!r}; give 'auto' or one of {', '.join(SPOT_COLOURS)}")
-    return im[..., SPOT_COLOURS[colour]] >= _CLIP
+    return im[..., SPOT_COLOURS[colour]] >= level
 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,

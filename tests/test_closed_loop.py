@@ -593,10 +593,10 @@ def test_a_residue_the_camera_clips_is_skipped_and_reported_and_the_rest_treated
 def test_a_residue_the_camera_mostly_clips_is_treated_on_the_part_it_shows_the_spot_on(monkeypatch):
     # Most of a residue clipped white (a white residue in strong light): there the spot cannot be
     # seen, and the region, on more than half of which the spot's whole disc would be clipped,
-    # used to be left out whole (`bright-raw` 2028: a residue 85 % clipped whose rim the loop had
-    # treated 61 %, not treated at all). The steering plans it on the part the spot can be seen
-    # on, treats that, and reports the rest untreated, its cause named; the other regions are
-    # treated as before. Left out whole (the parts not planned), that part goes untreated too.
+    # used to be left out whole (`bright-raw` 2036: a residue 69 % clipped, not treated at all;
+    # planned on its seeable part, 39 % of it is). The steering plans it on the part the spot can
+    # be seen on, treats that, and reports the rest untreated, its cause named; the other regions
+    # are treated as before. Left out whole (the parts not planned), that part goes untreated too.
     from lasersteer.control import steering
 
     cfg = SimConfig(seed=3, n_regions=3, regions_from="truth", max_time_s=120.0)

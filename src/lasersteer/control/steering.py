@@ -1499,8 +1499,10 @@ class LaserSteering:
         when the reference sets off for it (the light and the view as they are then).
         Unchecked, the spot vanished on such a residue, the search after it took a glint 160 px off
         for it and the procedure stopped as a stall with nothing treated (closed loop `bright-raw`
-        seed 2012); left out whole, a residue 85 % clipped whose rim had been 61 % treated was not
-        treated at all (`bright-raw` 2028)."""
+        seed 2012); left out whole, a residue 69 % clipped was not treated at all, planned on its
+        seeable part 39 % of it was (`bright-raw` 2036). Where what can be seen is narrower than the
+        spot (`bright-raw` 2028's first residue, 85 % clipped, whose rim the loop once treated 61 %
+        in passes coasted half blind), nothing is left to plan and the region is left out whole."""
         if frame is None or self.config.max_blind_share >= 1.0:
             return
         while not self.done:

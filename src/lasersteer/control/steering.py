@@ -755,7 +755,7 @@ class LaserSteering:
             self._integral[:] = 0
             self._freeze = True
             return self._emit(np.zeros(self.n), "paused", meas, None, None, "aim")
-        self._skip_blind(frame)
+        self._check_sight(frame)
         if self.done:
             return self._emit(np.zeros(self.n), "stopped" if self.sup.stop_reason else "done", meas, None,
                               None, "off")
@@ -1489,7 +1489,7 @@ class LaserSteering:
         self._integral[:] = 0
         return self._emit(np.zeros(self.n), "probe", at, None, None, "aim")
 
-    def _skip_blind(self, frame: np.ndarray | None) -> None:
+    def _check_sight(self, frame: np.ndarray | None) -> None:
         """Plan the next region to treat on the part of it the camera can show the aiming beam on,
         where it cannot on more than ``max_blind_share`` of it: there every pixel the spot would
         cover has the beam's channel within ``min_headroom`` of clipping in ``frame`` (a white

@@ -158,16 +158,15 @@ class Plan:
         for i in list(range(own[0], own[-1] + 1)) + ([own[0] - 1] if own[0] > 0 else []):
             pts = np.asarray(segs[i].points, float)
             if len(pts) == 1:
-                cand = [(float(np.hypot(*(pts[0] - at))), i, 0, 0.0)]
+                cand = (float(np.hypot(*(pts[0] - at))), i, 0, 0.0)
             else:
-                a, b = pts[:-1], pts[1:]
-                ab = b - a
+                a, ab = pts[:-1], np.diff(pts, axis=0)
                 t = np.clip(np.einsum("ij,ij->i", at - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
                 dist = np.hypot(*(a + t[:, None] * ab - at).T)
                 j = int(np.argmin(dist))
-                cand = [(float(dist[j]), i, j, float(t[j]))]
-            if best is None or cand[0][0] < best[0] - 1e-9:
-                best = cand[0]
+                cand = (float(dist[j]), i, j, float(t[j]))
+            if best is None or cand[0] < best[0] - 1e-9:
+                best = cand
         _, i, j, t = best
         seg = segs[i]
         pts = np.asarray(seg.points, float)

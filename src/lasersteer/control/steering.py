@@ -1205,10 +1205,7 @@ class LaserSteering:
         sigma = self.path.sigma
         self._use_plan0(plan0)
         near = np.hypot(*(self.path.pts - at).T) + 1e-3 * np.abs(self.path.s - sigma)
-        self.path.sigma = float(self.path.s[int(np.argmin(near))])
-        self._set_profile()
-        self._integral[:] = 0
-        self._offs.clear()  # the reference moves on another path: its distance to the spot is not a runaway
+        self._place_reference(float(self.path.s[int(np.argmin(near))]))
         self._lost_from = None  # what the coast passed over is in the part left, reported as such
         self.sup.part(rid, f"{reason}: the rest of it is left out of the path")
         self.sup.event("replan", f"region {rid}: the rest of its path left, one transit on to the next")
@@ -1602,12 +1599,18 @@ class LaserSteering:
         into = next(i for i, g in enumerate(segs) if g.region == rid) - 1
         s_start = float(sum(g.length_px for g in segs[:into]))  # arc length where the transit into it began
         self._use_plan0(plan0)
-        self.path.sigma = min(p.sigma, s_start)
-        self._set_profile()
-        self._integral[:] = 0
-        self._offs.clear()  # the reference may move back: its distance to the spot is not a runaway
+        self._place_reference(min(p.sigma, s_start))
         self.sup.event("replan", event)
         return True
+
+    def _place_reference(self, sigma_px: float) -> None:
+        """Put the reference at arc length ``sigma_px`` of the path just taken up (:meth:`_use_plan0`)
+        and set its speed profile; the integral starts again, and the distances the runaway test
+        kept are dropped (the reference moved to another path, or back along it: no runaway)."""
+        self.path.sigma = sigma_px
+        self._set_profile()
+        self._integral[:] = 0
+        self._offs.clear()
 
     def _skip_region(self, rid: int, reason: str) -> None:
         """Give up on region ``rid``: move the reference to the next region still to treat.

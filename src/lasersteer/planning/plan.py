@@ -213,18 +213,18 @@ class Plan:
                  scan_region(p, self.pattern, self.spot_diameter_px, forward=False, overlap=self.overlap,
                              edge_offset_px=self.edge_offset_px)) for p in parts]
         path: list[Segment] = []
-        scans: list[tuple[int, Region]] = []  # (index in path, part) of each scan, for the power
+        swept: list[tuple[Region, list[int]]] = []  # each part, and the indices in path of its scans
         while todo:
             # The nearest start next, in whichever direction starts nearer.
             k, pieces = min(((k, pc) for k, t in enumerate(todo) for pc in t[1:]),
                             key=lambda kp: float(np.hypot(*(kp[1][0].points[0] - cur))))
-            part = todo.pop(k)[0]
+            swept.append((todo.pop(k)[0], []))
             first = pieces[0].points[0]
             if path:
                 path.append(Segment("transit", region_id, self._route(cur, first)))
             for pc in pieces:
                 if pc.kind == "scan":
-                    scans.append((len(path), part))
+                    swept[-1][1].append(len(path))
                 path.append(Segment(pc.kind, region_id, pc.points))
             cur = pieces[-1].points[-1]
         head = Segment("transit", None, self._route(segs[into].points[0], path[0].points[0]))
@@ -232,22 +232,18 @@ class Plan:
         if rest and rest[0].kind == "transit" and rest[0].region is None:
             rest = [Segment("transit", None, self._route(cur, rest[0].points[-1]))] + rest[1:]
         if self.spot_profile is not None:
-            path = self._powered(path, scans)
+            path = self._powered(path, swept)
         return dataclasses.replace(self, segments=tuple(segs[:into]) + (head,) + tuple(path) + tuple(rest))
 
-    def _powered(self, path: list[Segment], scans: list[tuple[int, Region]]) -> list[Segment]:
-        """``path`` with its scans' power planned for an even dose over the part each sweeps."""
+    def _powered(self, path: list[Segment], swept: list[tuple[Region, list[int]]]) -> list[Segment]:
+        """``path`` with its scans' power planned for an even dose over the part each sweeps
+        (``swept``: each part, and the indices in ``path`` of its scans)."""
         from .dose import plan_power
 
         path = list(path)
-        parts = []
-        for _, part in scans:
-            if not any(p is part for p in parts):
-                parts.append(part)
-        for n, part in enumerate(parts, start=1):
-            idx = [i for i, p in scans if p is part]
-            mini = dataclasses.replace(self, regions=(part.with_id(n),),
-                                       segments=tuple(dataclasses.replace(path[i], region=n) for i in idx))
+        for part, idx in swept:
+            mini = dataclasses.replace(self, regions=(part.with_id(1),),
+                                       segments=tuple(dataclasses.replace(path[i], region=1) for i in idx))
             for i, seg in zip(idx, plan_power(mini, profile=self.spot_profile).segments):
                 path[i] = dataclasses.replace(path[i], power=seg.power)
         return path

@@ -524,6 +524,36 @@ def test_a_red_aiming_beam_is_steered_without_being_named():
     assert moved["coverage_planned_pct"] >= 90.0
 
 
+def test_a_brighter_decoy_the_first_search_takes_for_the_beam_is_shown_up_by_the_drive(monkeypatch):
+    """A green blob brighter than the aiming beam, still in the view (a tinted glint, a JPEG
+    camera's chroma speck) is what the first whole-frame search takes for the spot. Before the
+    spot is steered on, the drive moves it: the blob stands still and the light that moved is the
+    spot, so the procedure runs as without the blob. With the confirmation off the steering drives
+    on the blob: the real spot is sent 95 px across the view, faults follow and the run treats 29 %
+    in 18 s (99.8 % in 8 s with it)."""
+
+    blob = np.zeros((576, 768), np.float32)
+    cv2.circle(blob, (200, 150), 3, 1.0, -1)
+    blob = cv2.GaussianBlur(blob, (0, 0), 1.0)[..., None] * np.array([0.0, 400.0, 0.0], np.float32)
+
+    def decoy(frame):
+        frame[:] = np.clip(frame + blob, 0, 255).astype(np.uint8)
+
+    cfg = SimConfig(seed=3, n_regions=1, jacobian="model", regions_from="truth", max_time_s=40)
+    r, _ = _seen_edited(monkeypatch, cfg, decoy)
+    m = r.metrics
+    first = next(e for e in m["events"] if e["event"] in ("sighted", "unconfirmed"))
+    assert first["event"] == "sighted" and first["t_s"] <= 1.5
+    assert any(e["event"] == "relocated" and e["t_s"] == first["t_s"] for e in m["events"])
+    assert m["completed"] and m["coverage_planned_pct"] >= 95.0 and m["fault_events"] == 0
+    assert m["surgical_frames_outside_allowed"] == 0
+    # The same run with the confirmation off, for as long as the confirmed one took and a half.
+    off = dataclasses.replace(cfg, control=ControlConfig(confirm_sight=False), max_time_s=12.0)
+    r_off, _ = _seen_edited(monkeypatch, off, decoy)
+    assert not any(e["event"] == "sighted" for e in r_off.metrics["events"])
+    assert r_off.metrics["fault_events"] >= 1 and r_off.metrics["coverage_planned_pct"] < 50.0
+
+
 def _seen_edited(monkeypatch, cfg, edit):
     """Run ``cfg`` with every frame the steering sees changed by ``edit(frame)`` (in place, on a
     copy: a camera that shows the scene otherwise): (its result, the pixels its surgical spot's

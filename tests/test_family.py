@@ -79,7 +79,7 @@ def test_a_stall_that_leaves_the_spot_just_short_of_the_reference_stops_the_proc
     from lasersteer.control import MonitorConfig
 
     cfg = dict(QUICK, seed=1, max_time_s=30.0)
-    stall = (Fault("stall", 2.0, 1e9, 0.0),)
+    stall = (Fault("stall", 3.0, 1e9, 0.0),)  # 3 s: 2 s after the start-up's confirmation of the spot
     m = simulate(SimConfig(faults=stall, **cfg)).metrics
     assert "not followed the commands" in (m["stop_reason"] or "")
     assert m["total_time_s"] < 15.0
@@ -97,12 +97,13 @@ def test_a_stall_that_leaves_the_spot_just_short_of_the_reference_stops_the_proc
 
 
 def test_a_stall_that_ends_before_its_probe_is_not_taken_for_a_target_out_of_reach():
-    # Seed 1, a 2 s stall from 3 s: the fault's count outlasts the stall (the push window still
+    # Seed 1, a 2 s stall from 3 s (4 s now): the fault's count outlasts the stall (the push window still
     # holds the stalled frames), the probe comes after the drive works again, and the spot it backs
     # off comes back: the probe called the target out of reach and skipped the only region (39 %
     # treated). Now the probe also takes the spot on past where it was stuck, and a drive that
     # does so has recovered.
-    m = simulate(SimConfig(faults=(Fault("stall", 3.0, 2.0, 0.0),), **dict(QUICK, seed=1))).metrics
+    # (From 4 s: the start-up's confirmation of the spot takes the first second.)
+    m = simulate(SimConfig(faults=(Fault("stall", 4.0, 2.0, 0.0),), **dict(QUICK, seed=1))).metrics
     assert m["completed"], m["stop_reason"]
     assert m["untreated_regions"] == []
     assert any(e["event"] == "probe" and "follows again" in e["detail"] for e in m["events"])

@@ -194,7 +194,8 @@ def test_after_a_tissue_shift_the_spot_is_not_measured_against_the_tissue_where_
     # the view does (either suffices here: each is broken in turn below, then both).
     from lasersteer.vision.track import SpotTracker
 
-    cfg = dict(seed=3, regions_from="detection", faults=(default_fault("tissue-shift"),), max_time_s=14.0)
+    # (At 7 s: the start-up's confirmation of the spot takes the first second.)
+    cfg = dict(seed=3, regions_from="detection", faults=(default_fault("tissue-shift", start_s=7.0),), max_time_s=15.0)
 
     def after_the_shift(run):
         """p90 of the measured spot's distance from the true one the image shows (px), over the 6 s
@@ -246,8 +247,14 @@ def _run(kind: str, start_s: float = 2.0):
 @pytest.mark.parametrize("kind", [k for k in FAULT_KINDS if k not in ("spot-gone", "spot-out-of-view")])
 def test_each_fault_is_survived_without_firing_outside(kind):
     # Blood over a region matters while that region is treated: start it mid-scan (the first
-    # scan runs from ~6 s to ~15 s here; during the transit the tracker re-finds the region).
-    r = _run(kind, start_s=7.0 if kind == "tracker-loss" else 2.0)
+    # scan runs from ~6 s to ~15 s here; during the transit the tracker re-finds the region). The
+    # others from 3 s, 2 s after the start-up's confirmation of the spot; a wire's slip where the
+    # opening transit slows into the scan (as 2 s was before the confirmation took the first
+    # second): at full speed (6 px a frame) its 4 px are not told from the motion, with the laser
+    # off; in the scan (at 4 s) its frame burns outside, as a knock's does without the interlock
+    # (RESULTS.md, fault matrix: `wire-slip` seed 3 of 2026-12-25, 40 ms).
+    start = {"tracker-loss": 7.0, "wire-slip": 3.15}.get(kind, 3.0)
+    r = _run(kind, start_s=start)
     if kind == "tracker-loss":
         assert any(row["injected"] and row["phase"] in ("scan", "paused") for row in r.trajectory)
     m = r.metrics

@@ -902,6 +902,38 @@ def test_a_surgical_spot_whose_colour_does_not_show_is_tracked_by_the_light_it_a
         assert sum(e is None or e > 1.5 for e in blind) >= 6, seed  # what the colour alone makes of it
 
 
+def test_an_aiming_spot_scanned_under_a_jpeg_camera_keeps_the_tissue_it_is_judged_by(monkeypatch):
+    # The `train` look of closed-loop seed 2017 (JPEG): the aiming spot comes in at a transit's
+    # speed and scans a residue's rim at 0.9 px a frame. JPEG codes colour over 16 px blocks, so
+    # the spot's own colour changed the ring round the tracker's memory as it moved; judged in
+    # colour, the ring read as blood flooding in, the memory under the spot was marked not known
+    # and the spot lost with it (21 scan frames of 80 here; 93 of 299 frames in the closed loop).
+    # Judged in luminance (coded over 8 px blocks, within the keep-out) it keeps the spot.
+    from lasersteer.sim.family import make_drive
+    from lasersteer.sim.loop import SimConfig, sim_scene
+    from lasersteer.vision import SpotTracker, track
+    from lasersteer.vision.detect import channel_max
+
+    cfg = SimConfig(seed=2017, look="train")
+    scene, camera = sim_scene(cfg, make_drive(None, cfg.plant, cfg.plant.size_wh))
+    rng = np.random.default_rng(0)
+    a, b = np.array([371.8, 276.2]), np.array([440.0, 170.0])
+    path = [a] * 10 + [a + (b - a) * k / 25 for k in range(1, 26)] + [b + k * np.array([-0.9, 0.3]) for k in range(1, 81)]
+    frames = [camera(scene.render(p, laser="aim", rng=rng).image, scene.fov) for p in path]
+
+    def missed(tracker):
+        bad = []
+        for i, (f, p) in enumerate(zip(frames, path)):
+            m = tracker.update(f)
+            if i >= 35 and (m is None or np.hypot(*(np.asarray(m.xy) - p)) > 1.5):
+                bad.append(i)
+        return bad
+
+    assert len(missed(SpotTracker(5.0))) <= 2
+    monkeypatch.setattr(track, "_change", lambda x, y: channel_max(np.abs(x.astype(np.int16) - y)).astype(np.float32))
+    assert len(missed(SpotTracker(5.0))) >= 12
+
+
 def test_a_lost_spot_is_not_claimed_where_nothing_adds_light():
     # The laser off (the spot hidden), the whole-frame search took white tissue under a tinted
     # light for the beam in each of these frames; the tissue remembered without the spot shows

@@ -310,6 +310,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "relocate_by_motion"): ("", "a probe (or an identification pulse) the spot measured does not follow: "
                                             "take the light that moved as the drive was told for the spot; "
                                             "a spot never seen: move the drive a little to find it"),
+    ("control", "confirm_sight"): ("", "a given Jacobian: the first spot seen is steered on only once the drive is "
+                                       "seen to move it (or the light that moved is taken for it)"),
     ("control", "id_target_px"): ("px", "identification pulses must move the spot this far"),
     ("control", "id_pulse_s"): ("s", "identification pulses are held this long (whole frames, at least one)"),
     ("control", "broyden_gain"): ("share", "of each secant's correction"),

@@ -117,6 +117,19 @@ class ControlConfig:
         the spot measured (the motion not known yet), and, where no spot has been seen at all, a
         start-up search moves the drive a little (aiming laser only) to find it. Off: every such
         probe is a stall, and a spot never seen is waited for.
+    confirm_sight: with a given Jacobian, the first spot seen is not steered on until the drive
+        has been seen to move it: the drive moves it towards the path at a probe's speed, as far
+        as a search by motion does (17 px for a 5 px spot, ~1 s at 25 frames/s)
+        (aiming laser only) and the spot must follow (within the larger of a spot diameter and
+        half the motion); else the light that moved so is the spot (``relocate_by_motion``), and
+        failing that the next try goes back, then across, four tries at most before the spot seen
+        is taken as it is (event ``unconfirmed``). A whole-frame search with no memory of the
+        tissue cannot tell a faint beam from a tinted glint or a JPEG camera's chroma speck by
+        one frame (looks' seeds 0-19, whole-frame search: 27 of 200 aiming spots under the
+        `train` look taken elsewhere, 12 of 200 under `held-out`), and steering on such a
+        spot drove the tool 200 px across the view (`train` 2015). Counted as start-up
+        (phase ``identify``); an estimated Jacobian's identification sees the spot follow its
+        pulses already.
     id_target_px: a pulse of the identification must move the spot this far.
     id_pulse_s: each pulse of the identification is held this long (whole frames, at least one),
         so that its motion, and what friction takes from it, does not shrink with a faster camera.
@@ -237,6 +250,7 @@ class ControlConfig:
     reach_probe_s: float = 1.0
     unfollowed_spots: float = 4.0
     relocate_by_motion: bool = True
+    confirm_sight: bool = True
     id_target_px: float = 4.0
     id_pulse_s: float = 0.04
     broyden_gain: float = 0.3
@@ -412,6 +426,10 @@ class LaserSteering:
         self._id_frame: tuple[np.ndarray, tuple | None] | None = None
         #: The start-up search for a spot never seen (:meth:`_search_unseen`): its try under way.
         self._search: dict | None = None
+        #: Whether the drive has been seen to move the spot steered on (:meth:`_confirm_sight`),
+        #: and the confirmation's try under way.
+        self._sighted = False
+        self._sight: dict | None = None
         #: When the actuation fault a probe found to be a stall began (s), until the spot follows again.
         self._stall_since: float | None = None
         #: Frames left whose motion the monitor's account cannot know (a missed period shows late).
@@ -659,6 +677,10 @@ class LaserSteering:
                 self.done = True
                 return self._emit(np.zeros(self.n), "stopped", meas, None, None, "off")
             return self._emit(np.zeros(self.n), "paused", meas, None, None, "aim")
+        if self._sight is not None or (meas is not None and not self._sighted):
+            out = self._confirm_sight(J, meas, frame)
+            if out is not None:
+                return out
         self.sup.timer("paused", False, self.dt)
         shown = self.model.motion_shown()
         inc = None if shown is None else J @ shown
@@ -1003,6 +1025,7 @@ class LaserSteering:
         self.monitor.innovation_floor(2 * result.noise_px)
         # The identification saw the spot follow its pulses, which the account never saw sent.
         self.monitor.followed(at_next=True)
+        self._sighted = True
         self._schedule_gains()
         self._restart_from_spot()
         bad = np.flatnonzero(~result.usable)
@@ -1407,6 +1430,7 @@ class LaserSteering:
                     self._search = None
                     at = np.array(found.xy, float)
                     self._here = at
+                    self._sighted = True  # found by the motion the drive gave it
                     self._last_meas = None
                     self.sup.event("relocated", f"a spot no search had seen was found at ({at[0]:.0f}, {at[1]:.0f}) "
                                                 "px by the motion the drive gave it")
@@ -1483,8 +1507,87 @@ class LaserSteering:
         self._last_meas = None  # the jump is no motion of the spot's
         self._dead_reckoned = None
         self._here = at
+        self._sighted = True
         self._integral[:] = 0
         return self._emit(np.zeros(self.n), "probe", at, None, None, "aim")
+
+    #: How far each try of :meth:`_confirm_sight` moves the spot at least (px), and how many it makes.
+    _CONFIRM_PX = 8.0
+    _CONFIRM_TRIES = 4
+
+    def _confirm_sight(self, J: np.ndarray, meas: np.ndarray | None, frame: np.ndarray | None) -> Command | None:
+        """The first spot seen, confirmed by the motion the drive gives it before it is steered
+        on (``confirm_sight``): each try keeps the frame it begins on, moves the spot as far as the
+        tracker needs to judge a light that moved (:attr:`Perception.relocate_motion_px`, 17 px for
+        a 5 px spot) at a probe's speed (towards the reference, then back, then across),
+        aiming laser only, waits for the image to show it, and checks that the spot measured went
+        where the model put it; else asks the perception for the light that moved so
+        (:meth:`Perception.relocate_spot`), the one measured then a decoy. This frame's command
+        while a try runs, None once the spot is confirmed or the tries are spent (steering goes
+        on with ``meas``)."""
+        cfg = self.config
+        if (not cfg.confirm_sight or self.controller != "follow" or self.estimating or self._knocked
+                or frame is None or not cfg.relocate_by_motion):
+            self._sighted, self._sight = True, None
+            return None
+        sc = self._sight
+        d = float(self.plan.spot_diameter_px)
+        if sc is None:
+            self._search = None
+            to = self.path.here - meas
+            u = to / np.hypot(*to) if np.hypot(*to) > 1.0 else np.array([1.0, 0.0])
+            # Far enough for where the spot arrives to have been seen without it in the frame the
+            # try began on: a light that moved less stays within the tissue memory's keep-out and
+            # cannot be followed by the light it adds (`train` 2015: relocated after 8 px, then lost).
+            reach = max(self._CONFIRM_PX, self.perception.relocate_motion_px)
+            P = max(1, int(np.ceil(reach / self._PROBE_SPEED_PX_S / self.dt - 1e-9)))
+            sc = self._sight = {"k": 0, "dirs": [u, -u, np.array([-u[1], u[0]]), np.array([u[1], -u[0]])],
+                                "frames": 0, "pulse": P, "length": P + self.model.delay + 2}
+        if sc["frames"] == 0:
+            sc.update(start=None if meas is None else meas.copy(), moved=np.zeros(2), frame=frame.copy(),
+                      shift=self.perception.shift_px)
+        sc["frames"] += 1
+        if sc["frames"] <= sc["pulse"]:
+            u, step = self._probe_step(J, sc["dirs"][sc["k"]])
+            sc["moved"] += step
+            return self._emit(u, "identify", meas, None, None, "aim")
+        if sc["frames"] < sc["length"]:
+            return self._emit(np.zeros(self.n), "identify", meas, None, None, "aim")
+        moved = sc["moved"]
+        tol = max(d, 0.5 * float(np.hypot(*moved)))
+        if meas is not None and sc["start"] is not None and np.hypot(*(meas - sc["start"] - moved)) <= tol:
+            self._confirmed(f"the spot at ({meas[0]:.0f}, {meas[1]:.0f}) px moved as the drive was told to "
+                            "move it: it is the laser's")
+            return None
+        still = None
+        if meas is not None and sc["start"] is not None and np.hypot(*(meas - sc["start"])) <= d:
+            still = meas
+        found = self.perception.relocate_spot(sc["frame"], frame, moved, still, sc["shift"])
+        if found is not None:
+            at = np.array(found.xy, float)
+            was = "" if meas is None else f" ({np.hypot(*(at - meas)):.0f} px from the spot measured)"
+            self._here = at
+            self.sup.event("relocated", f"spot taken at ({at[0]:.1f}, {at[1]:.1f}) px by the motion the drive gave it")
+            self._confirmed(f"a light at ({at[0]:.0f}, {at[1]:.0f}) px moved as the drive was told to move the "
+                            f"spot{was}: that is the laser's spot")
+            return self._emit(np.zeros(self.n), "identify", at, None, None, "aim")
+        if sc["k"] + 1 < self._CONFIRM_TRIES:
+            sc["k"] += 1
+            sc["frames"] = 0
+            return self._confirm_sight(J, meas, frame)
+        self._confirmed("no light moved as the drive was told to move the spot: the spot seen is steered on "
+                        "as it is", event="unconfirmed")
+        return None
+
+    def _confirmed(self, why: str, event: str = "sighted") -> None:
+        """End the first sight's confirmation: the motion it gave the drive is no one's to account for."""
+        self._sighted, self._sight = True, None
+        self._last_meas = None
+        self._dead_reckoned = None
+        self._integral[:] = 0
+        self._actuation_cleared()
+        self.sup.event(event, why)
+        self._restart_from_spot()
 
     def _check_sight(self, frame: np.ndarray | None) -> None:
         """Plan the next region to treat on the part of it the camera can show the aiming beam on,

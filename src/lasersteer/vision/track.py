@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import ImageError, NotAvailableError
 from ..regions import Region
-from .detect import (SPOT_COLOURS, DetectorConfig, SpotMeasurement, channel_max, fill_spot, find_moved_spot,
+from .detect import (SPOT_COLOURS, DetectorConfig, SpotMeasurement, fill_spot, find_moved_spot,
                      find_spot, median_1d, with_spot_colour)
 from .residues import detect_regions
 
@@ -80,6 +80,15 @@ def detection_pool():
     from concurrent.futures import ProcessPoolExecutor
 
     return ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_detection_worker)
+
+
+#: BGR weights of luminance (ITU-R BT.601, as JPEG codes it).
+_LUMA = np.array([0.114, 0.587, 0.299], np.float32)
+
+
+def _change(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per pixel, how far the luminance of BGR uint8 ``a`` is from ``b``'s (grey levels, float32)."""
+    return np.abs(a.astype(np.float32) @ _LUMA - b.astype(np.float32) @ _LUMA)
 
 
 @dataclass(frozen=True, eq=False)
@@ -333,13 +342,18 @@ class SpotTracker:
         ring = (d2 <= r_out ** 2) & (d2 > r_in ** 2) & self._known[by0:by1, bx0:bx1]
         if ring.sum() < 4 * d:
             return False
-        change = channel_max(np.abs(frame[by0:by1, bx0:bx1].astype(np.int16) - self._tissue[by0:by1, bx0:bx1]))
+        # In luminance: a JPEG camera codes colour over 16 px blocks, so the spot's own colour
+        # changes the ring round it as it moves (the memory was then marked not known at every
+        # few frames of a scan and the spot lost with it: the `train` look, seed 2017, 21 of 67
+        # frames); luminance is coded over 8 px blocks, within the keep-out, and blood, washing and
+        # light change it as much.
+        change = _change(frame[by0:by1, bx0:bx1], self._tissue[by0:by1, bx0:bx1])
         step = 16  # ~1700 samples: enough for a median, and 0.1 ms (every 8th pixel: 0.4 ms)
         known = self._known[::step, ::step]
         if not known.any():
             noise = 0.0
         else:
-            whole = channel_max(np.abs(frame[::step, ::step].astype(np.int16) - self._tissue[::step, ::step]))
+            whole = _change(frame[::step, ::step], self._tissue[::step, ::step])
             noise = median_1d(whole[known])
         return float(np.mean(change[ring] > self._STALE_CHANGE * max(noise, 1.0))) > self._STALE_SHARE
 

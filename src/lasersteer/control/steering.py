@@ -118,18 +118,18 @@ class ControlConfig:
         start-up search moves the drive a little (aiming laser only) to find it. Off: every such
         probe is a stall, and a spot never seen is waited for.
     confirm_sight: with a given Jacobian, the first spot seen is not steered on until the drive
-        has been seen to move it: the drive moves it towards the path at a probe's speed, as far
-        as a search by motion does (17 px for a 5 px spot, ~1 s at 25 frames/s)
-        (aiming laser only) and the spot must follow (within the larger of a spot diameter and
-        half the motion); else the light that moved so is the spot (``relocate_by_motion``), and
-        failing that the next try goes back, then across, four tries at most before the spot seen
-        is taken as it is (event ``unconfirmed``). A whole-frame search with no memory of the
+        has been seen to move it: the drive moves it towards the path at a probe's speed, aiming
+        laser only, as far as a search by motion does (17 px for a 5 px spot: ~1 s at 25
+        frames/s), and the spot must follow (within the larger of a spot diameter and half the
+        motion); else the light that moved so is the spot (``relocate_by_motion``), and failing
+        that the next try goes back, then across, four tries at most before the spot seen is
+        taken as it is (event ``unconfirmed``). A whole-frame search with no memory of the
         tissue cannot tell a faint beam from a tinted glint or a JPEG camera's chroma speck by
         one frame (looks' seeds 0-19, whole-frame search: 27 of 200 aiming spots under the
         `train` look taken elsewhere, 12 of 200 under `held-out`), and steering on such a
-        spot drove the tool 200 px across the view (`train` 2015). Counted as start-up
-        (phase ``identify``); an estimated Jacobian's identification sees the spot follow its
-        pulses already.
+        spot drove it 200 px across the view (`train` 2015). Counted as start-up (phase
+        ``identify``); an estimated Jacobian's identification sees the spot follow its pulses
+        already. Off: the first spot seen is steered on at once, as before.
     id_target_px: a pulse of the identification must move the spot this far.
     id_pulse_s: each pulse of the identification is held this long (whole frames, at least one),
         so that its motion, and what friction takes from it, does not shrink with a faster camera.

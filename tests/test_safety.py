@@ -420,6 +420,12 @@ def test_a_spot_no_search_sees_is_found_by_the_motion_the_drive_gives_it():
                    for j in range(max(0, i - 2), i + 1))
                for i, row in enumerate(T) if row["t_s"] >= moved[0]["t_s"] and row["measured_x"] is not None]
         assert len(off) >= 10 and np.median(off) < 0.75 and max(off) < 1.5, (jacobian, off)
+        # A spot never seen was not lost: its search is the start-up's, as an identification is
+        # (reported as lost, it raised a `spot-lost` fault in a fault-free run, paused the start
+        # for the fault's hold and counted its motion as path error).
+        assert all(row["phase"] == "identify" for row in T if row["t_s"] < moved[0]["t_s"]), jacobian
+        assert not [e for e in r.metrics["events"] if e["event"] == "fault"], (jacobian, r.metrics["events"])
+        assert r.metrics["identification_time_s"] >= moved[0]["t_s"], jacobian
         blind = simulate(replace(cfg, control=ControlConfig(relocate_by_motion=False)))
         assert all(row["measured_x"] is None for row in blind.trajectory), jacobian
 

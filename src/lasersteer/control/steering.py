@@ -1145,21 +1145,35 @@ class LaserSteering:
         """No spot this frame: coast on the model for a while (aim only), then wait; stop when it lasts.
 
         The spot unseen for longer than ``spot_hidden_s`` is a fault (``spot-lost``) unless a glint
-        where the model puts it explains it; either way the stop comes after ``lost_stop_s``.
+        where the model puts it explains it; either way the stop comes after ``lost_stop_s``. A spot
+        never seen yet is searched for (:meth:`_search_unseen`) as start-up: phase ``identify``, no
+        fault, nothing counted against a region, the same stop.
         """
         cfg, mon = self.config, self.monitor
         self._integral[:] = 0
         lost = self.sup.timer("spot-lost", True, self.dt)
-        if lost > mon.config.spot_hidden_s and not self._in_glint(frame):
+        # A spot never seen yet was not lost: finding it is the start-up's (phase ``identify``, as
+        # an estimated Jacobian's identification and the first sight's confirmation are). Reported
+        # as lost, the search raised a `spot-lost` fault in fault-free runs, paused the start for
+        # the fault's hold, and its motion counted as path error (`held-out` 2011: 1 fault event,
+        # 2.6 s of "procedure" before the first transit).
+        startup = self._here is None and not self._knocked
+        phase = "identify" if startup else "lost"
+        if lost > mon.config.spot_hidden_s and not startup and not self._in_glint(frame):
             mon.raise_fault("spot-lost")
         if lost > mon.config.lost_stop_s:
-            self.sup.stop(f"laser spot not seen for {lost:.1f} s (out of view or hidden)")
+            if startup:
+                self.sup.stop(f"laser spot never seen in {lost:.1f} s of search: check that the aiming beam is on, "
+                              "in the camera's view, and of the colour set (detector.spot_colour)")
+            else:
+                self.sup.stop(f"laser spot not seen for {lost:.1f} s (out of view or hidden)")
             self.done = True
             return self._emit(np.zeros(self.n), "stopped", None, None, None, "off")
-        if self._lost_from is None:
-            self._lost_from = self.path.sigma
-        self._count_lost()
-        if self._here is None and not self._knocked and frame is not None and self.controller == "follow":
+        if not startup:
+            if self._lost_from is None:
+                self._lost_from = self.path.sigma
+            self._count_lost()
+        if startup and frame is not None and self.controller == "follow":
             # Never seen yet (a beam too faint for its colour to be told, hidden under a glint):
             # move the drive a little, aiming laser only, and look for the light that moves.
             found = self._search_unseen(J, frame)
@@ -1169,7 +1183,7 @@ class LaserSteering:
             # After a knock the interlock reported, the model's dead reckoning knows nothing of where
             # the spot was thrown: coasting would drive it on from a wrong place (out of view, even).
             # Hold still until it is seen again.
-            return self._emit(np.zeros(self.n), "lost", None, None, None, "aim")
+            return self._emit(np.zeros(self.n), phase, None, None, None, "aim")
         self._dead_reckoned = self._dead_reckoned + J @ self.model.last()
         if lost > cfg.lost_coast_s:
             # Still unseen after the coast (a glint larger than the coast, or a drive that went
@@ -1418,7 +1432,8 @@ class LaserSteering:
         image to show it, and asks the perception for a light that moved so
         (:meth:`Perception.relocate_spot`). Found, the tracker follows it and this frame holds
         still; the command of this frame otherwise (None: the search is off). The lost spot's
-        stop (model) or the identification's give-up (estimated) bounds it as before."""
+        stop (model) or the identification's give-up (estimated) bounds it as before. Its frames are the
+        start-up's (phase ``identify``): a spot never seen was not lost."""
         if not self.config.relocate_by_motion:
             return None
         sr = self._search
@@ -1434,7 +1449,7 @@ class LaserSteering:
                     self._last_meas = None
                     self.sup.event("relocated", f"a spot no search had seen was found at ({at[0]:.0f}, {at[1]:.0f}) "
                                                 "px by the motion the drive gave it")
-                    return self._emit(np.zeros(self.n), "identify" if J is None else "lost", at, None, None, "aim")
+                    return self._emit(np.zeros(self.n), "identify", at, None, None, "aim")
             k = 0 if sr is None else sr["k"] + 1
             if J is not None:
                 # The first two tries 8 px out and back, as a reach probe moves; the next ones far
@@ -1454,12 +1469,12 @@ class LaserSteering:
                                  "frame": frame.copy(), "shift": self.perception.shift_px}
         sr["frames"] += 1
         if sr["frames"] > sr["pulse"]:
-            return self._emit(np.zeros(self.n), "identify" if J is None else "lost", None, None, None, "aim")
+            return self._emit(np.zeros(self.n), "identify", None, None, None, "aim")
         k = sr["k"]
         if J is not None:
             u, step = self._probe_step(J, self._SEARCH_DIRS[k % len(self._SEARCH_DIRS)])
             sr["moved"] += step
-            return self._emit(u, "lost", None, None, None, "aim")
+            return self._emit(u, "identify", None, None, None, "aim")
         # Each actuator out and back, then the next; then all again at three times the share.
         i, sign, share = (k // 2) % self.n, 1.0 if k % 2 == 0 else -1.0, 0.05 * 3.0 ** (k // (2 * self.n))
         v = np.zeros(self.n)

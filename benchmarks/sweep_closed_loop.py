@@ -29,7 +29,7 @@ from lasersteer.sim.loop import SimConfig, simulate  # noqa: E402
 
 KEYS = [("mean error µm", "mean_error_um"), ("cover %", "coverage_pct"), ("collateral %", "collateral_pct"),
         ("time s", "procedure_time_s"), ("dose within ±25 %, %", "dose_uniform_pct")]
-TOTALS = [("frames outside", "surgical_frames_outside_allowed")]
+TOTALS = [("frames outside", "surgical_frames_outside_allowed"), ("fault events", "fault_events")]
 
 
 def _config(seed: int, jacobian: str, variant: dict) -> SimConfig:

@@ -136,4 +136,8 @@ def test_simulate_rejects_an_unknown_look_before_it_starts(capsys, tmp_path):
     _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--look", "sepia"], "unknown look")
     _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--plan-start", "middle"],
                     "unknown plan start")
+    _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--calibration-error", "15"],
+                    "DEGREES,SCALE")
+    _one_line_error(capsys, ["simulate", "--out", str(tmp_path / "run"), "--calibration-error", "15,0"],
+                    "positive scale")
     assert not (tmp_path / "run").exists()

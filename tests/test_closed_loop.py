@@ -682,3 +682,19 @@ def test_a_residue_the_spot_is_lost_on_again_and_again_is_left_and_the_rest_trea
     never, _ = run(0.0)
     assert not never["partly_treated_regions"] and never["surgical_frames_outside_allowed"] == 0
     assert not never["completed"] or never["procedure_time_s"] > 1.3 * m["procedure_time_s"]
+
+
+def test_a_given_jacobian_30_degrees_off_is_corrected_from_the_motion_the_spot_shows():
+    # A calibration's error (a hand-eye rotation): the steering is given R(30 deg) J where the drive
+    # moves the spot by J. Used as given, the feed-forward pushed the spot 30 degrees off the path,
+    # the monitor read that as a stall and probed (3 fault events, 9 % of the plan in 20 s, 144 µm
+    # mean error, seed 3). Learnt online as an image-side correction, it steers as a calibrated one.
+    cfg = SimConfig(seed=3, regions_from="truth", calibration_error=(30.0, 1.0), max_time_s=10.0)
+    r = simulate(cfg)
+    m = r.metrics
+    assert m["fault_events"] == 0 and m["surgical_frames_outside_allowed"] == 0, m["events"]
+    assert m["mean_error_um"] < 30.0, m["mean_error_um"]  # 26 µm (exact: 11.4)
+    C = np.asarray(m["jacobian_correction"])
+    assert abs(np.degrees(np.arctan2(C[1, 0] - C[0, 1], C[0, 0] + C[1, 1])) + 30.0) < 5.0, C
+    as_given = simulate(dataclasses.replace(cfg, control=ControlConfig(refine_jacobian=False))).metrics
+    assert as_given["fault_events"] > 0 or as_given["mean_error_um"] > 3 * m["mean_error_um"], as_given

@@ -486,3 +486,32 @@ def test_a_given_jacobian_whose_latency_is_as_assumed_keeps_its_delay():
     steer, frames = _given_jacobian_run(1)
     assert steer.done and not any(e["event"] == "delay" for e in steer.report()["events"])
     assert steer.model.delay == 2
+
+
+def _correction(gate_sigmas, stall_at: int | None, steps: int = 200):
+    """A given Jacobian's image-side correction (``refine_jacobian``) learning a calibration 20
+    degrees off from 6 px secants, with the drive stalled from ``stall_at`` on (nothing moves)."""
+    from lasersteer.control.jacobian import Broyden
+
+    th = np.radians(-20.0)
+    true = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    est = Broyden(np.eye(2), min_px=6.0, spatial=False, kalman=True, prior_rel=0.25, drift_rel=0.02,
+                  secant_noise_px=1.0, gate_sigmas=gate_sigmas)
+    rng = np.random.default_rng(1)
+    for k in range(steps):
+        a = k * 0.7
+        p = 6.0 * np.array([np.cos(a), np.sin(a)])  # what the given Jacobian says the motion shows
+        moved = np.zeros(2) if stall_at is not None and k >= stall_at else true @ p + rng.normal(0, 0.3, 2)
+        est.observe(p, moved)
+    return np.abs(est.J - true).max(), est
+
+
+def test_a_given_jacobians_correction_learns_a_calibration_and_refuses_a_stalls_secants():
+    err, est = _correction(3.0, None)
+    assert err < 0.03 and est.refused == 0
+    # A stall for the last 40 secants (before the monitor calls it: its window is a third of a second,
+    # at transit speed a secant a frame): refused, the correction stays; learnt, it is run down.
+    err, est = _correction(3.0, 160)
+    assert err < 0.03 and est.refused >= 35, (err, est.refused)
+    broken, _ = _correction(None, 160)
+    assert broken > 0.3, broken  # what the test catches: the ungated filter learns the stall

@@ -392,6 +392,9 @@ def simulate(
     plan_start: str = typer.Option("image", "--plan-start", help="Where the plan starts: image (the spot found in the "
                                    "first frame) | drive (where the drive puts it, as --start tells plan; for a "
                                    "look whose aiming spot the first frame does not show)."),
+    calibration_error: str = typer.Option("0,1", "--calibration-error", help="With --jacobian model: the calibration's "
+                                          "error in the Jacobian the steering is given, DEGREES,SCALE (15,1: a hand-eye "
+                                          "rotation of 15 degrees; 0,0.8: a scale a fifth short)."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
     import dataclasses
@@ -405,6 +408,12 @@ def simulate(
     if look != "none":
         config = dataclasses.replace(config, look=_choice(look, LOOKS, "--look", "look"))
     config = dataclasses.replace(config, plan_start=_choice(plan_start, ("image", "drive"), "--plan-start", "plan start"))
+    try:
+        deg, scale = (float(v) for v in calibration_error.split(","))
+    except ValueError:
+        raise InputError(f"--calibration-error must be DEGREES,SCALE (two numbers, e.g. 15,1), got "
+                         f"{calibration_error!r}") from None
+    config = dataclasses.replace(config, calibration_error=(deg, scale))
     check_writable(out)
     _require_sim()
     if video:

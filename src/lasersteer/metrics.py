@@ -293,6 +293,7 @@ def score_run(plan, rows: list[dict], truth: np.ndarray, *, spot_diameter_px: fl
         "untreated_regions": report.get("untreated_regions", []),
         "untreated_stretches": report.get("untreated_stretches", []),
         "unplanned_residues": report.get("unplanned_residues", []),
+        "jacobian_correction": report.get("jacobian_correction"),
         "fault_events": len(fault_events),
         "faults": detected,
         "injected_faults": injected_out,

@@ -621,6 +621,18 @@ class Broyden:
     spatial_rel: float = 0.2
     drift_rel: float = 0.1
     secant_noise_px: float = 1.0
+    #: Kalman only: a secant whose error exceeds this many of its predicted standard deviations
+    #: is not learnt from (None: every secant is). A drive that stalls in the middle of a secant
+    #: shows motion the filter would otherwise read as a smaller Jacobian.
+    gate_sigmas: float | None = None
+    #: A secant whose measured motion is less or more than these shares of its predicted motion's
+    #: length is not learnt from (None: every secant is): motion stopped or doubled is no
+    #: calibration's error but a stall, a still spot taken for the laser's, or a slip, which the
+    #: fault monitor judges.
+    ratio_bounds: tuple[float, float] | None = None
+    #: Secants learnt from, and refused by ``gate_sigmas``.
+    secants: int = field(default=0, init=False)
+    refused: int = field(default=0, init=False)
     _theta: np.ndarray | None = field(default=None, init=False)
     _P: np.ndarray | None = field(default=None, init=False)
     _scale2: np.ndarray | None = field(default=None, init=False)
@@ -682,6 +694,11 @@ class Broyden:
         nq = float(phi_sum @ dw)
         if nq <= 0 or np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
             return innov
+        if self.ratio_bounds is not None:
+            lo, hi = self.ratio_bounds
+            if not lo <= np.hypot(*ds_sum) / np.hypot(*total) <= hi:
+                self.refused += 1
+                return innov
         if self.kalman:
             self._kalman_update(phi_sum, ds_sum - total)
         else:
@@ -707,6 +724,11 @@ class Broyden:
         P = self._P + np.diag(q)
         Pphi = P @ phi
         s = float(phi @ Pphi) + self.secant_noise_px ** 2
+        if self.gate_sigmas is not None and float(err_px @ err_px) > 2.0 * self.gate_sigmas ** 2 * s:
+            self.refused += 1
+            self._P = P
+            return
+        self.secants += 1
         k = Pphi / s
         self._theta = self._theta + np.outer(err_px, k)
         self._P = P - np.outer(k, Pphi)

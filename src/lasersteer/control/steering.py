@@ -148,6 +148,24 @@ class ControlConfig:
         travels: the Jacobian of a bending tool or an arm moves as the robot does.
     kalman_noise_px: the error of one secant's measured motion, px (the spot fit at both ends
         plus the play and friction the model leaves).
+    refine_jacobian: with a given Jacobian (follow controller), learn online how the spot's
+        motion differs from what it says, as a 2x2 image-side correction C (the Jacobian used is
+        C times the one given): a hand-eye calibration's rotation, a wrong scale (mm per px, a
+        lens). By the same Kalman update as an estimated Jacobian's, over the same secants, each
+        refused where its error is more than 3 of its predicted standard deviations (a stall in
+        a secant's middle) or its motion less than half or more than twice the one predicted (a
+        still spot taken for the laser's, a slip: the monitor's to judge); C is held within 0.5-2x
+        and applied once it is significant (more than 3 % from the identity and 3 of its own
+        standard deviations), so that a calibration that is right is used as it is. Off, the Jacobian given was used as
+        it is: on the Panda + tool, one 15 degrees off raised the mean path error from 11 to
+        79 µm and one 30 degrees off stalled the procedure in probes (RESULTS.md, closed loop,
+        2026-12-25 (day)). Event ``jacobian-corrected`` when the correction passes 5 degrees or
+        10 % (check the calibration); the report's ``jacobian_correction``.
+    refine_prior_rel: the correction's prior uncertainty per entry (a calibration within a
+        quarter, in rotation or scale).
+    refine_drift_rel: how much the correction may change per 100 px the spot travels (a
+        calibration's error is nearly constant; a model Jacobian wrong differently across the
+        view needs more).
     backlash, stiction: each actuator's play (full width) and friction (rate lost), when known
         from a calibration, in the actuators' own units; None: none known (with an estimated
         Jacobian the identification measures the play).
@@ -261,6 +279,9 @@ class ControlConfig:
     kalman_spatial_rel: float = 0.2
     kalman_drift_rel: float = 0.1
     kalman_noise_px: float = 1.0
+    refine_jacobian: bool = True
+    refine_prior_rel: float = 0.25
+    refine_drift_rel: float = 0.02
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
     backlash_share: float = 1.0
@@ -392,6 +413,15 @@ class LaserSteering:
                                   max_delay_s=config.max_delay_s) if self.estimating else None
         self.identification: IdentificationResult | None = None
         self._broyden: Broyden | None = None
+        #: A given Jacobian's image-side correction, learnt online (``refine_jacobian``).
+        self._correction: Broyden | None = None
+        if jacobian is not None and config.refine_jacobian and controller == "follow":
+            self._correction = Broyden(np.eye(2), min_px=config.broyden_min_px, spatial=False, kalman=True,
+                                       prior_rel=config.refine_prior_rel, drift_rel=config.refine_drift_rel,
+                                       secant_noise_px=config.kalman_noise_px, gate_sigmas=3.0,
+                                       ratio_bounds=self._CORRECTION_RANGE)
+        self._corrected_told = False
+        self._correcting = False  # the correction is significant, and applied
         self._friction: FrictionEstimator | None = None
         delay = 1 + (1 if config.latency_frames is None else int(config.latency_frames))
         self.model = DriveModel(n, self.dt, delay, config.lag_s or 0.0, self._per_actuator(config.backlash, "backlash"),
@@ -472,11 +502,54 @@ class LaserSteering:
     @property
     def jacobian(self) -> np.ndarray | None:
         """The image Jacobian in use (estimated or given), (2, n) px per actuator unit."""
-        if callable(self._jac_source):
-            return self._check_jacobian(np.asarray(self._jac_source(), float))
         if self._broyden is not None:
             return self._broyden.at(self._here)
+        J = self._given_jacobian()
+        if J is None or not self._correcting:
+            return J
+        return self._check_jacobian(self._corrected(self._correction.J) @ J)
+
+    #: The least correction applied (spectral norm of C - I): a few per cent is within what the
+    #: feedback absorbs, and a correction learnt from noise near the identity would only perturb a
+    #: calibration that is right.
+    _CORRECTION_MIN = 0.03
+
+    def _check_correction(self) -> None:
+        """Apply the correction once it is significant (beyond :attr:`_CORRECTION_MIN`, and a row
+        of it three of its own standard deviations from the identity's), and from then on."""
+        c = self._correction
+        if self._correcting or c is None or c._P is None:
+            return
+        D = c.J - np.eye(2)
+        # Each row's distance from the identity in its own uncertainty (Mahalanobis): known along
+        # the motion seen, before the other direction is.
+        z2 = float(np.max(np.einsum("ij,jk,ik->i", D, np.linalg.inv(c._P[:2, :2]), D)))
+        self._correcting = float(np.linalg.norm(D, 2)) > self._CORRECTION_MIN and z2 > 9.0
+
+    #: How far a given Jacobian's correction may scale it, either way (a calibration off by more
+    #: is not one; a still spot taken for the laser's would run the correction down).
+    _CORRECTION_RANGE = (0.5, 2.0)
+
+    @classmethod
+    def _corrected(cls, C: np.ndarray) -> np.ndarray:
+        """The correction ``C`` with its singular values held within :attr:`_CORRECTION_RANGE`."""
+        U, sv, Vt = np.linalg.svd(C)
+        return U @ np.diag(np.clip(sv, *cls._CORRECTION_RANGE)) @ Vt
+
+    def _given_jacobian(self) -> np.ndarray | None:
+        """The Jacobian the user gave, at the drive's pose now (None: estimated)."""
+        if callable(self._jac_source):
+            return self._check_jacobian(np.asarray(self._jac_source(), float))
         return self._J
+
+    @property
+    def jacobian_correction(self) -> np.ndarray | None:
+        """The 2x2 image-side correction in use for a given Jacobian (``refine_jacobian``; the
+        Jacobian used is it times the one given): the identity until the one learnt is
+        significant; None with an estimated Jacobian or the refinement off."""
+        if self._correction is None:
+            return None
+        return self._corrected(self._correction.J) if self._correcting else np.eye(2)
 
     @property
     def stop_reason(self) -> str | None:
@@ -535,6 +608,8 @@ class LaserSteering:
                 "identified_lag_s": None if ident is None else ident.lag_s,
                 "identification_s": None if ident is None else ident.duration_s,
                 "identification_rejected_pulses": None if ident is None else ident.rejected_pulses,
+                "jacobian_correction": None if self.jacobian_correction is None else
+                self.jacobian_correction.round(4).tolist(),
                 "irregular_periods": int(self.irregular_periods),
                 "late_answers": int(self.late_answers),
                 "gate_refusals": dict(sorted(self.gate_refusals.items()))}
@@ -706,6 +781,12 @@ class LaserSteering:
                                         f"not {self.model.delay}: the latency predictor now uses {better}")
                 self.model.configure(delay_frames=better)
                 self._schedule_gains()
+        if self._correction is not None and moved is not None and shown is not None:
+            given = self._given_jacobian()
+            learn = not mon.jumped and not mon.active() and not irregular and not doubtful
+            self._correction.observe(given @ shown, moved, learn=learn)
+            self._check_correction()
+            self._tell_correction()
         if self._broyden is not None and moved is not None and shown is not None:
             learn = not mon.jumped and not mon.active() and not irregular and not doubtful
             self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
@@ -1140,6 +1221,24 @@ class LaserSteering:
         yy, xx = np.mgrid[ya:ya + crop.shape[0], xa:xa + crop.shape[1]]
         near = (xx - p[0]) ** 2 + (yy - p[1]) ** 2 <= r * r
         return bool((glint_mask(crop, self.detector) & near).any())
+
+    def _tell_correction(self) -> None:
+        """Once, when the correction learnt for a given Jacobian is known to within 0.05 both ways
+        and passes 5 degrees of rotation or 10 % of scale: say so, for the calibration is off by
+        that much."""
+        c = self._correction
+        # Told once known in both directions: after a transit along one, the other is still the prior.
+        if self._corrected_told or c._P is None or np.sqrt(np.linalg.eigvalsh(c._P[:2, :2]).max()) > 0.05:
+            return
+        C = c.J
+        U, sv, Vt = np.linalg.svd(C)
+        R = U @ Vt
+        deg = float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+        if abs(deg) > 5.0 or np.any(np.abs(sv - 1.0) > 0.1):
+            self._corrected_told = True
+            self.sup.event("jacobian-corrected",
+                           f"the spot moves {deg:+.0f} degrees and x{sv.max():.2f} / x{sv.min():.2f} from where the "
+                           "given Jacobian puts it: steering with it corrected (check the camera's calibration)")
 
     def _lost(self, J: np.ndarray, secondary, frame: np.ndarray | None = None) -> Command:
         """No spot this frame: coast on the model for a while (aim only), then wait; stop when it lasts.

@@ -82,6 +82,10 @@ class SimConfig:
         drawn from the named ranges of :data:`lasersteer.sim.randomize.LOOKS` ('train',
         'held-out', 'bright', 'soft', each also '-raw': without JPEG); None: the renderer's own
         colours and camera.
+    calibration_error: a calibration's error in the model Jacobian the steering is given
+        (``jacobian='model'``): (rotation in degrees, scale), so that the steering is given
+        ``scale * R(rotation) @ J`` where the drive moves the spot by ``J`` (a hand-eye rotation,
+        a wrong mm per px). (0, 1): exact.
     plan_start: where the plan starts: 'image' (the spot found in the first frame, as ``plan``
         finds it; a frame with no spot the search can tell is a ``PlanningError``) or 'drive'
         (where the drive puts the spot, as a user who passes ``--start`` tells it; the steering
@@ -122,9 +126,15 @@ class SimConfig:
     aim_colour: str = "green"
     look: str | None = None
     plan_start: str = "image"
+    calibration_error: tuple[float, float] = (0.0, 1.0)
 
     def __post_init__(self):
         from .randomize import LOOKS
+
+        deg, scale = (float(v) for v in self.calibration_error)
+        if not (np.isfinite(deg) and np.isfinite(scale) and scale > 0):
+            raise InputError(f"calibration_error must be (rotation in degrees, a positive scale), got "
+                             f"{self.calibration_error}")
 
         if self.look is not None and self.look not in LOOKS:
             raise InputError(f"unknown look {self.look!r}; choose one of: {', '.join(LOOKS)}, or none")
@@ -254,6 +264,11 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
         # its wires' play and friction. Without the model the controller is told nothing: the
         # start-up identification measures the Jacobian, the loop's delay and the play itself.
         jac = drive.model_jacobian
+        deg, scale = (float(v) for v in config.calibration_error)
+        if (deg, scale) != (0.0, 1.0):
+            th = np.radians(deg)
+            off = scale * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+            jac = lambda f=drive.model_jacobian: off @ np.asarray(f(), float)  # noqa: E731
         lag = config.drive.lag_s if linear else 0.0
         control = replace(control, latency_frames=drive.latency_frames, lag_s=lag)
         if config.compensate and control.backlash is None:

@@ -614,9 +614,12 @@ def test_a_residue_the_camera_clips_is_skipped_and_reported_and_the_rest_treated
     blind = run(1.0, lost_s=0.0)
     assert not blind["skipped_regions"] and blind["surgical_frames_outside_allowed"] == 0
     assert blind["procedure_time_s"] > 1.5 * m["procedure_time_s"], (blind["procedure_time_s"], m["procedure_time_s"])
-    # Unchecked, the spot lost on it again and again makes the rest of it left after 8 s of that.
+    # Unchecked, the spot lost on it again and again makes the rest of it left after 8 s of that:
+    # untreated (the surgical laser was never on in it), not "treated in part".
     late = run(1.0)
-    assert "lost on it" in late["partly_treated_regions"]["2"] and late["surgical_frames_outside_allowed"] == 0
+    assert "lost on it" in late["skipped_regions"]["2"] and "nothing of it was treated" in late["skipped_regions"]["2"]
+    assert "2" not in late["partly_treated_regions"] and 2 in late["untreated_regions"]
+    assert late["surgical_frames_outside_allowed"] == 0
     assert m["procedure_time_s"] < late["procedure_time_s"] < blind["procedure_time_s"]
 
 
@@ -675,13 +678,27 @@ def test_a_residue_the_spot_is_lost_on_again_and_again_is_left_and_the_rest_trea
 
     m, swept = run(8.0)
     assert m["completed"] and m["surgical_frames_outside_allowed"] == 0
-    assert list(m["partly_treated_regions"]) == ["2"] and "lost on it" in m["partly_treated_regions"]["2"]
+    # The spot never seen on it, the surgical laser was never on in it: reported untreated.
+    assert list(m["skipped_regions"]) == ["2"] and "lost on it" in m["skipped_regions"]["2"]
+    assert not m["partly_treated_regions"] and 2 in m["untreated_regions"]
     assert any(e["event"] == "replan" and "rest of its path left" in e["detail"] for e in m["events"])
     others = (labels > 0) & ~region
     assert swept[others].mean() >= 0.97
     never, _ = run(0.0)
-    assert not never["partly_treated_regions"] and never["surgical_frames_outside_allowed"] == 0
+    assert not never["partly_treated_regions"] and not never["skipped_regions"]
+    assert never["surgical_frames_outside_allowed"] == 0
     assert not never["completed"] or never["procedure_time_s"] > 1.3 * m["procedure_time_s"]
+    # Half of it shows the spot: that half is treated before the rest is left, "treated in part".
+    xs = np.nonzero(region)[1]
+    half = region & (np.arange(region.shape[1])[None, :] >= np.median(xs))
+
+    def half_flat(frame):
+        frame[half] = 249
+
+    part = _seen_edited(monkeypatch, dataclasses.replace(cfg, control=ControlConfig(region_lost_s=8.0)),
+                        half_flat)[0].metrics
+    assert list(part["partly_treated_regions"]) == ["2"] and not part["skipped_regions"], part["events"]
+    assert part["surgical_frames_outside_allowed"] == 0
 
 
 def test_a_given_jacobian_30_degrees_off_is_corrected_from_the_motion_the_spot_shows():

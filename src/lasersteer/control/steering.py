@@ -451,6 +451,7 @@ class LaserSteering:
         self._sight_checked: set[int] = set()  # regions whose pixels were checked for the beam's sight
         self._lost_in: dict[int, float] = {}  # seconds the spot was lost with the reference in each region
         self._left: set[int] = set()  # regions whose rest was left for it
+        self._lased: set[int] = set()  # regions the surgical laser has been on in
         self._probe: dict | None = None
         #: The frame the identification's last pulse began on, and the tissue's shift then.
         self._id_frame: tuple[np.ndarray, tuple | None] | None = None
@@ -995,6 +996,8 @@ class LaserSteering:
     def _account(self, idx: int, laser: str) -> None:
         """Scan the reference passed over without lasing is reported untreated (never skipped silently)."""
         p = self.path
+        if laser == "surgical" and p.region[idx] > 0:
+            self._lased.add(int(p.region[idx]))
         scan_asked = bool(p.scan[idx]) and self.gate.reason != "not asked"
         self._refused = scan_asked and laser != "surgical" and self.gate.reason in self._TRACKING_REFUSALS
         if scan_asked and laser != "surgical":
@@ -1326,7 +1329,8 @@ class LaserSteering:
     def _leave_rest(self, rid: int, reason: str) -> None:
         """Leave the rest of region ``rid``, begun, from where the reference is: the path runs on
         from there by one transit to the next region (:meth:`Plan.leaving_region`), and what was
-        left is reported. Lost on such a region again and again, the spot was coasted, searched
+        left is reported (the region as skipped, untreated, where the surgical laser had not yet
+        been on in it; else as treated in part). Lost on such a region again and again, the spot was coasted, searched
         for, found wrong and probed for two minutes, and a stall stopped the procedure with the
         regions after it untreated (`train-raw` 2014: 13 % of the residue treated)."""
         if self.controller != "follow":
@@ -1343,7 +1347,12 @@ class LaserSteering:
         near = np.hypot(*(self.path.pts - at).T) + 1e-3 * np.abs(self.path.s - sigma)
         self._place_reference(float(self.path.s[int(np.argmin(near))]))
         self._lost_from = None  # what the coast passed over is in the part left, reported as such
-        self.sup.part(rid, f"{reason}: the rest of it is left out of the path")
+        if rid in self._lased:
+            self.sup.part(rid, f"{reason}: the rest of it is left out of the path")
+        else:
+            # Left before the surgical laser was ever on in it: untreated, not "treated in part"
+            # (`train` 2023: a third of the residue reported as partly treated, 0 % of it treated).
+            self.sup.skip(rid, f"{reason}: nothing of it was treated before it was left")
         self.sup.event("replan", f"region {rid}: the rest of its path left, one transit on to the next")
 
     #: Search offsets round the last seen point, in spot diameters: the point itself, then six

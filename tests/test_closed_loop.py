@@ -706,7 +706,8 @@ def test_a_given_jacobian_30_degrees_off_is_corrected_from_the_motion_the_spot_s
     # moves the spot by J. Used as given, the feed-forward pushed the spot 30 degrees off the path,
     # the monitor read that as a stall and probed (3 fault events, 9 % of the plan in 20 s, 144 µm
     # mean error, seed 3). Learnt online as an image-side correction, it steers as a calibrated one.
-    cfg = SimConfig(seed=3, regions_from="truth", calibration_error=(30.0, 1.0), max_time_s=10.0)
+    cfg = SimConfig(seed=3, regions_from="truth", calibration_error=(30.0, 1.0), max_time_s=10.0,
+                    control=ControlConfig(refine_jacobian=True))
     r = simulate(cfg)
     m = r.metrics
     assert m["fault_events"] == 0 and m["surgical_frames_outside_allowed"] == 0, m["events"]

@@ -323,7 +323,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "kalman_drift_rel"): ("share", "of a column's norm it may drift per 100 px of the spot's travel"),
     ("control", "kalman_noise_px"): ("px", "error of one secant's measured motion"),
     ("control", "refine_jacobian"): ("", "a given Jacobian: learn online a 2x2 image-side correction of it (a "
-                                         "calibration's rotation or scale) from the motion the spot shows"),
+                                         "calibration's rotation or scale) from the motion the spot shows (off: "
+                                         "used as given)"),
     ("control", "refine_prior_rel"): ("share", "the correction's prior uncertainty per entry"),
     ("control", "refine_drift_rel"): ("share", "how much the correction may change per 100 px of the spot's travel"),
     ("control", "backlash"): ("actuator units", "calibrated play; unset: measured"),

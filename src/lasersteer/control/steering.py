@@ -156,11 +156,15 @@ class ControlConfig:
         a secant's middle) or its motion less than half or more than twice the one predicted (a
         still spot taken for the laser's, a slip: the monitor's to judge); C is held within 0.5-2x
         and applied once it is significant (more than 3 % from the identity and 3 of its own
-        standard deviations), so that a calibration that is right is used as it is. Off, the Jacobian given was used as
-        it is: on the Panda + tool, one 15 degrees off raised the mean path error from 11 to
-        79 µm and one 30 degrees off stalled the procedure in probes (RESULTS.md, closed loop,
+        standard deviations), so that a calibration that is right is used as it is. Used as
+        given, on the Panda + tool one 15 degrees off raised the mean path error from 11 to 64 µm
+        and one 30 degrees off to 97 µm with 17 fault events in 4 runs (RESULTS.md, closed loop,
         2026-12-25 (day)). Event ``jacobian-corrected`` when the correction passes 5 degrees or
-        10 % (check the calibration); the report's ``jacobian_correction``.
+        10 % (check the calibration); the report's ``jacobian_correction``. Off by default, as
+        ViSP uses a given interaction matrix: the monitor takes up to a second to object to a
+        false spot, and what such a spot showed in that second taught one run a 20 % correction
+        of an exact Jacobian (fault matrix, `spot-gone` seed 2); on, for a calibration you do not
+        trust.
     refine_prior_rel: the correction's prior uncertainty per entry (a calibration within a
         quarter, in rotation or scale).
     refine_drift_rel: how much the correction may change per 100 px the spot travels (a
@@ -279,7 +283,7 @@ class ControlConfig:
     kalman_spatial_rel: float = 0.2
     kalman_drift_rel: float = 0.1
     kalman_noise_px: float = 1.0
-    refine_jacobian: bool = True
+    refine_jacobian: bool = False
     refine_prior_rel: float = 0.25
     refine_drift_rel: float = 0.02
     backlash: tuple[float, ...] | None = None

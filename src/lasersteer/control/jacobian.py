@@ -630,7 +630,7 @@ class Broyden:
     #: calibration's error but a stall, a still spot taken for the laser's, or a slip, which the
     #: fault monitor judges.
     ratio_bounds: tuple[float, float] | None = None
-    #: Secants learnt from, and refused by ``gate_sigmas``.
+    #: Secants learnt from, and refused by ``gate_sigmas`` or ``ratio_bounds``.
     secants: int = field(default=0, init=False)
     refused: int = field(default=0, init=False)
     _theta: np.ndarray | None = field(default=None, init=False)

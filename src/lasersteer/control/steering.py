@@ -1235,10 +1235,10 @@ class LaserSteering:
         that much."""
         c = self._correction
         # Told once known in both directions: after a transit along one, the other is still the prior.
-        if self._corrected_told or c._P is None or np.sqrt(np.linalg.eigvalsh(c._P[:2, :2]).max()) > 0.05:
+        if (self._corrected_told or not self._correcting or c._P is None
+                or np.sqrt(np.linalg.eigvalsh(c._P[:2, :2]).max()) > 0.05):
             return
-        C = c.J
-        U, sv, Vt = np.linalg.svd(C)
+        U, sv, Vt = np.linalg.svd(self._corrected(c.J))
         R = U @ Vt
         deg = float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
         if abs(deg) > 5.0 or np.any(np.abs(sv - 1.0) > 0.1):
@@ -1334,9 +1334,10 @@ class LaserSteering:
         """Leave the rest of region ``rid``, begun, from where the reference is: the path runs on
         from there by one transit to the next region (:meth:`Plan.leaving_region`), and what was
         left is reported (the region as skipped, untreated, where the surgical laser had not yet
-        been on in it; else as treated in part). Lost on such a region again and again, the spot was coasted, searched
-        for, found wrong and probed for two minutes, and a stall stopped the procedure with the
-        regions after it untreated (`train-raw` 2014: 13 % of the residue treated)."""
+        been on in it; else as treated in part). Lost on such a region again and again, the spot
+        was coasted, searched for, found wrong and probed for two minutes, and a stall stopped the
+        procedure with the regions after it untreated (`train-raw` 2014: 13 % of the residue
+        treated)."""
         if self.controller != "follow":
             return
         self._left.add(rid)
@@ -1544,8 +1545,8 @@ class LaserSteering:
         image to show it, and asks the perception for a light that moved so
         (:meth:`Perception.relocate_spot`). Found, the tracker follows it and this frame holds
         still; the command of this frame otherwise (None: the search is off). The lost spot's
-        stop (model) or the identification's give-up (estimated) bounds it as before. Its frames are the
-        start-up's (phase ``identify``): a spot never seen was not lost."""
+        stop (model) or the identification's give-up (estimated) bounds it as before. Its frames
+        are the start-up's (phase ``identify``): a spot never seen was not lost."""
         if not self.config.relocate_by_motion:
             return None
         sr = self._search

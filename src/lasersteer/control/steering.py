@@ -786,14 +786,12 @@ class LaserSteering:
                                         f"not {self.model.delay}: the latency predictor now uses {better}")
                 self.model.configure(delay_frames=better)
                 self._schedule_gains()
+        learn = not mon.jumped and not mon.active() and not irregular and not doubtful
         if self._correction is not None and moved is not None and shown is not None:
-            given = self._given_jacobian()
-            learn = not mon.jumped and not mon.active() and not irregular and not doubtful
-            self._correction.observe(given @ shown, moved, learn=learn)
+            self._correction.observe(self._given_jacobian() @ shown, moved, learn=learn)
             self._check_correction()
             self._tell_correction()
         if self._broyden is not None and moved is not None and shown is not None:
-            learn = not mon.jumped and not mon.active() and not irregular and not doubtful
             self._broyden.observe(shown, moved, learn=learn, at_px=meas - 0.5 * moved)
             sens = self.model.friction_sensitivity_shown()
             if learn and self._friction is not None and sens is not None:

@@ -716,3 +716,18 @@ def test_a_given_jacobian_30_degrees_off_is_corrected_from_the_motion_the_spot_s
     assert abs(np.degrees(np.arctan2(C[1, 0] - C[0, 1], C[0, 0] + C[1, 1])) + 30.0) < 5.0, C
     as_given = simulate(dataclasses.replace(cfg, control=ControlConfig(refine_jacobian=False))).metrics
     assert as_given["fault_events"] > 0 or as_given["mean_error_um"] > 3 * m["mean_error_um"], as_given
+
+
+def test_a_false_spots_motion_before_the_monitor_objects_is_not_kept_in_the_correction():
+    # The fault matrix's `spot-gone`, seed 2: the spot vanishes at 7 s and the light then tracked
+    # moved, for one secant, within what a calibration could explain; learnt at once and kept,
+    # it taught an exact Jacobian a 20 % correction before the next secant was refused. What
+    # the correction learns stays provisional for refine_defer_s, and a secant refused undoes it.
+    from lasersteer.sim.faults import default_fault
+
+    cfg = SimConfig(seed=2, faults=(default_fault("spot-gone"),), max_time_s=10.0)
+    C = np.asarray(simulate(cfg).metrics["jacobian_correction"])
+    assert np.abs(C - np.eye(2)).max() < 0.03, C
+    # What the test catches: learnt at once and kept.
+    kept = simulate(dataclasses.replace(cfg, control=ControlConfig(refine_defer_s=0.0))).metrics
+    assert np.abs(np.asarray(kept["jacobian_correction"]) - np.eye(2)).max() > 0.1, kept["jacobian_correction"]

@@ -515,3 +515,44 @@ def test_a_given_jacobians_correction_learns_a_calibration_and_refuses_a_stalls_
     assert err < 0.03 and est.refused >= 35, (err, est.refused)
     broken, _ = _correction(None, 160)
     assert broken > 0.3, broken  # what the test catches: the ungated filter learns the stall
+
+
+def test_a_provisional_correction_is_undone_to_where_it_was_and_kept_once_confirmed():
+    # The correction learns at once (a calibration's error raises alarms the correction must
+    # answer) but what the last second taught stays provisional: a fault that puts the image in
+    # doubt undoes it, for a false spot's motion is objected to up to a second late.
+    from lasersteer.control.jacobian import Broyden
+
+    th = np.radians(-20.0)
+    true = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+    def run(est, steps, t0=0.0, rng=np.random.default_rng(2)):
+        for k in range(steps):
+            a = k * 0.7
+            p = 6.0 * np.array([np.cos(a), np.sin(a)])
+            est.observe(p, true @ p + rng.normal(0, 0.3, 2), stamp=t0 + 0.04 * k)
+
+    kw = dict(min_px=6.0, spatial=False, kalman=True, prior_rel=0.25, drift_rel=0.02, secant_noise_px=1.0,
+              gate_sigmas=3.0, ratio_bounds=(0.5, 2.0))
+    est = Broyden(np.eye(2), provisional=True, **kw)
+    run(est, 50)
+    held = est.pending
+    assert np.abs(est.J - true).max() < 0.05 and held == est.secants > 30  # learnt at once, all provisional
+    assert np.array_equal(est.confirmed[0], np.eye(2))
+    confirmed = est.release(1.0)  # those stamped up to 1.0 s (of 2.0) confirmed
+    kept = est.confirmed[0].copy()
+    assert 0 < confirmed < held and np.abs(kept - np.eye(2)).max() > 0.2
+    assert est.undo() == held - confirmed and est.pending == 0 and est.undone == 1
+    assert np.array_equal(est.J, kept)  # back to the confirmed estimate, exactly
+    # A secant no calibration explains (the spot still: a stall or a false spot) undoes the
+    # provisional ones before it too.
+    est = Broyden(np.eye(2), provisional=True, **kw)
+    run(est, 20)
+    est.release(0.4)
+    kept = est.confirmed[0].copy()
+    est.observe(10.0 * np.array([1.0, 0.0]), np.zeros(2), stamp=0.8)
+    assert est.refused == 1 and est.pending == 0 and np.array_equal(est.J, kept)
+    # What the test catches: without ``provisional`` nothing can be undone.
+    est = Broyden(np.eye(2), **kw)
+    run(est, 50)
+    assert est.undo() == 0 and np.abs(est.J - np.eye(2)).max() > 0.2

@@ -395,9 +395,10 @@ def simulate(
     calibration_error: str = typer.Option("0,1", "--calibration-error", help="With --jacobian model: the calibration's "
                                           "error in the Jacobian the steering is given, DEGREES,SCALE (15,1: a hand-eye "
                                           "rotation of 15 degrees; 0,0.8: a scale a fifth short)."),
-    refine_jacobian: bool = typer.Option(False, "--refine-jacobian", help="With --jacobian model: learn the given "
-                                         "Jacobian's calibration error online and steer with it corrected "
-                                         "(control.refine_jacobian)."),
+    refine_jacobian: Optional[bool] = typer.Option(None, "--refine-jacobian/--as-given", help="With --jacobian "
+                                                   "model: learn the given Jacobian's calibration error online and "
+                                                   "steer with it corrected (default), or use it as given "
+                                                   "(control.refine_jacobian)."),
 ) -> None:
     """Simulate one closed-loop procedure and write metrics, trajectory, plan and figures (paper §III-IV)."""
     import dataclasses
@@ -417,8 +418,9 @@ def simulate(
         raise InputError(f"--calibration-error must be DEGREES,SCALE (two numbers, e.g. 15,1), got "
                          f"{calibration_error!r}") from None
     config = dataclasses.replace(config, calibration_error=(deg, scale))
-    if refine_jacobian:
-        config = dataclasses.replace(config, control=dataclasses.replace(config.control, refine_jacobian=True))
+    if refine_jacobian is not None:
+        config = dataclasses.replace(config, control=dataclasses.replace(config.control,
+                                                                         refine_jacobian=refine_jacobian))
     check_writable(out)
     _require_sim()
     if video:

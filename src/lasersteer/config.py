@@ -327,6 +327,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
                                          "used as given)"),
     ("control", "refine_prior_rel"): ("share", "the correction's prior uncertainty per entry"),
     ("control", "refine_drift_rel"): ("share", "how much the correction may change per 100 px of the spot's travel"),
+    ("control", "refine_defer_s"): ("s", "what the correction learnt stays provisional this long: undone on a fault "
+                                         "that puts the image in doubt (0: kept at once)"),
     ("control", "backlash"): ("actuator units", "calibrated play; unset: measured"),
     ("control", "stiction"): ("actuator units/s", "calibrated friction; unset: measured"),
     ("control", "backlash_share"): ("share", "of a calibrated play taken up"),

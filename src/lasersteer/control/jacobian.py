@@ -630,15 +630,24 @@ class Broyden:
     #: calibration's error but a stall, a still spot taken for the laser's, or a slip, which the
     #: fault monitor judges.
     ratio_bounds: tuple[float, float] | None = None
+    #: True: a secant is learnt from at once but stays provisional (with the ``stamp`` its
+    #: :meth:`observe` was given) until :meth:`release` confirms it; :meth:`undo` (a fault that
+    #: puts the image in doubt) or a secant refused returns the estimate to where it was before
+    #: the first provisional one. A fault monitor objects to a false spot up to a second late;
+    #: what that spot showed meanwhile is then not kept.
+    provisional: bool = False
     #: Secants learnt from, and refused by ``gate_sigmas`` or ``ratio_bounds``.
     secants: int = field(default=0, init=False)
     refused: int = field(default=0, init=False)
+    #: Times provisional secants were undone (``provisional``).
+    undone: int = field(default=0, init=False)
     _theta: np.ndarray | None = field(default=None, init=False)
     _P: np.ndarray | None = field(default=None, init=False)
     _scale2: np.ndarray | None = field(default=None, init=False)
     _phi: np.ndarray | None = field(default=None, init=False)
     _ds: np.ndarray = field(default_factory=lambda: np.zeros(2), init=False)
     _frames: int = field(default=0, init=False)
+    _held: list = field(default_factory=list, init=False)
 
     def __post_init__(self):
         n = self.J.shape[1]
@@ -664,10 +673,10 @@ class Broyden:
         off = (np.asarray(xy_px, float) - self.origin_px) / self.scale_px
         return self._theta[:, :n] + off[0] * self._theta[:, n:2 * n] + off[1] * self._theta[:, 2 * n:]
 
-    def observe(self, dq: np.ndarray, ds: np.ndarray, learn: bool = True, at_px=None) -> float:
+    def observe(self, dq: np.ndarray, ds: np.ndarray, learn: bool = True, at_px=None, stamp: float = 0.0) -> float:
         """Actuator motion ``dq`` (units) and the spot's measured motion ``ds`` (px) over one frame,
         with the spot near ``at_px``. Returns this frame's innovation (px). ``learn`` False (a fault,
-        a jump) breaks the secant."""
+        a jump) breaks the secant. ``stamp``: when (s), for a secant held by ``defer``."""
         dq = np.asarray(dq, float)
         ds = np.asarray(ds, float)
         phi = self._features(dq, at_px)
@@ -688,23 +697,97 @@ class Broyden:
             return innov
         phi_sum, ds_sum = self._phi, self._ds
         self._phi, self._ds, self._frames = None, np.zeros(2), 0
+        if not self.provisional:
+            self._learn(phi_sum, ds_sum)
+        elif self._refuses(phi_sum, ds_sum):
+            # Motion no calibration explains (a stall, a slip, a false spot): the secants learnt
+            # just before it may have measured its beginning.
+            self.refused += 1
+            self.undo()
+        else:
+            before = (float(stamp), self._theta.copy(), None if self._P is None else self._P.copy(),
+                      self.J.copy(), self.secants)
+            self._learn(phi_sum, ds_sum)
+            if self.secants != before[4] or not np.array_equal(self._theta, before[1]):
+                self._held.append(before)
+        return innov
+
+    def _refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
+        """Whether :meth:`_learn` would refuse this secant now (``ratio_bounds``, ``gate_sigmas``),
+        or it moved far more than predicted."""
+        total = self._theta @ phi_sum
+        if np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
+            return True
+        if self.ratio_bounds is not None:
+            lo, hi = self.ratio_bounds
+            if not lo <= np.hypot(*ds_sum) / max(np.hypot(*total), 1e-12) <= hi:
+                return True
+        if self.kalman and self.gate_sigmas is not None and self._P is not None:
+            err = ds_sum - total
+            P = self._P + np.diag(self._drift(phi_sum))
+            s = float(phi_sum @ P @ phi_sum) + self.secant_noise_px ** 2
+            return float(err @ err) > 2.0 * self.gate_sigmas ** 2 * s
+        return False
+
+    @property
+    def pending(self) -> int:
+        """Provisional secants (``provisional``): learnt from, not yet confirmed."""
+        return len(self._held)
+
+    @property
+    def confirmed(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """(J, covariance of [J0 Jx Jy] or None) as of the last confirmed secant."""
+        if self._held:
+            return self._held[0][3], self._held[0][2]
+        return self.J, self._P
+
+    def release(self, until: float) -> int:
+        """Confirm the provisional secants stamped at or before ``until`` (s); returns how many."""
+        n = 0
+        while self._held and self._held[0][0] <= until:
+            self._held.pop(0)
+            n += 1
+        return n
+
+    def undo(self) -> int:
+        """Return to the estimate before the first provisional secant, and drop the secant being
+        summed (what they measured is in doubt); returns how many secants were undone."""
+        n = len(self._held)
+        if self._held:
+            _, self._theta, self._P, self.J, self.secants = self._held[0]
+            self._held.clear()
+            self.undone += 1
+        self._phi, self._ds, self._frames = None, np.zeros(2), 0
+        return n
+
+    def _learn(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> None:
+        """One finished secant: regressor ``phi_sum``, measured motion ``ds_sum`` (px)."""
+        total = self._theta @ phi_sum
         n = self.J.shape[1]
         w = np.ones(n) if self.weights is None else np.asarray(self.weights, float)
         dw = phi_sum / np.tile(w, 3)
         nq = float(phi_sum @ dw)
         if nq <= 0 or np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
-            return innov
+            return
         if self.ratio_bounds is not None:
             lo, hi = self.ratio_bounds
             if not lo <= np.hypot(*ds_sum) / np.hypot(*total) <= hi:
                 self.refused += 1
-                return innov
+                return
         if self.kalman:
             self._kalman_update(phi_sum, ds_sum - total)
         else:
             self._theta = self._theta + self.gain * np.outer(ds_sum - total, dw) / nq
         self.J = self._theta[:, :n].copy()
-        return innov
+
+    def _drift(self, phi: np.ndarray) -> np.ndarray:
+        """The process noise (variance per entry of [J0 Jx Jy]) over the travel ``phi`` predicts."""
+        n = len(self._scale2)
+        travel = float(np.hypot(*(self._theta @ phi)))
+        q = np.tile(self._scale2, 3) * (self.drift_rel ** 2) * travel / 100.0
+        if not self.spatial:
+            q[n:] = 0
+        return q
 
     def _kalman_update(self, phi: np.ndarray, err_px: np.ndarray) -> None:
         """One secant as a Kalman measurement of [J0 Jx Jy] (both rows share the regressor, so
@@ -717,11 +800,7 @@ class Broyden:
             if not self.spatial:
                 self._P[n:, :] = 0
                 self._P[:, n:] = 0
-        travel = float(np.hypot(*(self._theta @ phi)))
-        q = np.tile(self._scale2, 3) * (self.drift_rel ** 2) * travel / 100.0
-        if not self.spatial:
-            q[n:] = 0
-        P = self._P + np.diag(q)
+        P = self._P + np.diag(self._drift(phi))
         Pphi = P @ phi
         s = float(phi @ Pphi) + self.secant_noise_px ** 2
         if self.gate_sigmas is not None and float(err_px @ err_px) > 2.0 * self.gate_sigmas ** 2 * s:

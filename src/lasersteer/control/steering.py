@@ -160,11 +160,15 @@ class ControlConfig:
         given, on the Panda + tool one 15 degrees off raised the mean path error from 11 to 64 µm
         and one 30 degrees off to 97 µm with 17 fault events in 4 runs (RESULTS.md, closed loop,
         2026-12-25 (day)). Event ``jacobian-corrected`` when the correction passes 5 degrees or
-        10 % (check the calibration); the report's ``jacobian_correction``. Off by default, as
-        ViSP uses a given interaction matrix: the monitor takes up to a second to object to a
-        false spot, and what such a spot showed in that second taught one run a 20 % correction
-        of an exact Jacobian (fault matrix, `spot-gone` seed 2); on, for a calibration you do not
-        trust.
+        10 % (check the calibration); the report's ``jacobian_correction``. On by default; off,
+        a given Jacobian is used as given (as ViSP uses a given interaction matrix).
+    refine_defer_s: what the correction learnt stays provisional this long (s): a fault that puts
+        the image in doubt (the spot lost or hidden, glare, the tissue moving, a frame missing)
+        or a secant refused returns it to where it was before. The monitor takes up to a second
+        to object to a false spot, and what one showed in that second taught an exact
+        Jacobian a 20 % correction when kept at once (fault matrix, `spot-gone` seed 2). An
+        actuation fault undoes nothing: a calibration's error raises it, and the correction is
+        what answers it. 0: kept at once.
     refine_prior_rel: the correction's prior uncertainty per entry (a calibration within a
         quarter, in rotation or scale).
     refine_drift_rel: how much the correction may change per 100 px the spot travels (a
@@ -283,9 +287,10 @@ class ControlConfig:
     kalman_spatial_rel: float = 0.2
     kalman_drift_rel: float = 0.1
     kalman_noise_px: float = 1.0
-    refine_jacobian: bool = False
+    refine_jacobian: bool = True
     refine_prior_rel: float = 0.25
     refine_drift_rel: float = 0.02
+    refine_defer_s: float = 1.5
     backlash: tuple[float, ...] | None = None
     stiction: tuple[float, ...] | None = None
     backlash_share: float = 1.0
@@ -423,9 +428,11 @@ class LaserSteering:
             self._correction = Broyden(np.eye(2), min_px=config.broyden_min_px, spatial=False, kalman=True,
                                        prior_rel=config.refine_prior_rel, drift_rel=config.refine_drift_rel,
                                        secant_noise_px=config.kalman_noise_px, gate_sigmas=3.0,
-                                       ratio_bounds=self._CORRECTION_RANGE)
+                                       ratio_bounds=self._CORRECTION_RANGE,
+                                       provisional=config.refine_defer_s > 0)
         self._corrected_told = False
         self._correcting = False  # the correction is significant, and applied
+        self._undone_seen = 0
         self._friction: FrictionEstimator | None = None
         delay = 1 + (1 if config.latency_frames is None else int(config.latency_frames))
         self.model = DriveModel(n, self.dt, delay, config.lag_s or 0.0, self._per_actuator(config.backlash, "backlash"),
@@ -788,7 +795,7 @@ class LaserSteering:
                 self._schedule_gains()
         learn = not mon.jumped and not mon.active() and not irregular and not doubtful
         if self._correction is not None and moved is not None and shown is not None:
-            self._correction.observe(self._given_jacobian() @ shown, moved, learn=learn)
+            self._correction.observe(self._given_jacobian() @ shown, moved, learn=learn, stamp=self._t)
             self._check_correction()
             self._tell_correction()
         if self._broyden is not None and moved is not None and shown is not None:
@@ -1227,16 +1234,37 @@ class LaserSteering:
         near = (xx - p[0]) ** 2 + (yy - p[1]) ** 2 <= r * r
         return bool((glint_mask(crop, self.detector) & near).any())
 
+    def _settle_correction(self, faults: set[str]) -> None:
+        """Every frame: the correction's secants of the last ``refine_defer_s`` are undone on a
+        fault that puts the image in doubt (a spot lost or hidden, glare, the tissue moving: what
+        they measured may be a false spot's motion, which the monitor objects to up to a second
+        late; a secant refused undoes them too, in :class:`Broyden`), and confirmed once that
+        long has passed without one. An actuation fault undoes nothing: a calibration's error
+        raises it, and the correction is what answers it."""
+        c = self._correction
+        if c is None or not c.provisional:
+            return
+        if faults - {"operator-pause", "actuation"}:
+            c.undo()
+        elif c.release(self._t - self.config.refine_defer_s):
+            self._tell_correction()
+        if c.undone != self._undone_seen:
+            self._undone_seen = c.undone
+            # Applied on what was undone: judge it again on what is left.
+            self._correcting = False
+            self._check_correction()
+
     def _tell_correction(self) -> None:
         """Once, when the correction learnt for a given Jacobian is known to within 0.05 both ways
         and passes 5 degrees of rotation or 10 % of scale: say so, for the calibration is off by
         that much."""
-        c = self._correction
-        # Told once known in both directions: after a transit along one, the other is still the prior.
-        if (self._corrected_told or not self._correcting or c._P is None
-                or np.sqrt(np.linalg.eigvalsh(c._P[:2, :2]).max()) > 0.05):
+        # Told of what is confirmed (the last ``refine_defer_s`` may yet be undone), once known in
+        # both directions: after a transit along one, the other is still the prior.
+        C, P = self._correction.confirmed
+        if (self._corrected_told or not self._correcting or P is None
+                or np.sqrt(np.linalg.eigvalsh(P[:2, :2]).max()) > 0.05):
             return
-        U, sv, Vt = np.linalg.svd(self._corrected(c.J))
+        U, sv, Vt = np.linalg.svd(self._corrected(C))
         R = U @ Vt
         deg = float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
         if abs(deg) > 5.0 or np.any(np.abs(sv - 1.0) > 0.1):
@@ -2002,6 +2030,7 @@ class LaserSteering:
         faults = tuple(sorted(self.monitor.active()))
         self.sup.t_s = t
         self.sup.faults(frozenset(faults))
+        self._settle_correction(set(faults))
         power = self._power if laser == "surgical" else 0.0
         self._power = 1.0
         return Command(v, laser, self.done, phase, None if desired is None else (float(desired[0]), float(desired[1])),

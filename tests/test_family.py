@@ -517,6 +517,39 @@ def test_a_given_jacobians_correction_learns_a_calibration_and_refuses_a_stalls_
     assert broken > 0.3, broken  # what the test catches: the ungated filter learns the stall
 
 
+def test_a_calibrations_rotation_seen_along_one_direction_corrects_the_other():
+    # A hand-eye rotation of 30 degrees, the spot moved only along x (a first scan's pass): the
+    # image-side correction's prior couples its entries as a rotation and a scale do, so it
+    # corrects motion along y too, before any is seen.
+    from lasersteer.control.jacobian import Broyden, ImageCorrection
+
+    th = np.radians(-30.0)
+    true = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    kw = dict(min_px=6.0, prior_rel=0.25, drift_rel=0.02, secant_noise_px=1.0, gate_sigmas=3.0,
+              ratio_bounds=(0.5, 2.0))
+    rng = np.random.default_rng(3)
+    est = ImageCorrection(np.eye(2), **kw)
+    rows = Broyden(np.eye(2), spatial=False, kalman=True, **kw)  # each entry on its own
+    for k in range(15):
+        p = np.array([6.0 * (-1) ** (k // 5), 0.0])
+        moved = true @ p + rng.normal(0, 0.3, 2)
+        est.observe(p, moved)
+        rows.observe(p, moved)
+    y = np.array([0.0, 1.0])
+    assert np.abs(est.J @ y - true @ y).max() < 0.1, est.J
+    assert np.abs(est.J[:, 0] - true[:, 0]).max() < 0.05, est.J
+    # What the test catches: entries learnt on their own leave y's column as given.
+    assert np.abs(rows.J @ y - true @ y).max() > 0.4, rows.J
+    # A scale along one axis (not a rotation or a scale) is still learnt, from both directions.
+    est = ImageCorrection(np.eye(2), **kw)
+    true = np.diag([1.15, 1.0])
+    for k in range(200):
+        a = k * 0.7
+        p = 6.0 * np.array([np.cos(a), np.sin(a)])
+        est.observe(p, true @ p + rng.normal(0, 0.3, 2))
+    assert np.abs(est.J - true).max() < 0.03, est.J
+
+
 def test_a_provisional_correction_is_undone_to_where_it_was_and_kept_once_confirmed():
     # The correction learns at once (a calibration's error raises alarms the correction must
     # answer) but what the last second taught stays provisional: a fault that puts the image in

@@ -325,7 +325,8 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "refine_jacobian"): ("", "a given Jacobian: learn online a 2x2 image-side correction of it (a "
                                          "calibration's rotation or scale) from the motion the spot shows (off: "
                                          "used as given)"),
-    ("control", "refine_prior_rel"): ("share", "the correction's prior uncertainty per entry"),
+    ("control", "refine_prior_rel"): ("share", "the correction's prior uncertainty as a rotation and a scale"),
+    ("control", "refine_general_rel"): ("share", "the correction's prior uncertainty otherwise (shear, one axis)"),
     ("control", "refine_drift_rel"): ("share", "how much the correction may change per 100 px of the spot's travel"),
     ("control", "refine_defer_s"): ("s", "what the correction learnt stays provisional this long: undone on a fault "
                                          "that puts the image in doubt (0: kept at once)"),

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["IdentificationResult", "Identification", "Broyden", "fit_delay_lag"]
+__all__ = ["IdentificationResult", "Identification", "Broyden", "ImageCorrection", "fit_delay_lag"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -812,3 +812,84 @@ class Broyden:
         self._theta = self._theta + np.outer(err_px, k)
         self._P = P - np.outer(k, Pphi)
         self._P = 0.5 * (self._P + self._P.T)
+
+
+#: Scale and rotation, as directions in the space of a 2x2 matrix's entries (c11, c12, c21, c22):
+#: a dC = a I + b [[0, -1], [1, 0]].
+_SCALE = np.array([1.0, 0.0, 0.0, 1.0])
+_ROTATION = np.array([0.0, -1.0, 1.0, 0.0])
+
+
+@dataclass
+class ImageCorrection(Broyden):
+    """A given Jacobian's 2x2 image-side correction C (the Jacobian used is C times the one given),
+    learnt from the same secants as :class:`Broyden` (``observe`` is given the motion the given
+    Jacobian predicts, px, and the one measured), by a Kalman filter on C's four entries.
+
+    A calibration's error is mostly a rotation (hand-eye) and a scale (mm per px, a lens): the prior
+    couples the entries as those do (``prior_rel`` on each), and leaves the rest (a shear, a scale
+    along one axis) ``general_rel``. So motion in one direction tells the correction for both, as
+    far as the error is a rotation and a scale: a correction that learnt only the direction seen
+    steered a 30 degrees error on the other one as given until the path turned (RESULTS.md, closed
+    loop, 2026-12-25 (evening, 2)). The drift (``drift_rel`` per 100 px of travel) is per entry.
+    """
+
+    general_rel: float = 0.1
+
+    def __post_init__(self):
+        if self.J.shape != (2, 2):
+            raise ValueError("an image-side correction is 2x2")
+        self.spatial, self.kalman = False, True
+        super().__post_init__()
+
+    def _prior(self) -> np.ndarray:
+        return (self.prior_rel ** 2 * (np.outer(_SCALE, _SCALE) + np.outer(_ROTATION, _ROTATION))
+                + self.general_rel ** 2 * np.eye(4))
+
+    def _innovation(self, phi: np.ndarray, ds_px: np.ndarray):
+        """(error px, its covariance px^2, H, P with the drift) of a secant whose regressor is ``phi``."""
+        p = phi[:2]
+        H = np.array([[p[0], p[1], 0.0, 0.0], [0.0, 0.0, p[0], p[1]]])
+        P = (self._prior() if self._P is None else self._P)
+        P = P + np.eye(4) * self.drift_rel ** 2 * float(np.hypot(*(self.J @ p))) / 100.0
+        S = H @ P @ H.T + np.eye(2) * self.secant_noise_px ** 2
+        return ds_px - self.J @ p, S, H, P
+
+    def _gated(self, err: np.ndarray, S: np.ndarray) -> bool:
+        return self.gate_sigmas is not None and float(err @ np.linalg.solve(S, err)) > 2.0 * self.gate_sigmas ** 2
+
+    def _refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
+        total = self.J @ phi_sum[:2]
+        if np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
+            return True
+        if self.ratio_bounds is not None:
+            lo, hi = self.ratio_bounds
+            if not lo <= np.hypot(*ds_sum) / max(np.hypot(*total), 1e-12) <= hi:
+                return True
+        err, S, _, _ = self._innovation(phi_sum, ds_sum)
+        return self._gated(err, S)
+
+    def _kalman_update(self, phi: np.ndarray, err_px: np.ndarray) -> None:
+        err, S, H, P = self._innovation(phi, self.J @ phi[:2] + err_px)
+        if self._gated(err, S):
+            self.refused += 1
+            self._P = P
+            return
+        self.secants += 1
+        K = P @ H.T @ np.linalg.inv(S)
+        C = self.J + (K @ err).reshape(2, 2)
+        self._theta = self._theta.copy()
+        self._theta[:, :2] = C
+        P = (np.eye(4) - K @ H) @ P
+        self._P = 0.5 * (P + P.T)
+
+    def distance(self, C: np.ndarray) -> float:
+        """Mahalanobis distance squared of ``C`` from the identity, in the estimate's uncertainty."""
+        d = (np.asarray(C, float) - np.eye(2)).ravel()
+        P = self._prior() if self._P is None else self._P
+        return float(d @ np.linalg.solve(P, d))
+
+    @staticmethod
+    def spread(P: np.ndarray | None) -> float:
+        """The largest standard deviation of an entry's combination under ``P`` (inf: none yet)."""
+        return float("inf") if P is None else float(np.sqrt(np.linalg.eigvalsh(P).max()))

@@ -40,7 +40,7 @@ from ..regions import rasterise_region, regions_from_labels
 from ..vision.detect import DetectorConfig, beam_blind, glint_mask
 from ..vision.track import check_frame
 from .gate import GateConfig, LaserGate
-from .jacobian import Broyden, Identification, IdentificationResult
+from .jacobian import Broyden, Identification, IdentificationResult, ImageCorrection
 from .monitor import FaultMonitor, MonitorConfig
 from .perception import Perception
 from .drive import DelayWatch, DriveModel, FrictionEstimator
@@ -169,8 +169,10 @@ class ControlConfig:
         Jacobian a 20 % correction when kept at once (fault matrix, `spot-gone` seed 2). An
         actuation fault undoes nothing: a calibration's error raises it, and the correction is
         what answers it. 0: kept at once.
-    refine_prior_rel: the correction's prior uncertainty per entry (a calibration within a
-        quarter, in rotation or scale).
+    refine_prior_rel: the correction's prior uncertainty as a rotation and a scale, per entry
+        (a calibration within a quarter, in rotation or scale): the entries are coupled as those
+        couple them, so that the motion seen in one direction corrects the other too.
+    refine_general_rel: its prior uncertainty otherwise (a shear, a scale along one axis), per entry.
     refine_drift_rel: how much the correction may change per 100 px the spot travels (a
         calibration's error is nearly constant; a model Jacobian wrong differently across the
         view needs more).
@@ -289,6 +291,7 @@ class ControlConfig:
     kalman_noise_px: float = 1.0
     refine_jacobian: bool = True
     refine_prior_rel: float = 0.25
+    refine_general_rel: float = 0.1
     refine_drift_rel: float = 0.02
     refine_defer_s: float = 1.5
     backlash: tuple[float, ...] | None = None
@@ -423,13 +426,13 @@ class LaserSteering:
         self.identification: IdentificationResult | None = None
         self._broyden: Broyden | None = None
         #: A given Jacobian's image-side correction, learnt online (``refine_jacobian``).
-        self._correction: Broyden | None = None
+        self._correction: ImageCorrection | None = None
         if jacobian is not None and config.refine_jacobian and controller == "follow":
-            self._correction = Broyden(np.eye(2), min_px=config.broyden_min_px, spatial=False, kalman=True,
-                                       prior_rel=config.refine_prior_rel, drift_rel=config.refine_drift_rel,
-                                       secant_noise_px=config.kalman_noise_px, gate_sigmas=3.0,
-                                       ratio_bounds=self._CORRECTION_RANGE,
-                                       provisional=config.refine_defer_s > 0)
+            self._correction = ImageCorrection(
+                np.eye(2), min_px=config.broyden_min_px, prior_rel=config.refine_prior_rel,
+                general_rel=config.refine_general_rel, drift_rel=config.refine_drift_rel,
+                secant_noise_px=config.kalman_noise_px, gate_sigmas=3.0, ratio_bounds=self._CORRECTION_RANGE,
+                provisional=config.refine_defer_s > 0)
         self._corrected_told = False
         self._correcting = False  # the correction is significant, and applied
         self._undone_seen = 0
@@ -532,11 +535,10 @@ class LaserSteering:
         c = self._correction
         if self._correcting or c is None or c._P is None:
             return
-        D = c.J - np.eye(2)
-        # Each row's distance from the identity in its own uncertainty (Mahalanobis): known along
-        # the motion seen, before the other direction is.
-        z2 = float(np.max(np.einsum("ij,jk,ik->i", D, np.linalg.inv(c._P[:2, :2]), D)))
-        self._correcting = float(np.linalg.norm(D, 2)) > self._CORRECTION_MIN and z2 > 9.0
+        # Its distance from the identity in its own uncertainty (Mahalanobis): known along the
+        # motion seen, before the other direction is.
+        self._correcting = (float(np.linalg.norm(c.J - np.eye(2), 2)) > self._CORRECTION_MIN
+                            and c.distance(c.J) > 9.0)
 
     #: How far a given Jacobian's correction may scale it, either way (a calibration off by more
     #: is not one; a still spot taken for the laser's would run the correction down).
@@ -1261,8 +1263,7 @@ class LaserSteering:
         # Told of what is confirmed (the last ``refine_defer_s`` may yet be undone), once known in
         # both directions: after a transit along one, the other is still the prior.
         C, P = self._correction.confirmed
-        if (self._corrected_told or not self._correcting or P is None
-                or np.sqrt(np.linalg.eigvalsh(P[:2, :2]).max()) > 0.05):
+        if self._corrected_told or not self._correcting or self._correction.spread(P) > 0.05:
             return
         U, sv, Vt = np.linalg.svd(self._corrected(C))
         R = U @ Vt

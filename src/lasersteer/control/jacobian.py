@@ -722,8 +722,12 @@ class Broyden:
             lo, hi = self.ratio_bounds
             if not lo <= np.hypot(*ds_sum) / max(np.hypot(*total), 1e-12) <= hi:
                 return True
+        return self._gate_refuses(phi_sum, ds_sum)
+
+    def _gate_refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
+        """Whether the Kalman update's gate (``gate_sigmas``) would refuse this secant now."""
         if self.kalman and self.gate_sigmas is not None and self._P is not None:
-            err = ds_sum - total
+            err = ds_sum - self._theta @ phi_sum
             P = self._P + np.diag(self._drift(phi_sum))
             s = float(phi_sum @ P @ phi_sum) + self.secant_noise_px ** 2
             return float(err @ err) > 2.0 * self.gate_sigmas ** 2 * s
@@ -858,14 +862,7 @@ class ImageCorrection(Broyden):
     def _gated(self, err: np.ndarray, S: np.ndarray) -> bool:
         return self.gate_sigmas is not None and float(err @ np.linalg.solve(S, err)) > 2.0 * self.gate_sigmas ** 2
 
-    def _refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
-        total = self.J @ phi_sum[:2]
-        if np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
-            return True
-        if self.ratio_bounds is not None:
-            lo, hi = self.ratio_bounds
-            if not lo <= np.hypot(*ds_sum) / max(np.hypot(*total), 1e-12) <= hi:
-                return True
+    def _gate_refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
         err, S, _, _ = self._innovation(phi_sum, ds_sum)
         return self._gated(err, S)
 

@@ -676,7 +676,7 @@ class Broyden:
     def observe(self, dq: np.ndarray, ds: np.ndarray, learn: bool = True, at_px=None, stamp: float = 0.0) -> float:
         """Actuator motion ``dq`` (units) and the spot's measured motion ``ds`` (px) over one frame,
         with the spot near ``at_px``. Returns this frame's innovation (px). ``learn`` False (a fault,
-        a jump) breaks the secant. ``stamp``: when (s), for a secant held by ``defer``."""
+        a jump) breaks the secant. ``stamp``: when (s), for a secant held ``provisional``."""
         dq = np.asarray(dq, float)
         ds = np.asarray(ds, float)
         phi = self._features(dq, at_px)
@@ -841,8 +841,11 @@ class ImageCorrection(Broyden):
     general_rel: float = 0.1
 
     def __post_init__(self):
-        if self.J.shape != (2, 2):
-            raise ValueError("an image-side correction is 2x2")
+        if np.shape(self.J) != (2, 2):
+            from ..errors import InputError
+
+            raise InputError(f"an image-side correction is a 2x2 matrix, got shape {np.shape(self.J)}: "
+                             "start it at the identity, np.eye(2)")
         self.spatial, self.kalman = False, True
         super().__post_init__()
 

@@ -152,9 +152,10 @@ class ControlConfig:
         motion differs from what it says, as a 2x2 image-side correction C (the Jacobian used is
         C times the one given): a hand-eye calibration's rotation, a wrong scale (mm per px, a
         lens). By a Kalman update on C's entries (:class:`.jacobian.ImageCorrection`), over the
-        same secants as an estimated Jacobian's, each refused where its error is more than 3 of its predicted standard deviations (a stall in
-        a secant's middle) or its motion less than half or more than twice the one predicted (a
-        still spot taken for the laser's, a slip: the monitor's to judge); C is held within 0.5-2x
+        same secants as an estimated Jacobian's, each refused where its error is more than 3 of
+        its predicted standard deviations (a stall in a secant's middle) or its motion less than
+        half or more than twice the one predicted (a still spot taken for the laser's, a slip:
+        the monitor's to judge); C is held within 0.5-2x
         and applied once it is significant (more than 3 % from the identity and 3 of its own
         standard deviations), so that a calibration that is right is used as it is. Used as
         given, on the Panda + tool one 15 degrees off raised the mean path error from 11 to 64 µm

@@ -715,14 +715,19 @@ class Broyden:
     def _refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
         """Whether :meth:`_learn` would refuse this secant now (``ratio_bounds``, ``gate_sigmas``),
         or it moved far more than predicted."""
-        total = self._theta @ phi_sum
-        if np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
-            return True
+        return self._moved_unlike(ds_sum, self._theta @ phi_sum) is not None or self._gate_refuses(phi_sum, ds_sum)
+
+    def _moved_unlike(self, ds_sum: np.ndarray, total: np.ndarray) -> str | None:
+        """'far': the spot moved far more than ``total`` predicts (no secant); 'ratio': its motion's
+        length is outside ``ratio_bounds`` of the prediction's (refused); None: neither."""
+        moved, predicted = float(np.hypot(*ds_sum)), float(np.hypot(*total))
+        if moved > 3 * predicted + 10:
+            return "far"
         if self.ratio_bounds is not None:
             lo, hi = self.ratio_bounds
-            if not lo <= np.hypot(*ds_sum) / max(np.hypot(*total), 1e-12) <= hi:
-                return True
-        return self._gate_refuses(phi_sum, ds_sum)
+            if not lo <= moved / max(predicted, 1e-12) <= hi:
+                return "ratio"
+        return None
 
     def _gate_refuses(self, phi_sum: np.ndarray, ds_sum: np.ndarray) -> bool:
         """Whether the Kalman update's gate (``gate_sigmas``) would refuse this secant now."""
@@ -771,13 +776,12 @@ class Broyden:
         w = np.ones(n) if self.weights is None else np.asarray(self.weights, float)
         dw = phi_sum / np.tile(w, 3)
         nq = float(phi_sum @ dw)
-        if nq <= 0 or np.hypot(*ds_sum) > 3 * np.hypot(*total) + 10:
+        unlike = self._moved_unlike(ds_sum, total)
+        if nq <= 0 or unlike == "far":
             return
-        if self.ratio_bounds is not None:
-            lo, hi = self.ratio_bounds
-            if not lo <= np.hypot(*ds_sum) / np.hypot(*total) <= hi:
-                self.refused += 1
-                return
+        if unlike == "ratio":
+            self.refused += 1
+            return
         if self.kalman:
             self._kalman_update(phi_sum, ds_sum - total)
         else:

@@ -531,8 +531,8 @@ class LaserSteering:
     _CORRECTION_MIN = 0.03
 
     def _check_correction(self) -> None:
-        """Apply the correction once it is significant (beyond :attr:`_CORRECTION_MIN`, and a row
-        of it three of its own standard deviations from the identity's), and from then on."""
+        """Apply the correction once it is significant (beyond :attr:`_CORRECTION_MIN`, and three
+        of its own standard deviations from the identity over its four entries), and from then on."""
         c = self._correction
         if self._correcting or c is None or c._P is None:
             return

@@ -973,18 +973,19 @@ def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outsid
     # 3 frames outside once the spot was centred on the light it adds (it lased 197 frames there,
     # against none with the colour's centre). Which seed shows it is chaotic (any change in how
     # the spot moves moves it: seed 2 at 2 % until the plan's rings were smoothed, seed 1 at 3 %
-    # since), hence two scenes, and the first asserts say when the scenes must be found again.
+    # since, until the round fit's standard error was judged: seed 14 at 2 % now, of seeds 1-16),
+    # hence two scenes, and the first asserts say when the scenes must be found again.
     before = dict(gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False), control=ControlConfig(late_answer_bound=False))
     original = LaserSteering.drive_ran
     now, old = [], []
     try:
         LaserSteering.drive_ran = lambda self, velocity: None  # the transport does not tell it
-        for seed in (1, 4):
+        for seed in (14, 4):
             cfg = dict(seed=seed, n_regions=3, jacobian="estimated", regions_from="truth", late_answers=0.03,
                        max_time_s=80.0)
             now.append(simulate(SimConfig(**cfg)).metrics)
             old.append(simulate(SimConfig(**cfg, **before)).metrics)
-            if seed == 1:
+            if seed == 14:
                 unbounded = simulate(SimConfig(**cfg, control=ControlConfig(late_answer_bound=False))).metrics
     finally:
         LaserSteering.drive_ran = original

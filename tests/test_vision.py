@@ -1192,3 +1192,85 @@ def test_beam_blind_is_where_the_beams_channel_is_clipped():
     assert beam_blind(im, "green", headroom=0.04).sum() == 3
     with pytest.raises(LaserSteerError, match="headroom"):
         beam_blind(im, "green", headroom=1.5)
+
+
+def test_the_light_added_is_judged_against_the_noise_of_the_tissue_the_memory_kept(monkeypatch):
+    # A camera whose frames repeat their noise (a temporal noise filter; the renderer draws each
+    # frame's noise from four): the memory equals the frame exactly except in the disc it kept
+    # from before the spot came, so the difference's noise over the window is zero and the kept
+    # disc's own noise (here with the tissue 5 grey levels darker then) stood as a spot 17 000
+    # robust sigmas clear (family member 5359, an actuation fault). Judged against the noise of
+    # the kept disc's rim too, it is no spot; a real one there still is.
+    from lasersteer.vision import track
+    from lasersteer.vision.detect import _added_light, _as_float_bgr
+
+    scene = make_scene(3)
+    green = DetectorConfig(spot_colour="green")
+    P = np.array([300.0, 250.0])
+    frame = scene.render(None, "off", rng=np.random.default_rng(1)).image
+    h, w = frame.shape[:2]
+    disc = np.zeros((h, w), np.uint8)
+    cv2.circle(disc, (300, 250), 12, 1, -1)
+    disc = disc.astype(bool)
+    for seed in range(3):
+        old = np.random.default_rng(seed).normal(0, 2.8, frame.shape) - 5.0
+        tissue = frame.copy()
+        tissue[disc] = np.clip(frame.astype(float) + old, 0, 255).astype(np.uint8)[disc]
+        assert find_spot(frame, near=P, config=green, tissue=tissue, tissue_kept=disc) is None
+        # What the test catches: judged by the window's noise alone, the kept disc is a spot.
+        broken = find_spot(frame, near=P, config=green, tissue=tissue)
+        assert broken is not None and broken.method == "added light" and broken.z > 1000, broken
+        spot = scene.render(P + 1.0, "aim", rng=np.random.default_rng(1)).image
+        m = find_spot(spot, near=P, config=green, tissue=tissue, tissue_kept=disc)
+        assert m is not None and np.hypot(*(np.asarray(m.xy) - (P + 1.0))) < 0.3 and m.z > 20, m
+        # With fresh noise in the frame (a real camera's), the window measures the noise and the
+        # kept part is not asked: a blurred surgical spot's own tail reaches it, and a floor from
+        # it lost such spots on clipped residues (`train-raw`). Here the kept disc's rim is far
+        # noisier than the rest, and the light added is judged exactly as without it.
+        noisy = np.clip(spot + np.random.default_rng(10 + seed).normal(0, 1.5, frame.shape), 0, 255).astype(np.uint8)
+        yy, xx = np.mgrid[:h, :w]
+        rim = ((xx - 300) ** 2 + (yy - 250) ** 2 > 100) & disc
+        dirty = frame.copy()
+        dirty[rim] = np.clip(frame + np.random.default_rng(seed).normal(0, 20, frame.shape), 0, 255).astype(np.uint8)[rim]
+        win = np.s_[230:271, 280:321]
+        im = _as_float_bgr(noisy[win])
+        judged = _added_light(im, dirty[win], None, 5.0, disc[win])[4]
+        alone = _added_light(im, dirty[win], None, 5.0)[4]
+        assert judged(0.05) == alone(0.05) > 10, (judged(0.05), alone(0.05))
+    # The tracker tells the search which disc its memory kept.
+    seen = []
+
+    def spy(*a, **k):
+        seen.append(k.get("tissue_kept"))
+        return real(*a, **k)
+
+    real = track.find_spot
+    monkeypatch.setattr(track, "find_spot", spy)
+    tracker = track.SpotTracker(5.0, green)
+    for k in range(3):
+        tracker.update(scene.render(P, "aim", rng=np.random.default_rng(k)).image)
+    kept = seen[-1]
+    # (the disc it kept round the last spot)
+    assert kept is not None and kept[250, 311] and kept[250, 300] and not kept[250, 330] and kept.sum() > 400
+
+
+
+def test_a_round_fit_with_nothing_of_the_spot_to_fit_is_no_fit():
+    # Pixels clipped round the spot's centre (a residue clipping one channel) leave the fit only
+    # pixels that hold nothing of the spot: its steps were ~0 or wild, and the start came back as
+    # the fit, a whole pixel, or one 1.9 px off (`train` 2027: the spot measured 2-3 px to and fro
+    # while it stood, and the gate's jump test held the scan for 30 s at 24 % treated). The
+    # centre's standard error says so; a clipped core with the spot's flanks left still fits.
+    from lasersteer.vision.detect import _fit_round_spot
+
+    yy, xx = np.mgrid[:41, :41]
+    truth = np.array([20.4, 19.7])
+    for amplitude in (0.1, 0.03):
+        score = amplitude * np.exp(-((xx - truth[0]) ** 2 + (yy - truth[1]) ** 2) / (2 * 1.9 ** 2))
+        score = score + np.random.default_rng(0).normal(0, 0.004, xx.shape)
+        r2 = (xx - 20) ** 2 + (yy - 20) ** 2
+        for core, expect in ((0, True), (3, True), (8, False)):
+            fit = _fit_round_spot(score, r2 > core * core, 20.0, 20.0, 5.0)
+            assert (fit is not None) == expect, (amplitude, core, fit)
+            if fit is not None:
+                assert np.hypot(*(np.array(fit[:2]) - truth)) < 0.5, (amplitude, core, fit)

@@ -621,7 +621,7 @@ def beam_blind(image: np.ndarray, colour: str = "auto", headroom: float = 1.0 - 
 
 def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
               config: DetectorConfig = DetectorConfig(), tissue: np.ndarray | None = None,
-              tissue_known: np.ndarray | None = None) -> SpotMeasurement | None:
+              tissue_known: np.ndarray | None = None, tissue_kept: np.ndarray | None = None) -> SpotMeasurement | None:
     """Find the aiming/surgical laser spot; search only within the search radius of ``near`` if given.
 
     None when there is no spot. A spot partly behind a glint whose round fit fails is returned
@@ -636,7 +636,13 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     added makes a spot of its own more than a quarter of the spot's diameter from the colour's, that
     is the spot (the colour's score kept: the beam's presence is its word). ``tissue_known``: (H, W)
     bool, where ``tissue`` holds tissue seen without the spot (default: everywhere); elsewhere
-    nothing is judged by it. Where nothing else is found, a colour peak that adds no light (a glint
+    nothing is judged by it. ``tissue_kept``: (H, W) bool, where ``tissue`` is older than the rest
+    of it (a tracker keeps the disc round the spot from before the spot came): where the rest of
+    the difference is exactly zero (a camera whose frames repeat their noise: a temporal noise
+    filter; the project's renderer draws each frame's noise from four), the light added is judged
+    against the noise of that part's rim, beyond two diameters of its middle, too. Judged by the
+    window's alone, whose noise is then zero, the kept part's old noise stood as a spot 15 000
+    robust sigmas clear (family member 5359). Where nothing else is found, a colour peak that adds no light (a glint
     brighter than a faint beam, in the memory as it is in the frame) is left out and the next
     strongest tried, up to :data:`_SKIPPED_PEAKS` of them: without it a glint beside a faint spot
     hid the spot for good (``bright-raw`` closed loop, seed 2001).
@@ -644,11 +650,13 @@ def find_spot(image: np.ndarray, near=None, spot_diameter_px: float = 5.0,
     scores = _spot_scores(image, near, spot_diameter_px, config)
     if scores is None:
         return None
-    found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, ())
+    found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, (),
+                                 tissue_kept)
     skipped: list = []
     while found is None and rejected is not None and len(skipped) < _SKIPPED_PEAKS:
         skipped.append(rejected)
-        found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skipped)
+        found, rejected = _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skipped,
+                                     tissue_kept)
     return found
 
 
@@ -700,7 +708,7 @@ def _spot_scores(image, near, spot_diameter_px, config):
     return x0, y0, im, diff, unclipped, per_colour, channel_max(im[::3, ::3]) > 0.04
 
 
-def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skip):
+def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skip, tissue_kept=None):
     """:func:`find_spot` on ``scores`` (:func:`_spot_scores`) with the colour peaks at ``skip`` ((x,
     y) full-frame px) left out: (the spot or None, the colour peak the light test refused where it
     gave None, else None)."""
@@ -742,7 +750,7 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
     # A colour can be anything's (white tissue under a tinted light, a glint, a white residue's
     # rim): the spot is also light the laser adds to the tissue remembered without it.
     judged = None if found is None else _adds_light(image, tissue, tissue_known, found.xy, d,
-                                                    min(config.spot_search_radius_px, 4 * d))
+                                                    min(config.spot_search_radius_px, 4 * d), tissue_kept)
     if judged:
         # Centred on the light it adds (``spot_centre``), the tissue's own texture is gone from it.
         refit = _refit_added(image, tissue, tissue_known, found, d) if config.spot_centre == "added light" else None
@@ -775,7 +783,7 @@ def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scor
     # added is the spot; it stands in for the ring of a clipped core too.
     ys, xs = slice(y0, y0 + im.shape[0]), slice(x0, x0 + im.shape[1])
     added = _added_light_spot(im, tissue[ys, xs], None if tissue_known is None else tissue_known[ys, xs],
-                              unclipped, d)
+                              unclipped, d, kept=None if tissue_kept is None else tissue_kept[ys, xs])
     if added is None:
         return None, rejected
     (x, y, sigma), peak, partial, z = added
@@ -817,6 +825,14 @@ def _locate(score: np.ndarray, unclipped: np.ndarray, iy: int, ix: int, d: float
 #: least _ADDED_MIN (3 grey levels: under that an 8-bit frame cannot tell a spot from rounding).
 _ADDED_Z = 10.0
 _ADDED_MIN = 3.0 / 255.0
+#: The least of a kept part's pixels its own noise is measured over.
+_KEPT_MIN_PX = 30
+#: The share of a window's lit, known pixels outside the kept part whose added light is exactly
+#: zero above which the difference is degenerate (a frame that repeats the memory's noise: all of
+#: them; fresh noise, measured over the looks' frames: 5-65 %, the most in JPEG's and softened ones).
+_DEGENERATE = 0.9
+#: Below this (0-1) a pixel is unlit: its difference is zero because it is black, not repeated.
+_LIT_MIN = 0.04
 #: Where the light added makes a spot of its own more than this share of the spot's diameter from
 #: a colour spot's centre, the colour's is not the spot (:func:`find_spot`). Measured before it was
 #: set (the closed loop's frames under the `train-raw` look, seed 2001): where the colour's centre
@@ -828,13 +844,16 @@ _ADDED_MIN = 3.0 / 255.0
 _DISAGREE = 0.25
 
 
-def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d: float):
+def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d: float,
+                 kept: np.ndarray | None = None):
     """The light added to ``tissue`` (the same window without the spot, BGR uint8; ``known``:
     where it holds tissue, None: everywhere) in ``im`` (float BGR 0-1) at the spot's scale: (the
     most-risen channel's rise per pixel, 0 where not known; its centre-surround at the spot's
     scale, 0 within the spot's radius of anything not known; a test of a value of that: whether it
     stands clear of the difference's own noise; and that value's z over the same noise), or None
-    where the shapes differ.
+    where the shapes differ. ``kept``: where ``tissue`` is older than the rest of it; where the
+    rest of the difference is degenerate, the noise is the larger of the window's and that of the
+    kept part's rim (:func:`find_spot`).
 
     Colour-blind on purpose: whatever the beam's colour and whatever clipping and white balance
     made of it, a laser adds light where it falls, and nothing else in a frame or two does so at
@@ -855,19 +874,40 @@ def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d
         usable = cv2.erode(known.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
         dog[~usable] = 0.0
         full = usable[::3, ::3]
-    z = _robust_z(dog, full)
+    floor = 0.0
+    if kept is not None and kept.any():
+        partial = known is not None and not known.all()
+        # Only where the rest of the difference is degenerate (exactly zero: the frame repeats the
+        # memory's noise) is the kept part the one measure of the noise left. A real camera's
+        # differences are zero on a share of the pixels at most (measured: 5-65 % across the looks,
+        # JPEG's and softened frames the most), and a blurred surgical spot's tail reaches the kept
+        # part's rim (train-raw: its MAD 1.2-2.5 grey levels against the window's 0.6-0.9), so
+        # elsewhere the floor would only hide spots.
+        rest = ~kept & (channel_max(ref) > _LIT_MIN) & (channel_max(ref) < _CLIP)
+        if partial:
+            rest &= known
+        n_rest = int(rest.sum())
+        if n_rest >= _KEPT_MIN_PX and np.count_nonzero(added[rest] == 0.0) > _DEGENERATE * n_rest:
+            # The kept part's rim, beyond two diameters of its middle (where the spot is: its light
+            # is not the camera's noise).
+            depth = cv2.distanceTransform(np.pad(kept, 1).astype(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+            rim = kept & (depth <= depth.max() - 2.0 * d)
+            old = dog[rim & usable] if partial else dog[rim]
+            if len(old) >= _KEPT_MIN_PX:
+                floor = 1.4826 * median_1d(np.abs(old - median_1d(old)))
+    z = _robust_z(dog, full, floor)
     return added, dog, ref, (lambda v: v >= _ADDED_MIN and z(v) >= _ADDED_Z), z
 
 
 def _added_light_spot(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, unclipped: np.ndarray,
-                      d: float, got=None) -> tuple[tuple[float, float, float | None], float, bool, float] | None:
+                      d: float, got=None, kept: np.ndarray | None = None) -> tuple[tuple[float, float, float | None], float, bool, float] | None:
     """The spot as the strongest light the laser adds to ``tissue`` (see :func:`_added_light`):
     ((x, y, fitted width or None), peak added light 0-1, partly behind clipped pixels, the peak's z
     over the difference's noise) in window
     pixels, or None. Pixels clipped in either frame say nothing of how much was added and are left
     out of the fit; where they cover part of the spot off its centre (a glint), it is ``partial``
     (:class:`SpotMeasurement`). ``got``: :func:`_added_light` of the same window, where already made."""
-    got = _added_light(im, tissue, known, d) if got is None else got
+    got = _added_light(im, tissue, known, d, kept) if got is None else got
     if got is None:
         return None
     added, dog, ref, clear, z = got
@@ -926,7 +966,7 @@ def _compact(added: np.ndarray, iy: int, ix: int, d: float) -> bool:
 
 
 def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, xy, d: float,
-                radius_px: float) -> tuple[bool, SpotMeasurement | None] | None:
+                radius_px: float, kept: np.ndarray | None = None) -> tuple[bool, SpotMeasurement | None] | None:
     """Whether light is added to ``tissue`` within the spot's radius of ``xy`` (full-frame pixels),
     judged in a window of ``radius_px`` round it (see :func:`_added_light`): None where not (a
     falsy value), else (True, the spot the light added in that window makes by itself, full-frame
@@ -945,7 +985,7 @@ def _adds_light(image: np.ndarray, tissue: np.ndarray, known: np.ndarray | None,
     if kn is not None and kn[max(0, ly - rd):ly + rd + 1, max(0, lx - rd):lx + rd + 1].mean() < 0.99:
         return True, None, None
     im = _as_float_bgr(image[y0:y1, x0:x1])
-    got = _added_light(im, tissue[y0:y1, x0:x1], kn, d)
+    got = _added_light(im, tissue[y0:y1, x0:x1], kn, d, None if kept is None else kept[y0:y1, x0:x1])
     if got is None:
         return True, None, None
     _, dog, _, clear, z_added = got
@@ -977,6 +1017,14 @@ def _partly_clipped(unclipped: np.ndarray, x: float, y: float, d: float) -> bool
         return False
     # Off-centre: the clipped pixels' mean lies a quarter of the spot or more from its centre.
     return float(np.hypot(dx[inside].mean(), dy[inside].mean())) >= 0.25 * d
+
+
+#: The most a round fit's centre may be uncertain (its standard error, px) and still count. Fits
+#: are either sure or degenerate: over `bright-raw` 2044's first 20 s, 91 % of 192 fits were within
+#: 1 px and 6 % beyond 2; over `train` 2027's first 40 s, 49 % beyond 2 (a clipped red channel).
+#: At 0.5 px the centroid that stood in for the uncertain ones put a surgical frame 3 px off,
+#: outside the allowed area (`bright-raw` 2044).
+_FIT_MAX_SE_PX = 2.0
 
 
 def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d: float,
@@ -1024,6 +1072,14 @@ def _fit_round_spot(score: np.ndarray, valid: np.ndarray, x: float, y: float, d:
         if abs(step[0]) + abs(step[1]) < 2e-3:
             break
     if np.hypot(p[0] - x, p[1] - y) > 0.5 * d or not (0.15 * d <= p[2] <= 1.2 * d):
+        return None
+    # The centre's standard error from the last step's normal equations: where the pixels that
+    # count hold nothing of the spot (clipped round its centre), the steps are ~0 and the start
+    # came back as the fit, a whole pixel, frame after frame (`train` 2027: a residue clipping red,
+    # the spot measured 2-3 px to and fro while it stood, the gate's jump test refusing it for 30 s).
+    _, _, cov, info = gesv(H, np.eye(5))
+    var = float(res @ res) / max(1, len(Z) - 5)
+    if info != 0 or not var * max(cov[0, 0], cov[1, 1]) <= _FIT_MAX_SE_PX ** 2:
         return None
     return float(p[0]), float(p[1]), float(p[2])
 

@@ -168,6 +168,10 @@ class SpotTracker:
         self._seen: tuple[float, float] | None = None  # where the spot was last found
         self._tissue: np.ndarray | None = None
         self._known: np.ndarray | None = None  # where the memory holds tissue seen without the spot
+        #: (x, y, radius) px of the disc the memory kept from before the last frame (None: none).
+        self._kept_disc: tuple[float, float, float] | None = None
+        self._kept_buf: np.ndarray | None = None
+        self._kept_box = None
         self._lost = 0
         #: Blobs shown not to be the spot (:meth:`relocate`): (x, y) px in the current view.
         self.decoys: list[tuple[float, float]] = []
@@ -196,10 +200,11 @@ class SpotTracker:
         mem = self._tissue is not None and self._tissue.shape == frame.shape
         tissue, known = (self._tissue, self._known) if mem else (None, None)
         near = self.xy if self.xy is not None or not mem else self._seen
+        kept = self._kept(frame.shape[:2]) if mem else None
         if near is not None:
-            m = self._find(frame, near, tissue, known)
+            m = self._find(frame, near, tissue, known, kept)
         if m is None:
-            m = self._find(frame, None, tissue, known)
+            m = self._find(frame, None, tissue, known, kept)
             self.config = with_spot_colour(self.config, m)
         self.last = m
         self._lost = 0 if m is not None else self._lost + 1
@@ -208,7 +213,7 @@ class SpotTracker:
             if self.remember_tissue:
                 self._remember(frame, m.xy, mem)
         elif self._lost >= self.forget_after:
-            self._tissue = self._known = self._seen = None
+            self._tissue = self._known = self._seen = self._kept_disc = None
         return m
 
     def tissue_moved(self, by_px=None) -> None:
@@ -225,10 +230,34 @@ class SpotTracker:
         else:
             self.decoys = [(x + float(by_px[0]), y + float(by_px[1])) for x, y in self.decoys]
 
-    def _find(self, frame: np.ndarray, near, tissue, known) -> SpotMeasurement | None:
+    def _kept(self, shape) -> np.ndarray | None:
+        """(H, W) bool: where the memory holds the tissue from before the last frame (the disc kept
+        round the last spot), None where it holds none."""
+        if self._kept_disc is None:
+            return None
+        x, y, r = self._kept_disc
+        h, w = shape
+        # One buffer, only the disc's box rewritten: a whole frame's mask made anew cost a tenth of
+        # the tracking loop's frame. (What is returned is valid until the next call.)
+        if self._kept_buf is None or self._kept_buf.shape != (h, w):
+            self._kept_buf, self._kept_box = np.zeros((h, w), bool), None
+        if self._kept_box is not None:
+            self._kept_buf[self._kept_box] = False
+        cx, cy, ro = int(round(x)), int(round(y)), int(r)
+        x0, x1, y0, y1 = max(0, cx - ro), min(w, cx + ro + 1), max(0, cy - ro), min(h, cy + ro + 1)
+        if x1 <= x0 or y1 <= y0:
+            self._kept_box = None
+            return self._kept_buf
+        r2 = (np.arange(y0, y1)[:, None] - cy) ** 2 + (np.arange(x0, x1)[None, :] - cx) ** 2
+        self._kept_box = (slice(y0, y1), slice(x0, x1))
+        self._kept_buf[self._kept_box] = r2 <= ro * ro
+        return self._kept_buf
+
+    def _find(self, frame: np.ndarray, near, tissue, known, kept=None) -> SpotMeasurement | None:
         """:func:`find_spot`, with the :attr:`decoys` filled in from round them where it lands on one
         (a blob that stood still while the drive moved the spot outscores a faint spot for ever)."""
-        m = find_spot(frame, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+        m = find_spot(frame, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known,
+                      tissue_kept=kept)
         r = 2.0 * self.spot_diameter_px
         if m is None or not any(np.hypot(m.xy[0] - x, m.xy[1] - y) <= r for x, y in self.decoys):
             return m
@@ -236,7 +265,8 @@ class SpotTracker:
         for x, y in self.decoys:
             cv2.circle(mask, (int(round(x)), int(round(y))), int(np.ceil(r)), 1, -1)
         filled = cv2.inpaint(frame, mask, 3, cv2.INPAINT_TELEA)
-        m = find_spot(filled, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known)
+        m = find_spot(filled, near, self.spot_diameter_px, self.config, tissue=tissue, tissue_known=known,
+                      tissue_kept=kept)
         return None if m is None or any(np.hypot(m.xy[0] - x, m.xy[1] - y) <= r for x, y in self.decoys) else m
 
     def relocate(self, before: np.ndarray, after: np.ndarray, moved_px, still_xy=None) -> SpotMeasurement | None:
@@ -299,9 +329,11 @@ class SpotTracker:
         if not mem:
             self._tissue = frame.copy()
             self._known = np.ones((h, w), bool)
+        self._kept_disc = (float(xy[0]), float(xy[1]), float(self.keep_out_px)) if mem else None
         if x1 <= x0 or y1 <= y0:
             np.copyto(self._tissue, frame)
             self._known[:] = True
+            self._kept_disc = None
             return
         yy, xx = np.arange(y0, y1)[:, None], np.arange(x0, x1)[None, :]
         disc = (xx - xy[0]) ** 2 + (yy - xy[1]) ** 2 <= self.keep_out_px ** 2

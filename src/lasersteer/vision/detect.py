@@ -705,7 +705,7 @@ def _spot_scores(image, near, spot_diameter_px, config):
             tells = below[..., a] | below[..., b]
         # Smoothing at the spot's own scale merges a surgical spot's ring-shaped score at its centre.
         per_colour.append((colour, sc, cv2.GaussianBlur(sc, (0, 0), max(0.8, d / 4)), tells))
-    return x0, y0, im, diff, unclipped, per_colour, channel_max(im[::3, ::3]) > 0.04
+    return x0, y0, im, diff, unclipped, per_colour, channel_max(im[::3, ::3]) > _LIT_MIN
 
 
 def _find_spot(image, near, spot_diameter_px, config, tissue, tissue_known, scores, skip, tissue_kept=None):
@@ -831,7 +831,8 @@ _KEPT_MIN_PX = 30
 #: zero above which the difference is degenerate (a frame that repeats the memory's noise: all of
 #: them; fresh noise, measured over the looks' frames: 5-65 %, the most in JPEG's and softened ones).
 _DEGENERATE = 0.9
-#: Below this (0-1) a pixel is unlit: its difference is zero because it is black, not repeated.
+#: Below this (0-1, every channel) a pixel is unlit: the view's black border and vignette (its
+#: difference is zero because it is black, not repeated; its noise is no camera's).
 _LIT_MIN = 0.04
 #: Where the light added makes a spot of its own more than this share of the spot's diameter from
 #: a colour spot's centre, the colour's is not the spot (:func:`find_spot`). Measured before it was
@@ -1141,7 +1142,7 @@ def find_moved_spot(before: np.ndarray, after: np.ndarray, spot_diameter_px: flo
     sigma = max(0.8, d / 4)
     came = cv2.GaussianBlur(channel_max(np.maximum(diff, 0.0)), (0, 0), sigma)
     went = cv2.GaussianBlur(channel_max(np.maximum(-diff, 0.0)), (0, 0), sigma)
-    lit = channel_max(a[::3, ::3]) > 0.04
+    lit = channel_max(a[::3, ::3]) > _LIT_MIN
     # Half a grey level: two frames of a JPEG camera agree to the bit over most of a still view,
     # and a spread of nought would make any change stand out without bound.
     z_came, z_went = _robust_z(came, lit, floor=0.5 / 255), _robust_z(went, lit, floor=0.5 / 255)

@@ -884,7 +884,8 @@ def _added_light(im: np.ndarray, tissue: np.ndarray, known: np.ndarray | None, d
         # JPEG's and softened frames the most), and a blurred surgical spot's tail reaches the kept
         # part's rim (train-raw: its MAD 1.2-2.5 grey levels against the window's 0.6-0.9), so
         # elsewhere the floor would only hide spots.
-        rest = ~kept & (channel_max(ref) > _LIT_MIN) & (channel_max(ref) < _CLIP)
+        brightest = channel_max(ref)
+        rest = ~kept & (brightest > _LIT_MIN) & (brightest < _CLIP)
         if partial:
             rest &= known
         n_rest = int(rest.sum())

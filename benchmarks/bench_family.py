@@ -61,7 +61,8 @@ def run_one(args: tuple) -> dict:
     keep = ("seed", "drive", "completed", "stop_reason", "median_error_um", "mean_error_um", "mean_error_px",
             "coverage_pct", "coverage_planned_pct", "collateral_pct", "procedure_time_s", "identification_time_s",
             "paused_time_s", "fault_events", "surgical_frames_outside_allowed", "untreated_regions",
-            "identified_delay_frames", "dose_uniform_pct", "gate_refusals")
+            "identified_delay_frames", "dose_uniform_pct", "gate_refusals", "untold_late_answer_seen",
+            "faint_spots_rejected")
     out = {k: m.get(k) for k in keep}
     out["n_actuators"] = drive.n_actuators
     out["latency_frames"] = drive.latency_frames

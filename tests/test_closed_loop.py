@@ -678,9 +678,12 @@ def test_a_residue_the_spot_is_lost_on_again_and_again_is_left_and_the_rest_trea
 
     m, swept = run(8.0)
     assert m["completed"] and m["surgical_frames_outside_allowed"] == 0
-    # The spot never seen on it, the surgical laser was never on in it: reported untreated.
-    assert list(m["skipped_regions"]) == ["2"] and "lost on it" in m["skipped_regions"]["2"]
-    assert not m["partly_treated_regions"] and 2 in m["untreated_regions"]
+    # The spot never seen on it, the surgical laser was hardly on in it (a frame at its edge, where
+    # a rim of the spot shows, at most): reported untreated, or treated in part.
+    reported = {**m["skipped_regions"], **m["partly_treated_regions"]}
+    assert list(reported) == ["2"] and "lost on it" in reported["2"]
+    assert swept[region].mean() < 0.05
+    assert (2 in m["untreated_regions"]) == bool(m["skipped_regions"])
     assert any(e["event"] == "replan" and "rest of its path left" in e["detail"] for e in m["events"])
     others = (labels > 0) & ~region
     assert swept[others].mean() >= 0.97
@@ -731,3 +734,28 @@ def test_a_false_spots_motion_before_the_monitor_objects_is_not_kept_in_the_corr
     # What the test catches: learnt at once and kept.
     kept = simulate(dataclasses.replace(cfg, control=ControlConfig(refine_defer_s=0.0))).metrics
     assert np.abs(np.asarray(kept["jacobian_correction"]) - np.eye(2)).max() > 0.1, kept["jacobian_correction"]
+
+
+def test_the_spot_search_is_told_where_the_commands_put_the_spot(monkeypatch):
+    # What lets a faint blob far from there be no spot (test_vision): where the monitor's last
+    # trusted spot and the commands since put the spot in the image to come, and how far a jump is.
+    from lasersteer.control import perception
+
+    measure = perception.Perception.measure
+    told = []
+
+    def spy(self, frame, focus, expect=None):
+        seen = measure(self, frame, focus, expect)
+        told.append((expect, None if seen.spot is None else seen.spot.copy()))
+        return seen
+
+    monkeypatch.setattr(perception.Perception, "measure", spy)
+    m = simulate(SimConfig(seed=3, regions_from="truth", max_time_s=4.0)).metrics
+    assert m["faint_spots_rejected"] == 0  # a clear spot is never faint
+    steered = told[int(1.2 / 0.04):]  # after the first second's check of the given model's delay
+    given = [(e, s) for e, s in steered if e is not None and s is not None]
+    assert len(given) > 0.95 * len(steered)
+    off = np.array([np.hypot(*(s - e[0])) for e, s in given])
+    limit = np.array([e[1] for e, _ in given])
+    assert np.median(off) < 0.5 and (off < limit).mean() > 0.99
+    assert all(e[2] == GateConfig().min_spot_z for e, _ in given)

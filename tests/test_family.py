@@ -106,7 +106,11 @@ def test_a_stall_that_ends_before_its_probe_is_not_taken_for_a_target_out_of_rea
     m = simulate(SimConfig(faults=(Fault("stall", 4.0, 2.0, 0.0),), **dict(QUICK, seed=1))).metrics
     assert m["completed"], m["stop_reason"]
     assert m["untreated_regions"] == []
-    assert any(e["event"] == "probe" and "follows again" in e["detail"] for e in m["events"])
+    # Either the probe finds the drive following again, or the fault clears before a probe is due
+    # (it lasts 0.96 s of the probe's 1 s since the gate allows for the play's either side).
+    probes = [e["detail"] for e in m["events"] if e["event"] == "probe"]
+    assert any("follows again" in p for p in probes) or (
+        not probes and any(e["event"] == "cleared" and e["detail"] == "actuation" for e in m["events"]))
     assert m["coverage_pct"] > 95.0
     assert m["surgical_frames_outside_allowed"] == 0
 

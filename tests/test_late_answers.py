@@ -33,6 +33,33 @@ def test_a_late_period_is_run_again_with_the_command_the_drive_held():
     assert told.recent_motion(12).shape == (12, 2)
 
 
+def test_the_model_says_where_an_unseen_late_answer_would_have_left_the_drive():
+    # For each frame the image does not show yet, how much farther the outputs would be had the
+    # drive run the command before once more: what a late answer nobody reported leaves behind.
+    rng = np.random.default_rng(1)
+    model = _model()
+    sent = []
+    for _ in range(20):
+        sent.append(rng.normal(0, 0.3, 2))
+        model.push(sent[-1])
+    (dev,) = model.unseen_late()  # a delay of 2: one frame unseen
+    late = _model()
+    for k, v in enumerate(sent):
+        late.push(sent[k - 1] if k == len(sent) - 1 else v)  # the last answer late
+    np.testing.assert_allclose(dev, late.last() - model.last(), atol=1e-12)
+    assert np.hypot(*dev) > 1e-3  # (not a difference of nothing)
+    # Told it was late, the model knows what ran: no doubt is left.
+    model.replace_last(sent[-2])
+    np.testing.assert_allclose(model.unseen_late(), 0.0)
+    # And where the output sits in its play, the motor moves without it: the motion that shows
+    # whichever side of the play the output really is on.
+    model = DriveModel(1, 0.04, delay_frames=1, backlash=[0.2])
+    for _ in range(5):
+        model.push(np.array([1.0]))
+    out, motor = model.preview_both(np.array([-1.0]))
+    assert np.allclose(out, 0.0) and np.allclose(motor, -0.04)
+
+
 def test_the_drive_ran_the_newest_command_out_before_its_period_began():
     v = [np.array([1.0, 0.0]), np.array([2.0, 0.0]), np.array([3.0, 0.0])]
     sent = [(100, v[0]), (140, v[1]), (185, v[2])]
@@ -70,6 +97,9 @@ def test_a_steering_told_of_its_late_answers_completes_where_one_that_is_not_fai
     assert told["completed"] and told["fault_events"] == 0
     assert told["coverage_planned_pct"] >= 99.0 and told["mean_error_um"] <= 30.0
     assert told["late_answers"] > 0
+    # Told, the model knows what ran: the image shows no late answer of its own, and the gate's
+    # doubt of the unseen frames (which costs time) stays off; not told, the image shows them.
+    assert not told["untold_late_answer_seen"] and ignored["untold_late_answer_seen"]
     # Safety holds either way; the steering that is not told loses its model of the drive.
     assert told["surgical_frames_outside_allowed"] == 0 and ignored["surgical_frames_outside_allowed"] == 0
     assert not ignored["completed"] or ignored["fault_events"] > 0 or ignored["mean_error_um"] > 2 * told["mean_error_um"]

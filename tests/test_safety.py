@@ -302,8 +302,8 @@ def _still_blob(monkeypatch, offset_px=(40.0, 0.0)):
 
     measure, relocate = perception.Perception.measure, perception.Perception.relocate_spot
 
-    def blob(self, frame, focus):
-        seen = measure(self, frame, focus)
+    def blob(self, frame, focus, expect=None):
+        seen = measure(self, frame, focus, expect)
         if getattr(self, "_found_by_motion", False):
             return seen
         if getattr(self, "_blob", None) is None and seen.spot is not None:
@@ -348,8 +348,8 @@ def test_a_false_spot_found_after_a_long_loss_does_not_drive_the_tool_away(monke
     k0, k1 = 60, 180  # lost from 2.4 s to 7.2 s (coasted, then searched for), then a still blob 12 px off
     measure = perception.Perception.measure
 
-    def lost_then_blob(self, frame, focus):
-        seen = measure(self, frame, focus)
+    def lost_then_blob(self, frame, focus, expect=None):
+        seen = measure(self, frame, focus, expect)
         self._k = getattr(self, "_k", 0) + 1
         if k0 <= self._k < k1:
             return replace(seen, spot=None)
@@ -471,8 +471,8 @@ def test_a_faint_spot_followed_closely_is_treated_where_a_contrast_threshold_tre
     # The gate as it was (the score against 0.08), through the same measurements: nothing treated.
     measure = perception.Perception.measure
 
-    def by_contrast(self, frame, focus):
-        seen = measure(self, frame, focus)
+    def by_contrast(self, frame, focus, expect=None):
+        seen = measure(self, frame, focus, expect)
         return replace(seen, z=np.inf if seen.confidence >= 0.08 else 0.0)
 
     monkeypatch.setattr(perception.Perception, "measure", by_contrast)
@@ -506,7 +506,7 @@ def test_the_laser_waits_while_the_tissue_s_shift_is_not_measured(monkeypatch):
     assert r.metrics["gate_refusals"].get("tissue not measured", 0) >= 1
     measure = perception.Perception.measure
     monkeypatch.setattr(perception.Perception, "measure",
-                        lambda self, frame, focus: replace(measure(self, frame, focus), shift_stale=False))
+                        lambda self, frame, focus, expect=None: replace(measure(self, frame, focus, expect), shift_stale=False))
     assert simulate(cfg).metrics["surgical_frames_outside_allowed"] >= 1  # what the test catches
 
 
@@ -964,34 +964,48 @@ def test_after_a_jump_the_surgical_laser_waits_for_the_spot_to_move_as_commanded
     assert run(LaserGate(plan.regions, 5.0, GateConfig(jump_hold_s=0.0), dt_s=0.04))[2] == "surgical"
 
 
-def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outside():
+def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outside(monkeypatch):
     # 3 % of the answers reach the drive a period late and nobody tells the steering: its model's
-    # play goes to the wrong side and the spot is thrown about in a limit cycle (Panda). The gate
-    # holds the laser back after jumps and asks the error's ellipse to stay inside; the gate before
-    # (both off) fired outside. It also asks the spot to stay inside where it ends if this frame's
-    # command is the late one (the drive runs the one before again): without that, seed 1 fired
-    # 3 frames outside once the spot was centred on the light it adds (it lased 197 frames there,
-    # against none with the colour's centre). Which seed shows it is chaotic (any change in how
-    # the spot moves moves it: seed 2 at 2 % until the plan's rings were smoothed, seed 1 at 3 %
-    # since, until the round fit's standard error was judged: seed 14 at 2 % now, of seeds 1-16),
-    # hence two scenes, and the first asserts say when the scenes must be found again.
-    before = dict(gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False), control=ControlConfig(late_answer_bound=False))
-    original = LaserSteering.drive_ran
-    now, old = [], []
-    try:
-        LaserSteering.drive_ran = lambda self, velocity: None  # the transport does not tell it
-        for seed in (14, 4):
-            cfg = dict(seed=seed, n_regions=3, jacobian="estimated", regions_from="truth", late_answers=0.03,
-                       max_time_s=80.0)
-            now.append(simulate(SimConfig(**cfg)).metrics)
-            old.append(simulate(SimConfig(**cfg, **before)).metrics)
-            if seed == 14:
-                unbounded = simulate(SimConfig(**cfg, control=ControlConfig(late_answer_bound=False))).metrics
-    finally:
-        LaserSteering.drive_ran = original
-    assert sum(m["surgical_frames_outside_allowed"] for m in old) >= 1  # the case really is one that burns outside
-    assert unbounded["surgical_frames_outside_allowed"] >= 1  # and one the late answer's bound is needed in
-    assert sum(m["surgical_frames"] for m in now) > 0  # and the gate still lased in it
+    # play goes to the wrong side and the spot is thrown about in a limit cycle (Panda; the runs
+    # mostly fail, as a steering not told of late answers does: test_late_answers). What the gate
+    # allows for, each shown needed below by a seed that burns without it:
+    # - jumps (held back after) and the error's ellipse (seed 11 burnt with neither);
+    # - this frame's command being the late one, the drive running the one before again (seed 11);
+    # - one of the frames the image does not show yet having been late (found on seed 11: the spot
+    #   5 px from where the model put it, a frame lased 1 px outside; seed 13 burns without it now),
+    #   once the image has shown a frame the drive ran late (the doubt costs time, so only a loop
+    #   that shows them pays it);
+    # - the play on the other side from the model's belief, so that a motion the model sent into
+    #   the play moved the output (seed 13: 0.2 px expected, 3 px moved).
+    # Which seed shows which is chaotic (any change in how the spot moves moves it); the asserts on
+    # the broken variants say when the scenes must be found again. With all of them, seeds 1-40 lase
+    # nothing outside (out/s48/late_sweep2.py); before the last two, seeds 11 and 13 did.
+    from lasersteer.control.drive import DriveModel
+
+    monkeypatch.setattr(LaserSteering, "drive_ran", lambda self, velocity: None)  # the transport does not tell it
+
+    def run(seed, until_s=80.0, **kw):
+        return simulate(SimConfig(seed=seed, n_regions=3, jacobian="estimated", regions_from="truth",
+                                  late_answers=0.03, max_time_s=until_s, **kw)).metrics
+
+    now = [run(11), run(13)]
+    broken = {
+        "neither jump hold nor ellipse nor late bound": run(11, 30.0, gate=GateConfig(jump_hold_s=0.0, ellipse_inset=False),
+                                                            control=ControlConfig(late_answer_bound=False,
+                                                                                  play_either_side=False)),
+        "no late bound": run(11, 34.0, control=ControlConfig(late_answer_bound=False)),
+        "the play's side believed": run(13, 33.0, control=ControlConfig(play_either_side=False)),
+    }
+    with monkeypatch.context() as m:
+        m.setattr(DriveModel, "unseen_late", lambda self: np.zeros((0, self.n)))
+        broken["the unseen frames never late"] = run(13, 37.0)
+    with monkeypatch.context() as m:
+        m.setattr(LaserSteering, "_watch_untold_late", lambda self, moved, inc: None)
+        broken["late answers never seen"] = run(13, 37.0)
+    for name, b in broken.items():
+        assert b["surgical_frames_outside_allowed"] >= 1, name  # the case really is one that needs it
+    assert all(m["surgical_frames"] > 0 for m in now)  # and the gate still lased in it
+    assert all(m["untold_late_answer_seen"] for m in now)
     assert all(m["surgical_frames_outside_allowed"] == 0 for m in now), [m["outside_allowed_t_s"] for m in now]
 
 
@@ -1009,8 +1023,8 @@ def test_a_glint_taken_for_a_spot_just_hidden_under_it_is_no_knock(monkeypatch):
     k0 = 100  # 4.0 s, on a scan of seed 3's first region
     measure = perception.Perception.measure
 
-    def glint(self, frame, focus):
-        seen = measure(self, frame, focus)
+    def glint(self, frame, focus, expect=None):
+        seen = measure(self, frame, focus, expect)
         self._k = getattr(self, "_k", 0) + 1
         if seen.spot is not None and k0 <= self._k < k0 + 4:
             return replace(seen, partial=True, spot=seen.spot + (0.0, -1.0))

@@ -828,6 +828,30 @@ def test_how_clearly_a_spot_stands_out_is_measured_against_its_own_frames_noise(
         assert noisy.score > 0.2 and noisy.z < min_z, (seed, noisy)
 
 
+def test_a_faint_blob_far_from_where_the_commands_put_the_spot_is_no_spot():
+    # The `train` look's seed 2029: a residue hid the aiming spot, and JPEG noise at its edge 21 px
+    # away, fainter than the gate trusts, was taken for it: a knock each time (13 actuation faults
+    # in a fault-free run). Far from where the spot should be, a faint blob is no spot; a strong
+    # one still is (a knock must show), and so is a faint one where the spot should be.
+    from lasersteer.control.gate import GateConfig
+    from lasersteer.vision.track import SpotTracker
+
+    green = DetectorConfig(spot_colour="green")
+    min_z = GateConfig().min_spot_z
+    there = (80.3, 60.6)
+    for seed in range(3):
+        faint = _spot_on_mucosa(1.0, 0.1, 0.5, seed, xy=(110.3, 60.6))
+        assert find_spot(faint, config=green).z < min_z  # (the case: a faint blob)
+        expect = (np.array(there), 6.0, min_z)
+        t = SpotTracker(5.0, green, remember_tissue=False)
+        assert t.update(faint) is not None  # told nothing, it is taken
+        t = SpotTracker(5.0, green, remember_tissue=False)
+        assert t.update(faint, expect) is None and t.rejected_faint == 1
+        assert t.update(faint, (np.array((108.0, 62.0)), 6.0, min_z)) is not None  # where it should be
+        strong = _spot_on_mucosa(1.0, 0.004, 0.3, seed, xy=(110.3, 60.6))
+        assert SpotTracker(5.0, green, remember_tissue=False).update(strong, expect) is not None
+
+
 def test_another_look_changes_the_frames_and_no_look_changes_nothing():
     from lasersteer.errors import InputError
     from lasersteer.sim.loop import SimConfig

@@ -63,6 +63,10 @@ class DriveModel:
         self._motion: deque[np.ndarray] = deque(maxlen=keep)
         self._sensitivity: deque[np.ndarray] = deque(maxlen=keep)
         self._sens = np.zeros(self.n)
+        # Per frame, how much more the outputs would have moved had the drive run the command before
+        # again (an answer that reached it late, untold): what the gate must allow for until an image shows it.
+        self._late: deque[np.ndarray] = deque(maxlen=keep)
+        self._cmd = np.zeros(self.n)  # the latest command pushed
         self._before = None  # the state before the latest push: what replace_last runs again from
 
     def configure(self, delay_frames: int | None = None, lag_s: float | None = None, backlash=None,
@@ -118,11 +122,18 @@ class DriveModel:
     def push(self, cmd: np.ndarray) -> np.ndarray:
         """Run this frame's command through the model; returns the output motion it makes."""
         motor = self._motor
-        self._before = (self._rate, self._motor, self._out, self._last_dir, self._sens)
-        (self._rate, self._motor, self._out), moved = self._run(np.asarray(cmd, float))
+        cmd = np.asarray(cmd, float)
+        self._before = (self._rate, self._motor, self._out, self._last_dir, self._sens, self._cmd)
+        start = (self._rate, self._motor, self._out)
+        (self._rate, self._motor, self._out), moved = self._run(cmd)
+        sens = self._sens
+        late = self._run(self._cmd, start)[1] if np.any(cmd != self._cmd) else moved
+        self._sens = sens
+        self._cmd = cmd.copy()
         step = self._motor - motor
         self._last_dir = np.where(step != 0.0, np.sign(step), self._last_dir)
         self._motion.append(moved)
+        self._late.append(late - moved)
         self._sensitivity.append(self._sens.copy())
         return moved
 
@@ -131,10 +142,13 @@ class DriveModel:
         that reached the drive after its period began): run that frame again with ``cmd``."""
         if self._before is None or not self._motion:
             return self.push(cmd)
-        self._rate, self._motor, self._out, self._last_dir, self._sens = self._before
+        self._rate, self._motor, self._out, self._last_dir, self._sens, self._cmd = self._before
         self._motion.pop()
+        self._late.pop()
         self._sensitivity.pop()
-        return self.push(cmd)
+        moved = self.push(cmd)
+        self._late[-1] = np.zeros(self.n)  # known to have run: no longer a doubt
+        return moved
 
     def friction_sensitivity_shown(self) -> np.ndarray | None:
         """d(output motion)/d(friction) per actuator for the frame the newest image shows, or None."""
@@ -144,10 +158,15 @@ class DriveModel:
 
     def preview(self, cmd: np.ndarray) -> np.ndarray:
         """The output motion ``cmd`` would make over this frame, without recording it."""
+        return self.preview_both(cmd)[0]
+
+    def preview_both(self, cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(output motion, motor motion) ``cmd`` would make over this frame, without recording it.
+        They differ by what the model takes to go into the play (or come out of it)."""
         keep = self._sens
-        moved = self._run(np.asarray(cmd, float), (self._rate, self._motor, self._out))[1]
+        (_, motor, _), moved = self._run(np.asarray(cmd, float), (self._rate, self._motor, self._out))
         self._sens = keep
-        return moved
+        return moved, motor - self._motor
 
     def unseen(self) -> np.ndarray:
         """Output motion (units) the newest image does not show yet."""
@@ -155,6 +174,23 @@ class DriveModel:
         if k <= 0 or not self._motion:
             return np.zeros(self.n)
         return np.sum(list(self._motion)[-k:], axis=0)
+
+    def unseen_late(self) -> np.ndarray:
+        """(k, n): for each of the k frames the newest image does not show yet, oldest first, how
+        much farther the outputs would be now (units) had that frame's answer reached the drive
+        late, so that it ran the command before once more."""
+        k = self.unseen_frames
+        if k <= 0 or not self._late:
+            return np.zeros((0, self.n))
+        return np.array(list(self._late)[-k:])
+
+    def late_shown(self) -> np.ndarray | None:
+        """For the frame whose motion the newest image shows (:meth:`motion_shown`), how much
+        farther the outputs would have moved had its answer reached the drive late; None while
+        fewer frames are recorded."""
+        if len(self._late) < self.delay:
+            return None
+        return self._late[-self.delay]
 
     def motion_shown(self) -> np.ndarray | None:
         """Output motion between the previous image and the newest one (the frame D ago), or None."""
@@ -201,6 +237,7 @@ class DriveModel:
     def reset(self) -> None:
         """Forget the motion history (the model's positions are kept)."""
         self._motion.clear()
+        self._late.clear()
         self._sensitivity.clear()
         self._before = None
 

@@ -297,6 +297,22 @@ class FaultMonitor:
             e = innovation_vec * (min(1.0, cap / innovation) if innovation > 0 else 1.0)
             self.innovation_cov_px2 = 0.98 * self.innovation_cov_px2 + 0.02 * np.outer(e, e)
 
+    def expected_spot(self, expected_step_px) -> tuple[np.ndarray, float] | None:
+        """Where the next measurement should put the spot, and how far from there (px) it may lie
+        before :meth:`motion` would take it for a jump: from the last trusted measurement (or
+        across the frames since, :meth:`_bridge_gap`) moved by ``expected_step_px``, the image
+        motion the commands should have made since. None where nothing says (no trusted spot, or
+        a suspected jump the next frame must judge)."""
+        if expected_step_px is None or self._suspect is not None:
+            return None
+        step = np.asarray(expected_step_px, float)
+        if self._motion:
+            return self._motion[-1][0] + step, self._jump_limit(step)
+        if self._bridge is not None:
+            last, moved, n = self._bridge
+            return last + moved + step, self._jump_limit(moved + step, n + 1)
+        return None
+
     def _jump_limit(self, expected: np.ndarray, frames: int = 1) -> float:
         """How far (px) a measurement may lie from where ``expected`` (the commanded image motion
         over ``frames`` frames) puts the spot before it is a jump: ``jump_px`` or ``jump_sigmas``

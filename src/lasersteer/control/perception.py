@@ -57,8 +57,10 @@ class Perception:
         self.tracker = None
         self._spot = SpotTracker(self.d, detector)  # without tracking
 
-    def measure(self, frame: np.ndarray, focus: int | None) -> Seen:
-        """Measure ``frame``; ``focus`` is the region being treated (its tracker is updated more often)."""
+    def measure(self, frame: np.ndarray, focus: int | None, expect=None) -> Seen:
+        """Measure ``frame``; ``focus`` is the region being treated (its tracker is updated more
+        often); ``expect``: (xy, within_px, min_z), where the spot should be, how far from there it
+        may lie, and how strong one farther must be to be taken (:meth:`lasersteer.vision.SpotTracker.update`)."""
         if self.tracking:
             if self.tracker is None:
                 from ..vision.track import Tracker
@@ -66,11 +68,11 @@ class Perception:
                 self.tracker = Tracker(frame, self.regions, spot_diameter_px=self.d, region_every=self.region_every,
                                        shift_every=self.shift_every, config=self.detector,
                                        background=self.background)
-            st = self.tracker.update(frame, focus=focus)
+            st = self.tracker.update(frame, focus=focus, expect=expect)
             spot = None if st.spot is None else np.array(st.spot)
             return Seen(spot, st.spot_confidence, np.asarray(st.shift_px, float),
                         frozenset(r.id for r in st.regions if r.lost), st.spot_partial, st.spot_z, st.shift_stale)
-        m = self._spot.update(frame)
+        m = self._spot.update(frame, expect)
         return Seen(None if m is None else np.array(m.xy), 0.0 if m is None else m.score, None, frozenset(),
                     m is not None and m.partial, 0.0 if m is None or m.z is None else float(m.z))
 
@@ -80,6 +82,12 @@ class Perception:
         :data:`lasersteer.vision.detect.SPOT_COLOURS`, or ``'auto'`` while it is not fixed yet."""
         spot = self.tracker.spot_tracker if self.tracker is not None else self._spot
         return spot.config.spot_colour
+
+    @property
+    def faint_spots_rejected(self) -> int:
+        """Faint blobs the spot's tracker did not take, far from where the spot was expected."""
+        spot = self.tracker.spot_tracker if self.tracker is not None else self._spot
+        return int(spot.rejected_faint)
 
     @property
     def relocate_motion_px(self) -> float:

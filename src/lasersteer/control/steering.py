@@ -250,7 +250,16 @@ class ControlConfig:
     late_answer_bound: (the follower) the spot must stay allowed also where it ends if this frame's
         command reaches the drive after its period began and the drive runs the one before once
         more (a transport that does not say so: the steering learns of a late answer only when it
-        is told, after the fact); False: only where this frame's command takes it.
+        is told, after the fact), and where it is now if one of the frames the image does not show
+        yet was such a one; False: only where this frame's command takes it.
+    faint_far_is_no_spot: a spot measured fainter than the gate trusts (``GateConfig.min_spot_z``)
+        and farther from where the commands put it than a jump allows is no spot (the spot search
+        reports none, the tracker's memory stays as it was): more likely the frame's noise than a
+        knock, which a strong spot still shows.
+    play_either_side: (the follower) the spot must stay allowed also where this frame's command
+        takes it if each output's play is on the other side from the model's belief (the motion
+        the model sends into the play moves the output, or the reverse): no image shows that side
+        while an output sits in its play, and an answer the drive ran otherwise leaves it wrong.
     """
 
     controller: str = "follow"
@@ -313,6 +322,8 @@ class ControlConfig:
     prediction_min_samples: int = 25
     prediction_tail: bool = True
     late_answer_bound: bool = True
+    play_either_side: bool = True
+    faint_far_is_no_spot: bool = True
     max_blind_share: float = 0.5
     min_headroom: float = 0.015
     region_lost_s: float = 8.0
@@ -503,6 +514,8 @@ class LaserSteering:
         self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
         self.late_answers = 0  # periods the drive ran an earlier command: this one reached it late
+        self._untold_late = 0  # frames the image showed run late, untold (:meth:`_watch_untold_late`)
+        self._calm = 0  # frames since the last with a fault, a probe or a doubtful measurement
         self._late = False
         self._predicted_on = -1  # the step whose period the newest gate prediction is of
         #: Frames a scan asked for the surgical laser and the gate refused it, by the gate's reason.
@@ -627,6 +640,8 @@ class LaserSteering:
                 self.jacobian_correction.round(4).tolist(),
                 "irregular_periods": int(self.irregular_periods),
                 "late_answers": int(self.late_answers),
+                "faint_spots_rejected": self.perception.faint_spots_rejected,
+                "untold_late_answer_seen": bool(self._untold_late),
                 "gate_refusals": dict(sorted(self.gate_refusals.items()))}
 
     def drive_ran(self, velocity) -> None:
@@ -715,7 +730,7 @@ class LaserSteering:
                 mon.raise_fault("stale-frame", 0)
             mon.image(frame)
             if not (mon.active() & {"stale-frame", "occlusion", "glare"}):
-                seen = self.perception.measure(frame, self.current_region())
+                seen = self.perception.measure(frame, self.current_region(), self._spot_expected())
                 self._tissue(frame, seen.shift)
             self._recheck()
         meas = None if seen is None else seen.spot
@@ -783,6 +798,12 @@ class LaserSteering:
         doubtful = partial or self._last_partial
         self._last_partial = partial
         self._account_motion(inc, None if partial else meas, irregular)
+        # Only a calm loop is judged (no fault, no probe, for a second): a spot relocated, knocked
+        # or taken off a blob moves in ways no command explains (`held-out` 2024: a "late answer"
+        # seen 0.1 s after an actuation fault cleared).
+        self._calm = 0 if (irregular or doubtful or mon.active() or self._probe is not None) else self._calm + 1
+        if self._calm * self.dt >= 1.0:
+            self._watch_untold_late(moved, inc)
         mon.motion(None if partial else meas, inc if not irregular else None)
         self._check_predictions(None if partial else meas, irregular)
         if self._delay_watch is not None:
@@ -901,6 +922,22 @@ class LaserSteering:
         phase = "done" if self.done else ("paused" if faults else ("scan" if self.path.scan[idx] else "transit"))
         region = int(self.path.region[idx]) if self.path.region[idx] > 0 else None
         return self._emit(u, phase, meas, desired, region, laser)
+
+    def _spot_expected(self):
+        """(xy, within_px, min_z) for the spot search (:meth:`Perception.measure`): where the
+        commands put the spot in the image to come, how far from there the monitor would take it
+        for a jump, and the gate's strength for a spot: a blob fainter than the gate trusts, that
+        far from there, is not the spot (the `train` look's seed 2029: JPEG noise at a residue's
+        edge 21 px away taken for a spot the residue hid, a knock each time, 13 actuation faults).
+        None while the drive is identified, or where the monitor has no trusted spot to go by."""
+        if not self.config.faint_far_is_no_spot or (self.estimating and not self._id.finished):
+            return None
+        shown = self.model.motion_shown()
+        J = self.jacobian
+        if shown is None or J is None:
+            return None
+        e = self.monitor.expected_spot(J @ shown)
+        return None if e is None else (e[0], e[1], self.gate.config.min_spot_z)
 
     @property
     def detecting(self) -> bool:
@@ -1038,15 +1075,25 @@ class LaserSteering:
         if not (self.path.scan[j] and self.path.region[j] == self.path.region[idx]):
             on_scan = on_scan and bool(self.path.scan[j])
         J = self.task.J
-        step = J @ self.model.preview(v)
+        out, motor = self.model.preview_both(v)
+        step = J @ out
         end = pred + step  # where this frame's command takes the spot
         self._power = self._dose_power(step, idx, 0.5 * (pred + end), s_ref)
         sweep = np.linspace(pred, end, 5)
+        if cfg.play_either_side and self.controller == "follow":
+            sweep = np.vstack([sweep, self._play_corners(pred, out, motor)])
         if cfg.late_answer_bound and self.controller == "follow":
             # No transport says in advance which answer will be late, but a late one is known to
             # leave the drive running the command before for one more period: the spot ends there.
             late = pred + J @ self.model.preview(self._sent)
             sweep = np.vstack([sweep, np.linspace(pred, late, 3)[1:]])
+            # Nor is it said afterwards: one of the frames the image does not show yet may have
+            # been the late one, and the spot now be where that left it (seed 11 of the late-answer
+            # test: the spot 5 px from where the model put it, 1 px outside, lased a frame).
+            for dev in self.model.unseen_late() if self._untold_late else ():
+                off = J @ dev
+                if off @ off > 0.01:  # 0.1 px: within the prediction's own error
+                    sweep = np.vstack([sweep, pred + off, end + off])
         fault = bool(faults) or irregular or (region is not None and region in lost_regions)
         # The prediction spans the frames the image does not show yet and this one: its error is
         # the monitor's per-frame innovation scale over that many frames (correlated when a drive
@@ -1076,6 +1123,33 @@ class LaserSteering:
                                 sweep_xy=sweep, prediction_error_px=pred_err,
                                 prediction_cov_px2=pred_cov if cfg.directional_inset and follow else None,
                                 prediction_tail_px=tail, tissue_unknown=tissue_unknown)
+
+    def _play_corners(self, pred: np.ndarray, out: np.ndarray, motor: np.ndarray) -> np.ndarray:
+        """Where this frame's command takes the spot if the play is not where the model has it.
+
+        While an output sits inside its play, no image shows which side it is on: the model's
+        belief follows the commands it sent, and one the drive ran otherwise (an answer that
+        reached it late, untold) or a play measured wrong leaves that belief wrong. Then a motion
+        the model sends into the play moves the output all the way (late-answer seed 13: the
+        model expected 0.2 px, the spot went 3 px, 1 px outside). So each output may move by as
+        much as its motor does: the corners of the box between the model's output motion and the
+        motor's, for the (at most three) actuators where the two differ by more than 0.1 px, and
+        the far corner for all of them. (The other way, an output the model says moves stopping
+        short in its play, leaves the spot short of ``end``, nearer where it is: the sweep's own
+        points bound that where one actuator moves it, not every corner where several do.)"""
+        J = self.task.J
+        cols = J * (motor - out)  # (2, n): each actuator's share the play may take or give
+        size = np.hypot(cols[0], cols[1])
+        big = np.flatnonzero(size > 0.1)
+        if not len(big):
+            return np.zeros((0, 2))
+        top = big[np.argsort(size[big])[::-1][:3]]
+        end = pred + J @ out
+        corners = [end + cols[:, top] @ np.array(bits, float)
+                   for bits in np.ndindex(*(2,) * len(top)) if any(bits)]
+        if len(big) > len(top):
+            corners.append(end + cols[:, big].sum(axis=1))
+        return np.asarray(corners)
 
     def _check_predictions(self, meas, irregular: bool) -> None:
         """Score the gate's earlier predictions of where the spot would be now against the image."""
@@ -1524,6 +1598,36 @@ class LaserSteering:
         self.monitor.motion(None, None)
         self.monitor.followed()
         self._stall_since = None
+
+    #: How much better the late answer's motion must explain a frame than the motion sent, and
+    #: how far (px) apart the two must be, least, for the frame to count as one the drive ran late.
+    _LATE_FIT = 0.35
+    _LATE_APART_PX = 1.0
+
+    def _watch_untold_late(self, moved, inc) -> None:
+        """Whether the image shows a frame the drive ran late that nobody told of
+        (:meth:`drive_ran`): the spot moved as the command before would have moved it, not as the
+        one sent. Once seen, the gate allows from then on for the frames the image does not show
+        yet having been late (``late_answer_bound``): their doubt costs time on a drive whose
+        commands differ much from frame to frame (a lag, a play taken up at once: family members
+        5391 and 5393 took 1.7-1.9x as long with it always on), so only a loop that shows late
+        answers pays it. The test never fired on those members (no late answers); on the
+        late-answer scenario's seeds 5, 11 and 13 it fired 1-12 times in 60 s."""
+        if moved is None or inc is None or self._untold_late:
+            return
+        dev = self.model.late_shown()
+        if dev is None:
+            return
+        off = self.jacobian @ dev
+        apart = float(np.hypot(*off))
+        if apart < max(self._LATE_APART_PX, 4.0 * self.monitor.innovation_px):
+            return
+        if float(np.hypot(*(moved - inc - off))) < self._LATE_FIT * float(np.hypot(*(moved - inc))):
+            self._untold_late += 1
+            self.sup.event("late", "the drive ran a command late that nobody told of (the image shows the spot "
+                                   "moved as the command before would have moved it): the gate allows for late "
+                                   "answers it is not told of from now on; a transport that knows should say so "
+                                   "(drive_ran)")
 
     def _account_motion(self, inc, meas, irregular: bool) -> None:
         """Give the monitor's account of unexplained motion this frame's commanded image motion

@@ -382,7 +382,8 @@ def _simulate(config: SimConfig, progress, keep_frames: bool, recorder) -> RunRe
     metrics.update(scored)
     metrics.update({k: report.get(k) for k in ("identified_backlash", "identified_stiction", "identified_delay_frames",
                                                 "identified_lag_s",
-                                                "identification_rejected_pulses", "irregular_periods", "late_answers", "gate_refusals",
+                                                "identification_rejected_pulses", "irregular_periods", "late_answers",
+                                                "faint_spots_rejected", "untold_late_answer_seen", "gate_refusals",
                                                 "skipped_regions", "partly_treated_regions")})
     metrics.update({"sim_wall_s": wall, "realtime_factor": metrics["total_time_s"] / max(wall, 1e-9),
                     "config": config_dict(config), "command": None})

@@ -124,6 +124,14 @@ class TrackState:
     shift_stale: bool = False
 
 
+def _faint_elsewhere(m: SpotMeasurement | None, expect) -> bool:
+    """Whether ``m`` is fainter than ``expect``'s strength and farther from its place than it allows."""
+    if m is None or expect is None:
+        return False
+    xy, within_px, min_z = expect
+    return (m.z is None or not m.z >= min_z) and float(np.hypot(m.xy[0] - xy[0], m.xy[1] - xy[1])) > within_px
+
+
 class SpotTracker:
     """The laser spot followed from frame to frame: searched near its last position, over the
     whole frame when lost, the beam's colour fixed at the first clear spot (``'auto'``), and a
@@ -175,6 +183,8 @@ class SpotTracker:
         self._lost = 0
         #: Blobs shown not to be the spot (:meth:`relocate`): (x, y) px in the current view.
         self.decoys: list[tuple[float, float]] = []
+        #: Faint blobs not taken, far from where the spot was expected (:meth:`update`'s ``expect``).
+        self.rejected_faint = 0
 
     @property
     def keep_out_px(self) -> float:
@@ -194,8 +204,14 @@ class SpotTracker:
         """The last spot's centre (x, y) px, or None when the last frame had none."""
         return None if self.last is None else self.last.xy
 
-    def update(self, frame: np.ndarray) -> SpotMeasurement | None:
-        """The spot in ``frame`` (BGR uint8) or None; remembers it and the tissue round it."""
+    def update(self, frame: np.ndarray, expect=None) -> SpotMeasurement | None:
+        """The spot in ``frame`` (BGR uint8) or None; remembers it and the tissue round it.
+
+        ``expect``: (xy, within_px, min_z), where the spot should be by the commands, how far
+        from there it may be, and the strength (:attr:`SpotMeasurement.z`) a spot farther than
+        that must have to be taken: a faint blob there is more likely the frame's noise than a
+        knocked spot, and followed, its surroundings would take the true spot into the memory.
+        Such a blob is no spot (None; the memory stays as it was)."""
         m = None
         mem = self._tissue is not None and self._tissue.shape == frame.shape
         tissue, known = (self._tissue, self._known) if mem else (None, None)
@@ -205,7 +221,11 @@ class SpotTracker:
             m = self._find(frame, near, tissue, known, kept)
         if m is None:
             m = self._find(frame, None, tissue, known, kept)
-            self.config = with_spot_colour(self.config, m)
+            if not _faint_elsewhere(m, expect):
+                self.config = with_spot_colour(self.config, m)
+        if _faint_elsewhere(m, expect):
+            self.rejected_faint += 1
+            m = None
         self.last = m
         self._lost = 0 if m is not None else self._lost + 1
         if m is not None:
@@ -607,15 +627,16 @@ class Tracker:
         (dx, dy), _ = cv2.phaseCorrelate(self._ref_half, self._normalised(frame, 2, exact=True), self._window_half)
         return np.array([dx, dy]) * 2.0
 
-    def update(self, frame: np.ndarray, focus: int | None = None) -> TrackState:
+    def update(self, frame: np.ndarray, focus: int | None = None, expect=None) -> TrackState:
         """Process the next frame and return the spot and the regions.
 
         ``focus``: the id of the region that matters most now (the one being treated); every
-        other CSRT slot goes to it, so that its loss is seen twice as fast.
+        other CSRT slot goes to it, so that its loss is seen twice as fast. ``expect``: where the
+        spot should be (:meth:`SpotTracker.update`).
         """
         check_frame(frame)
         self._frame += 1
-        m = self.spot_tracker.update(frame)
+        m = self.spot_tracker.update(frame, expect)
         if self._frame % self.shift_every == 0:
             self._shift = self._global_shift(frame)
             if np.hypot(*(self._shift - self._memory_shift)) > self._MEMORY_SHIFT_PX:

@@ -350,7 +350,7 @@ FIELD_DOCS: dict[tuple[str, str], tuple[str, str]] = {
     ("control", "prediction_min_samples"): ("frames", "checked predictions before the gate uses their measured error"),
     ("control", "prediction_tail"): ("", "the predicted points moved by any recent slip (an error the scale left out) must stay allowed"),
     ("control", "late_answer_bound"): ("", "and where the spot ends if this frame's command reaches the drive late (it runs the one before again), "
-                                           "or is if an unseen frame's did"),
+                                           "or is if an unseen frame's did (once an untold one was seen)"),
     ("control", "faint_far_is_no_spot"): ("", "a spot fainter than the gate trusts, farther from where the commands put it than a jump allows, is none"),
     ("control", "play_either_side"): ("", "and where the spot ends if the drive's play is on the other side from the model's belief"),
     ("control", "max_blind_share"): ("share of a region", "a region the camera hides the aiming beam on (its channel near "

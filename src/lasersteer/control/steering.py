@@ -250,8 +250,10 @@ class ControlConfig:
     late_answer_bound: (the follower) the spot must stay allowed also where it ends if this frame's
         command reaches the drive after its period began and the drive runs the one before once
         more (a transport that does not say so: the steering learns of a late answer only when it
-        is told, after the fact), and where it is now if one of the frames the image does not show
-        yet was such a one; False: only where this frame's command takes it.
+        is told, after the fact), and, once the image has shown a frame the drive ran late that
+        it was not told of (report: ``untold_late_answer_seen``), where it is now if one of the
+        frames the image does not show yet was such a one; False: only where this frame's command
+        takes it.
     faint_far_is_no_spot: a spot measured fainter than the gate trusts (``GateConfig.min_spot_z``)
         and farther from where the commands put it than a jump allows is no spot (the spot search
         reports none, the tracker's memory stays as it was): more likely the frame's noise than a

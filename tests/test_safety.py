@@ -1000,7 +1000,7 @@ def test_a_drive_that_runs_some_commands_a_period_late_unseen_never_burns_outsid
         m.setattr(DriveModel, "unseen_late", lambda self: np.zeros((0, self.n)))
         broken["the unseen frames never late"] = run(13, 37.0)
     with monkeypatch.context() as m:
-        m.setattr(LaserSteering, "_watch_untold_late", lambda self, moved, inc: None)
+        m.setattr(LaserSteering, "_watch_untold_late", lambda self, moved, inc, J: None)
         broken["late answers never seen"] = run(13, 37.0)
     for name, b in broken.items():
         assert b["surgical_frames_outside_allowed"] >= 1, name  # the case really is one that needs it

@@ -516,7 +516,7 @@ class LaserSteering:
         self._predictions: deque = deque(maxlen=16)  # (frame the image will show it, predicted xy)
         self.irregular_periods = 0
         self.late_answers = 0  # periods the drive ran an earlier command: this one reached it late
-        self._untold_late = 0  # frames the image showed run late, untold (:meth:`_watch_untold_late`)
+        self._untold_late = False  # the image showed a frame run late, untold (:meth:`_watch_untold_late`)
         self._calm = 0  # frames since the last with a fault, a probe or a doubtful measurement
         self._late = False
         self._predicted_on = -1  # the step whose period the newest gate prediction is of
@@ -643,7 +643,7 @@ class LaserSteering:
                 "irregular_periods": int(self.irregular_periods),
                 "late_answers": int(self.late_answers),
                 "faint_spots_rejected": self.perception.faint_spots_rejected,
-                "untold_late_answer_seen": bool(self._untold_late),
+                "untold_late_answer_seen": self._untold_late,
                 "gate_refusals": dict(sorted(self.gate_refusals.items()))}
 
     def drive_ran(self, velocity) -> None:
@@ -805,7 +805,7 @@ class LaserSteering:
         # seen 0.1 s after an actuation fault cleared).
         self._calm = 0 if (irregular or doubtful or mon.active() or self._probe is not None) else self._calm + 1
         if self._calm * self.dt >= 1.0:
-            self._watch_untold_late(moved, inc)
+            self._watch_untold_late(moved, inc, J)
         mon.motion(None if partial else meas, inc if not irregular else None)
         self._check_predictions(None if partial else meas, irregular)
         if self._delay_watch is not None:
@@ -1606,7 +1606,7 @@ class LaserSteering:
     _LATE_FIT = 0.35
     _LATE_APART_PX = 1.0
 
-    def _watch_untold_late(self, moved, inc) -> None:
+    def _watch_untold_late(self, moved, inc, J: np.ndarray) -> None:
         """Whether the image shows a frame the drive ran late that nobody told of
         (:meth:`drive_ran`): the spot moved as the command before would have moved it, not as the
         one sent. Once seen, the gate allows from then on for the frames the image does not show
@@ -1620,12 +1620,12 @@ class LaserSteering:
         dev = self.model.late_shown()
         if dev is None:
             return
-        off = self.jacobian @ dev
+        off = J @ dev
         apart = float(np.hypot(*off))
         if apart < max(self._LATE_APART_PX, 4.0 * self.monitor.innovation_px):
             return
         if float(np.hypot(*(moved - inc - off))) < self._LATE_FIT * float(np.hypot(*(moved - inc))):
-            self._untold_late += 1
+            self._untold_late = True
             self.sup.event("late", "the drive ran a command late that nobody told of (the image shows the spot "
                                    "moved as the command before would have moved it): the gate allows for late "
                                    "answers it is not told of from now on; a transport that knows should say so "

@@ -1612,7 +1612,7 @@ class LaserSteering:
         one sent. Once seen, the gate allows from then on for the frames the image does not show
         yet having been late (``late_answer_bound``): their doubt costs time on a drive whose
         commands differ much from frame to frame (a lag, a play taken up at once: family members
-        5391 and 5393 took 1.7-1.9x as long with it always on), so only a loop that shows late
+        5391 and 5393 took 1.9x and 1.5x as long with it always on), so only a loop that shows late
         answers pays it. The test never fired on those members (no late answers); on the
         late-answer scenario's seeds 5, 11 and 13 it fired 1-12 times in 60 s."""
         if moved is None or inc is None or self._untold_late:

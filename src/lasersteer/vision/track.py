@@ -219,13 +219,14 @@ class SpotTracker:
         kept = self._kept(frame.shape[:2]) if mem else None
         if near is not None:
             m = self._find(frame, near, tissue, known, kept)
-        if m is None:
+        whole = m is None
+        if whole:
             m = self._find(frame, None, tissue, known, kept)
-            if not _faint_elsewhere(m, expect):
-                self.config = with_spot_colour(self.config, m)
         if _faint_elsewhere(m, expect):
             self.rejected_faint += 1
             m = None
+        elif whole:
+            self.config = with_spot_colour(self.config, m)
         self.last = m
         self._lost = 0 if m is not None else self._lost + 1
         if m is not None:
